@@ -112,10 +112,12 @@ class KittiOdometrySequence:
         self.pose_path = self.root / "poses" / f"{self.name}.txt"
         self._gt: Trajectory | None = None
         if self.pose_path.is_file():
-            self._gt = read_kitti(self.pose_path, self.times)
-            if len(self._gt) != len(self.image_paths):
-                raise InputError(f"{len(self._gt)} poses but {len(self.image_paths)} images in "
+            gt = read_kitti(self.pose_path)
+            if len(gt) != len(self.image_paths):
+                raise InputError(f"{len(gt)} poses but {len(self.image_paths)} images in "
                                  f"{self.image_dir}", self.pose_path)
+            gt.timestamps = self.times.copy()
+            self._gt = gt
         self.depth_dir = self.dir / "depth"
 
     def __len__(self) -> int:
