@@ -166,3 +166,29 @@ def test_tum_association():
     b = np.array([0.005, 0.098, 0.26, 0.301, 0.302])
     pairs = associate(a, b, max_diff=0.02)
     assert pairs == [(0, 0), (1, 1), (3, 3)]
+
+
+def test_kitti_raw_drive(tmp_path, kitti_mini):
+    import cv2
+
+    date = tmp_path / "2011_09_26"
+    img_dir = date / "2011_09_26_drive_0001_sync" / "image_02" / "data"
+    img_dir.mkdir(parents=True)
+    src = kitti_mini / "sequences" / "seq1" / "image_0"
+    for i in range(3):
+        g = cv2.imread(str(src / f"{i:06d}.png"))
+        cv2.imwrite(str(img_dir / f"{i:010d}.png"), g)
+    (img_dir.parent / "timestamps.txt").write_text(
+        "2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.068330120\n2011-09-26 13:02:26.172072260\n")
+    (date / "calib_cam_to_cam.txt").write_text(
+        "calib_time: 09-Jan-2012 13:57:47\n"
+        "P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 "
+        "1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03\n")
+    drives = kitti.find_raw_drives(tmp_path)
+    assert drives == [(date, "2011_09_26_drive_0001_sync")]
+    d = kitti.KittiRawDrive(date, "2011_09_26_drive_0001_sync", camera=2, size=(128, 416))
+    assert len(d) == 3
+    assert np.allclose(d.times, [0.0, 0.10394, 0.20768], atol=1e-4)
+    f = d[1]
+    assert f.image.shape == (128, 416, 3)
+    assert np.isclose(f.intrinsics.fx, 721.5377 * 416 / 1226)
