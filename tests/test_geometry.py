@@ -195,3 +195,18 @@ def test_inverse_warp_is_differentiable():
     ((warped - src).abs() * valid).mean().backward()
     assert d.grad is not None and torch.isfinite(d.grad).all() and d.grad.abs().sum() > 0
     assert torch.isfinite(v.grad).all() and v.grad.abs().sum() > 0
+
+
+def test_interpolate_constant_twist():
+    xi = np.array([1.0, 0.0, 0.2, 0.0, 0.1, 0.0])
+    times = np.arange(10.0)
+    poses = np.array([se3.exp(t * xi) for t in times])
+    known = [0, 3, 4, 9]
+    q = se3.interpolate(times[known], poses[known], times)
+    assert np.allclose(q, poses, atol=1e-9)
+    # against gtsam's interpolation of Pose3 on the same chart
+    A, B = Pose3(poses[3]), Pose3(poses[4])
+    mid = se3.interpolate(np.array([0.0, 1.0]), np.array([poses[3], poses[4]]), np.array([0.25]))[0]
+    assert np.allclose(mid, A.compose(Pose3.Expmap(0.25 * Pose3.Logmap(A.between(B)))).matrix(), atol=1e-9)
+    held = se3.interpolate(np.array([2.0, 5.0]), poses[[2, 5]], np.array([0.0, 7.0]))
+    assert np.allclose(held[0], poses[2]) and np.allclose(held[1], poses[5])

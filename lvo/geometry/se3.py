@@ -176,3 +176,30 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
     D = np.ones(U.shape[:-1])
     D[..., -1] = d
     return (U * D[..., None, :]) @ Vt
+
+
+def interpolate(known_t: np.ndarray, known_T: np.ndarray, query_t: np.ndarray) -> np.ndarray:
+    """Poses at ``query_t`` from poses ``known_T`` (K, 4, 4) at sorted times ``known_t`` (K,).
+
+    Between two known poses the relative motion is interpolated on SE(3) (``A @ exp(a log(A^-1 B))``,
+    constant twist); outside the known range the nearest known pose is held.
+    """
+    known_t = np.asarray(known_t, dtype=np.float64)
+    known_T = np.asarray(known_T, dtype=np.float64)
+    query_t = np.asarray(query_t, dtype=np.float64)
+    if len(known_t) == 0:
+        raise ValueError("no known poses to interpolate from")
+    out = np.empty((len(query_t), 4, 4))
+    idx = np.searchsorted(known_t, query_t, side="right") - 1
+    for q, (t, i) in enumerate(zip(query_t, idx)):
+        if i < 0:
+            out[q] = known_T[0]
+        elif i >= len(known_t) - 1:
+            out[q] = known_T[-1]
+        elif t == known_t[i]:
+            out[q] = known_T[i]
+        else:
+            a = (t - known_t[i]) / (known_t[i + 1] - known_t[i])
+            rel = relative(known_T[i], known_T[i + 1])
+            out[q] = known_T[i] @ exp(a * log(rel))
+    return out

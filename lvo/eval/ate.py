@@ -1,0 +1,281 @@
+"""Full-trajectory ATE (APE on the translation) and per-frame RPE, computed with evo.
+
+The numbers are those of ``evo_ape`` / ``evo_rpe`` with the same options:
+
+* ``fmt="tum"``: both trajectories need timestamps; they are associated with
+  ``evo.core.sync.associate_trajectories(ref, est, max_diff=...)`` (nearest time, the CLI's
+  ``--t_max_diff``), exactly as ``evo_ape tum REF EST`` does.
+* ``fmt="kitti"``: no association; the pose counts must be equal (``evo_ape kitti``).
+* ``align``: ``"none"``, ``"se3"`` (``-a``), ``"sim3"`` (``-as``) or ``"scale"`` (``-s``), Umeyama
+  on the positions of all associated poses; the estimate is scaled first, then transformed.
+
+evo's ``align`` and ``main_ape.ape`` mutate the estimate in place, so everything here works
+on deep copies: the caller's trajectories are never changed.
+
+Poses are ``T_w_i`` (4, 4), metres; the error of pose i is ``||t_est,i - t_ref,i||`` after
+alignment (evo's ``PoseRelation.translation_part``).
+"""
+from __future__ import annotations
+
+import contextlib
+import copy
+import functools
+import logging
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..data.trajectory import Trajectory
+from ..errors import InputError
+
+_log = logging.getLogger(__name__)
+
+ALIGN_MODES = ("none", "se3", "sim3", "scale")
+FORMATS = ("kitti", "tum")
+
+_STAT_KEYS = ("rmse", "mean", "median", "std", "max", "min")
+
+
+@functools.cache
+def quiet_evo() -> None:
+    """Import evo's settings once with stdout sent to stderr: on first use evo creates
+    ``~/.evo/settings.json`` and announces it on stdout, which would corrupt our tables."""
+    with contextlib.redirect_stdout(sys.stderr):
+        import evo.tools.settings  # noqa: F401
+    logging.getLogger("evo").setLevel(logging.WARNING)  # main_ape logs its table at INFO
+
+
+def where(traj: Trajectory, default: str = "estimate") -> str:
+    """The file a trajectory came from, for error messages (``meta['path']``, else its name)."""
+    return str(traj.meta.get("path") or traj.name or default)
+
+
+def check_align(align: str) -> str:
+    if align not in ALIGN_MODES:
+        raise InputError(f"unknown alignment {align!r} (one of {', '.join(ALIGN_MODES)})")
+    return align
+
+
+def _align_flags(align: str) -> tuple[bool, bool]:
+    """evo's (align, correct_scale) for one of :data:`ALIGN_MODES`."""
+    check_align(align)
+    return {"none": (False, False), "se3": (True, False), "sim3": (True, True), "scale": (False, True)}[align]
+
+
+@dataclass
+class EvoPair:
+    """A reference/estimate pair ready for evo metrics: equal length, pose k of one matches pose k
+    of the other.  ``ref`` and ``est`` are evo ``PosePath3D`` / ``PoseTrajectory3D`` copies;
+    ``ref_ids`` / ``est_ids`` index the matched poses in the original trajectories (M,)."""
+
+    ref: object
+    est: object
+    ref_ids: np.ndarray
+    est_ids: np.ndarray
+
+    @property
+    def pairs(self) -> int:
+        return int(self.ref.num_poses)
+
+
+def _check_nonempty(traj: Trajectory, role: str) -> None:
+    if len(traj) == 0:
+        raise InputError(f"the {role} trajectory is empty", where(traj, role))
+    if not np.all(np.isfinite(traj.poses)):
+        raise InputError(f"the {role} trajectory has non-finite poses", where(traj, role))
+
+
+def associate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: float = 0.01) -> EvoPair:
+    """Pair the poses of ``ref`` and ``est`` as ``evo_ape <fmt>`` does.
+
+    KITTI: the counts must be equal, else InputError naming the estimate's file.  TUM: both need
+    timestamps; evo's nearest-time association within ``max_diff`` seconds (keyword-only API);
+    no pair within ``max_diff`` -> InputError naming the estimate's file.
+    """
+    quiet_evo()
+    from evo.core import sync
+
+    _check_nonempty(ref, "reference")
+    _check_nonempty(est, "estimate")
+    if fmt == "kitti":
+        if len(ref) != len(est):
+            raise InputError(
+                f"KITTI format needs equal pose counts: the estimate has {len(est)} poses, "
+                f"the reference {where(ref, 'reference')} has {len(ref)}", where(est))
+        ids = np.arange(len(ref))
+        r = Trajectory(ref.poses, None, ref.name).to_evo()
+        e = Trajectory(est.poses, None, est.name).to_evo()
+        r.name, e.name = ref.name or "reference", est.name or "estimate"
+        return EvoPair(r, e, ids, ids.copy())
+    if fmt != "tum":
+        raise InputError(f"unknown trajectory format {fmt!r} (kitti or tum)", where(est))
+    for traj, role in ((ref, "reference"), (est, "estimate")):
+        if traj.timestamps is None:
+            raise InputError(f"TUM evaluation needs timestamps, the {role} has none", where(traj, role))
+    if not (max_diff >= 0):
+        raise InputError(f"--max-diff must be >= 0, got {max_diff}")
+    r_full, e_full = ref.to_evo(), est.to_evo()
+    r_full.name, e_full.name = ref.name or "reference", est.name or "estimate"
+    try:
+        r, e = sync.associate_trajectories(r_full, e_full, max_diff=float(max_diff))
+    except sync.SyncException:
+        raise InputError(
+            f"no timestamp pairs with the reference {where(ref, 'reference')} within max-diff {max_diff} s",
+            where(est)) from None
+    ref_ids = _ids_of(ref.timestamps, r.timestamps)
+    est_ids = _ids_of(est.timestamps, e.timestamps)
+    return EvoPair(r, e, ref_ids, est_ids)
+
+
+def _ids_of(all_stamps: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """Indices into ``all_stamps`` of the (exactly copied) stamps ``chosen``."""
+    order = np.argsort(all_stamps, kind="stable")
+    pos = np.searchsorted(all_stamps[order], chosen, side="left")
+    return order[np.clip(pos, 0, len(order) - 1)]
+
+
+def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """Umeyama's least-squares Sim(3)/SE(3) mapping points x (3, n) onto y (3, n) -> (R, t, s).
+
+    evo's formula without its rank check: for collinear points (a straight path) the rotation about
+    the line is not determined and any minimiser (the one the SVD gives) is returned.
+    """
+    mx, my = x.mean(axis=1), y.mean(axis=1)
+    xc, yc = x - mx[:, None], y - my[:, None]
+    n = x.shape[1]
+    sigma_x = float(np.sum(xc * xc)) / n
+    u, d, vt = np.linalg.svd(yc @ xc.T / n)
+    S = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        S[2, 2] = -1.0
+    R = u @ S @ vt
+    c = float(np.trace(np.diag(d) @ S) / sigma_x) if with_scale else 1.0
+    return R, my - c * R @ mx, c
+
+
+def align_pair(pair: EvoPair, align: str = "sim3") -> tuple[object, np.ndarray, float]:
+    """Align a deep copy of ``pair.est`` onto ``pair.ref`` with evo's ``align`` (Umeyama on positions).
+
+    Returns ``(aligned evo trajectory, S (4, 4) Sim(3) [[sR, t], [0, 1]] applied to the estimate,
+    scale s)``; S is the identity for ``"none"``.  Collinear positions, where evo refuses
+    ("Degenerate covariance rank"), fall back to :func:`umeyama` (same formula, no rank check) with
+    a logged warning.  Fewer than 2 pairs, or an estimate that does not move while a scale is
+    asked for -> InputError naming the estimate.
+    """
+    from evo.core import lie_algebra as lie
+    from evo.core.geometry import GeometryException
+
+    do_align, correct_scale = _align_flags(align)
+    est = copy.deepcopy(pair.est)
+    if not (do_align or correct_scale):
+        return est, np.eye(4), 1.0
+    name = pair.est.name or "estimate"
+    if pair.pairs < 2:
+        raise InputError(f"cannot align the estimate ({align}): {pair.pairs} matched pose(s), need 2", name)
+    only_scale = correct_scale and not do_align
+    if correct_scale and np.allclose(pair.est.positions_xyz, pair.est.positions_xyz[0], atol=1e-12, rtol=0):
+        raise InputError(f"cannot align the estimate ({align}): its positions do not change", name)
+    try:
+        r, t, s = est.align(pair.ref, correct_scale=correct_scale, correct_only_scale=only_scale)
+    except GeometryException as exc:
+        if "Degenerate" not in str(exc):
+            raise InputError(f"cannot align the estimate ({align}): {exc}", name) from None
+        _log.warning("%s: collinear positions, Umeyama alignment without evo's rank check", name)
+        r, t, s = umeyama(pair.est.positions_xyz.T, pair.ref.positions_xyz.T, correct_scale)
+        if correct_scale:
+            est.scale(s)
+        if not only_scale:
+            est.transform(lie.se3(r, t))
+    if only_scale:
+        r, t = np.eye(3), np.zeros(3)
+    return est, lie.sim3(r, t, s), float(s)
+
+
+def ape_result(pair: EvoPair, align: str = "sim3"):
+    """evo's ``main_ape.ape`` (translation part) on deep copies: the ``evo.core.result.Result`` that
+    ``evo_ape --save_results`` stores (stats, info, error_array, trajectories, alignment)."""
+    quiet_evo()
+    from evo.core.geometry import GeometryException
+    from evo.core.metrics import PoseRelation
+    from evo.main_ape import ape
+
+    do_align, correct_scale = _align_flags(align)
+    ref, est = copy.deepcopy(pair.ref), copy.deepcopy(pair.est)
+    if ref.name == est.name:
+        ref.name = f"reference:{ref.name}"
+    if (do_align or correct_scale) and pair.pairs < 2:
+        align_pair(pair, align)  # raises the InputError
+    try:
+        return ape(ref, est, PoseRelation.translation_part, align=do_align, correct_scale=correct_scale)
+    except GeometryException as exc:
+        if "Degenerate" not in str(exc):
+            raise InputError(f"cannot compute APE ({align}): {exc}", pair.est.name or "estimate") from None
+    # collinear positions: align with the fallback, then evo's APE on the aligned copy
+    aligned, S, _ = align_pair(pair, align)
+    aligned.name = est.name
+    result = ape(ref, aligned, PoseRelation.translation_part)
+    result.info["title"] = result.info["title"].replace("(not aligned)", f"({align} alignment, collinear fallback)")
+    result.add_np_array("alignment_transformation_sim3", S)
+    return result
+
+
+def ate_from_result(result, pairs: int) -> dict:
+    """The ATE figures from an evo APE Result: rmse, mean, median, std, max, min, pairs, scale."""
+    out = {k: float(result.stats[k]) for k in _STAT_KEYS}
+    S = result.np_arrays.get("alignment_transformation_sim3")
+    out["pairs"] = int(pairs)
+    out["scale"] = 1.0 if S is None else float(np.cbrt(np.linalg.det(np.asarray(S)[:3, :3])))
+    return out
+
+
+def ate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", align: str = "sim3", max_diff: float = 0.01) -> dict:
+    """Translation APE of ``est`` against ``ref`` (evo_ape numbers).
+
+    Returns ``{"rmse", "mean", "median", "std", "max", "min"}`` in metres, ``"pairs"`` (matched
+    poses) and ``"scale"`` (the Sim(3)/scale factor applied to the estimate, 1 otherwise).
+    """
+    pair = associate(ref, est, fmt, max_diff)
+    return ate_from_result(ape_result(pair, align), pair.pairs)
+
+
+def ate_errors(pair: EvoPair, align: str = "sim3") -> tuple[np.ndarray, object]:
+    """Per-pose translation errors (M,) after alignment, and the aligned evo estimate."""
+    est, _, _ = align_pair(pair, align)
+    err = np.linalg.norm(est.positions_xyz - pair.ref.positions_xyz, axis=1)
+    return err, est
+
+
+def rpe_from_pair(pair: EvoPair, aligned_est, delta: int = 1) -> dict:
+    """Per-frame RPE (delta frames) with evo on an aligned pair.
+
+    Returns ``{"trans_rmse", "trans_mean", "trans_max"}`` (m), ``{"rot_rmse_deg", "rot_mean_deg",
+    "rot_max_deg"}`` and ``"pairs"``; the relative error is evo's
+    ``E_i = (Q_i^-1 Q_i+d)^-1 (P_i^-1 P_i+d)``.  Fewer than ``delta + 1`` poses -> None figures.
+    """
+    from evo.core import metrics
+    from evo.core.metrics import PoseRelation, Unit
+
+    if pair.pairs <= delta:
+        return {"trans_rmse": None, "trans_mean": None, "trans_max": None,
+                "rot_rmse_deg": None, "rot_mean_deg": None, "rot_max_deg": None, "pairs": 0, "delta_frames": delta}
+    out = {}
+    for rel, key, suffix in ((PoseRelation.translation_part, "trans", ""),
+                             (PoseRelation.rotation_angle_deg, "rot", "_deg")):
+        m = metrics.RPE(rel, delta=delta, delta_unit=Unit.frames, all_pairs=False)
+        m.process_data((pair.ref, aligned_est))
+        s = m.get_all_statistics()
+        out[f"{key}_rmse{suffix}"] = float(s["rmse"])
+        out[f"{key}_mean{suffix}"] = float(s["mean"])
+        out[f"{key}_max{suffix}"] = float(s["max"])
+        out["pairs"] = int(len(m.error))
+    out["delta_frames"] = delta
+    return out
+
+
+def rpe(ref: Trajectory, est: Trajectory, fmt: str = "kitti", align: str = "sim3", max_diff: float = 0.01,
+        delta: int = 1) -> dict:
+    """Per-frame RPE after the same association and alignment as :func:`ate`."""
+    pair = associate(ref, est, fmt, max_diff)
+    aligned, _, _ = align_pair(pair, align)
+    return rpe_from_pair(pair, aligned, delta)
