@@ -1,0 +1,105 @@
+"""Noise models for the keyframe graph: sigmas from the config or from the spread of estimates,
+and robust kernels by name.
+
+All 6-vectors of sigmas are in gtsam's tangent order ``[rot_x, rot_y, rot_z, t_x, t_y, t_z]``
+(radians, metres), rotation FIRST.  Robust kernels use gtsam's block reweighting: the weight
+depends on the norm of the whole whitened residual, so the kernel parameter ``k`` is in
+units of "sigmas of the whole vector" (a 6-D inlier has a whitened norm around sqrt(6) = 2.4).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import gtsam
+from gtsam import Pose3
+
+__all__ = [
+    "ROBUST_KERNELS",
+    "DEFAULT_KERNEL_PARAMS",
+    "between_sigmas",
+    "sigmas_from_spread",
+    "make_robust",
+    "diagonal_noise",
+]
+
+#: Kernel names accepted by :func:`make_robust` (case-insensitive; "none" = plain Gaussian).
+ROBUST_KERNELS = ("cauchy", "huber", "tukey", "gemanmcclure", "none")
+
+#: Default ``k`` per kernel, on the whitened residual norm.
+DEFAULT_KERNEL_PARAMS = {"cauchy": 3.0, "huber": 2.5, "tukey": 6.0, "gemanmcclure": 3.0}
+
+
+def between_sigmas(steps: int, rot_sigma: float, trans_sigma: float, growth: str = "sqrt") -> np.ndarray:
+    """Sigmas (6,) ``[rot]*3 + [trans]*3`` of a relative pose composed from ``steps`` adjacent ones.
+
+    ``rot_sigma`` (rad) and ``trans_sigma`` (m) are the sigmas of one adjacent prediction.
+    ``growth``: ``"sqrt"`` multiplies them by ``sqrt(steps)`` (independent errors adding up, a
+    random walk), ``"linear"`` by ``steps`` (fully correlated errors), ``"none"`` keeps them.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    factor = {"sqrt": math.sqrt(steps), "linear": float(steps), "none": 1.0}.get(growth)
+    if factor is None:
+        raise ValueError(f"unknown sigma growth {growth!r} (sqrt, linear, none)")
+    return np.array([rot_sigma] * 3 + [trans_sigma] * 3, dtype=np.float64) * factor
+
+
+def _pose_mean(poses: list[Pose3], iterations: int = 5) -> Pose3:
+    mean = poses[0]
+    for _ in range(iterations):
+        xi = np.mean([Pose3.Logmap(mean.between(P)) for P in poses], axis=0)
+        mean = mean.compose(Pose3.Expmap(xi))
+        if np.linalg.norm(xi) < 1e-12:
+            break
+    return mean
+
+
+def sigmas_from_spread(estimates, floor=(1e-3, 1e-2), fallback=None) -> np.ndarray:
+    """Sigmas (6,) ``[rot]*3 + [trans]*3`` from the spread of several estimates of ONE relative pose.
+
+    ``estimates``: ``(m, 4, 4)`` estimates of the same ``T_i->j`` (e.g. from the overlapping
+    windows that contain both frames).  The estimates are mapped to the tangent space at their
+    intrinsic (Karcher) mean, ``xi_k = Logmap(mean^-1 T_k)`` in gtsam order, and the sigmas are
+    the per-axis sample standard deviations (ddof = 1), raised to at least ``floor =
+    (rot_floor, trans_floor)``.  With a single estimate there is no spread: the result is
+    ``fallback`` (a (6,) array) when given, else the floor.
+    """
+    E = np.asarray(estimates, dtype=np.float64)
+    if E.ndim == 2:
+        E = E[None]
+    if E.ndim != 3 or E.shape[1:] != (4, 4) or len(E) == 0:
+        raise ValueError(f"estimates must have shape (m, 4, 4), got {E.shape}")
+    floor_vec = np.array([floor[0]] * 3 + [floor[1]] * 3, dtype=np.float64)
+    if len(E) == 1:
+        return floor_vec.copy() if fallback is None else np.maximum(np.asarray(fallback, float), floor_vec)
+    poses = [Pose3(T) for T in E]
+    mean = _pose_mean(poses)
+    xi = np.array([Pose3.Logmap(mean.between(P)) for P in poses])
+    return np.maximum(xi.std(axis=0, ddof=1), floor_vec)
+
+
+def diagonal_noise(sigmas) -> gtsam.noiseModel.Diagonal:
+    """A diagonal gtsam noise model from sigmas (all finite and > 0)."""
+    s = np.asarray(sigmas, dtype=np.float64).ravel()
+    if not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise ValueError(f"sigmas must be finite and positive, got {s}")
+    return gtsam.noiseModel.Diagonal.Sigmas(s)
+
+
+def make_robust(base: gtsam.noiseModel.Base, kernel: str | None = "cauchy", k: float | None = None):
+    """Wrap ``base`` in a robust kernel by name: cauchy (default), huber, tukey, gemanmcclure, none.
+
+    ``k`` defaults to :data:`DEFAULT_KERNEL_PARAMS`.  ``kernel`` None or "none" returns ``base``.
+    """
+    name = "none" if kernel is None else str(kernel).lower().replace("_", "").replace("-", "")
+    if name == "none":
+        return base
+    if name not in DEFAULT_KERNEL_PARAMS:
+        raise ValueError(f"unknown robust kernel {kernel!r}; choose one of {', '.join(ROBUST_KERNELS)}")
+    k = DEFAULT_KERNEL_PARAMS[name] if k is None else float(k)
+    if not (math.isfinite(k) and k > 0):
+        raise ValueError(f"robust kernel parameter must be finite and > 0, got {k}")
+    est = gtsam.noiseModel.mEstimator
+    m = {"cauchy": est.Cauchy, "huber": est.Huber, "tukey": est.Tukey, "gemanmcclure": est.GemanMcClure}[name]
+    return gtsam.noiseModel.Robust.Create(m.Create(k), base)
