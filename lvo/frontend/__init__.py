@@ -1,0 +1,18 @@
+"""Front end: ORB features, the depth-aided initializer (Algorithm 1), tracking against landmarks.
+
+No torch and no gtsam here: depth enters through a plain callable (:data:`DepthFn`).
+"""
+from .depth import DepthFn, call_depth, sample_depth, sanitize_depth
+from .features import (Features, FrontendConfig, FrontFrame, OrbDetector, guided_match, hamming,
+                       match_descriptors, prepare_frame)
+from .geometry import (essential_ransac, pnp_ransac, project_world, recover_pose, refine_relative_pose, sampson_errors,
+                       triangulate)
+from .initializer import InitAttempt, InitConfig, InitResult, Initializer
+
+__all__ = ["DepthFn", "call_depth", "sample_depth", "sanitize_depth", "Features", "FrontendConfig", "FrontFrame",
+           "OrbDetector", "guided_match", "hamming", "match_descriptors", "prepare_frame", "essential_ransac",
+           "pnp_ransac", "project_world", "recover_pose", "refine_relative_pose", "sampson_errors", "triangulate", "InitAttempt", "InitConfig", "InitResult",
+           "Initializer"]
+from .tracker import LocalMap, NewLandmarks, TrackResult, Tracker, TrackerConfig
+
+__all__ += ["LocalMap", "NewLandmarks", "TrackResult", "Tracker", "TrackerConfig"]

@@ -1,0 +1,287 @@
+"""ORB features: grid-bucketed detection, descriptor matching, projection-guided search.
+
+Pixel convention (as :mod:`lvo.geometry.camera`): ``uv = (column, row)``, centre of the top-left
+pixel at (0, 0).  Descriptors are ORB's 256-bit strings, ``uint8 (N, 32)``; distances are
+Hamming distances in bits (0..256).
+
+The front end works at its own resolution (``FrontendConfig.size``), which need not be the
+network's: :func:`prepare_frame` resizes the gray image and scales the intrinsics with
+:meth:`Intrinsics.resized`; feature pixels are always at the front-end resolution.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..geometry.camera import Intrinsics
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    """Settings of detection and matching (shared by the initializer and the tracker).
+
+    Attributes:
+        size: (height, width) the front end works at; None = each frame's own resolution.
+        n_features: target number of keypoints per frame (spread over ``grid``).
+        grid: (rows, cols) of detection buckets; each bucket keeps its strongest keypoints.
+        fast_threshold / min_fast_threshold: FAST threshold; buckets left short of keypoints
+            are refilled from a second detection at the lower threshold (as ORB-SLAM does).
+        n_levels, scale_factor, patch_size: ORB pyramid and patch (patch_size is also the
+            border left free of keypoints).
+        ratio: Lowe ratio for global matching (best < ratio * second best).
+        max_hamming: largest accepted Hamming distance for global matching.
+        cross_check: keep only mutual best matches.
+        guided_ratio / guided_max_hamming / guided_radius: projection-guided search
+            (ORB-SLAM's SearchByProjection): a landmark projected with a pose hypothesis is
+            matched to the best keypoint within ``guided_radius`` pixels (a fraction of the
+            image width when < 1).
+    """
+
+    size: tuple[int, int] | None = None
+    n_features: int = 1500
+    grid: tuple[int, int] = (4, 8)
+    fast_threshold: int = 20
+    min_fast_threshold: int = 7
+    n_levels: int = 4
+    scale_factor: float = 1.2
+    patch_size: int = 31
+    ratio: float = 0.8
+    max_hamming: int = 64
+    cross_check: bool = True
+    guided_ratio: float = 0.9
+    guided_max_hamming: int = 80
+    guided_radius: float = 0.02
+
+
+@dataclass
+class Features:
+    """Keypoints of one image.
+
+    Attributes:
+        uv: (N, 2) float64 pixel positions at the front-end resolution.
+        descriptors: (N, 32) uint8 ORB descriptors.
+        octave: (N,) int pyramid level of each keypoint.
+        response: (N,) float32 detector response.
+    """
+
+    uv: np.ndarray
+    descriptors: np.ndarray
+    octave: np.ndarray
+    response: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.uv)
+
+    @classmethod
+    def empty(cls) -> "Features":
+        return cls(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0, int), np.zeros(0, np.float32))
+
+    def subset(self, idx) -> "Features":
+        return Features(self.uv[idx], self.descriptors[idx], self.octave[idx], self.response[idx])
+
+
+@dataclass
+class FrontFrame:
+    """One frame as the front end sees it (front-end resolution).
+
+    Attributes:
+        index: the source frame's index.
+        gray: uint8 (h, w) at the front-end resolution.
+        image: RGB float32 (H, W, 3) in [0, 1] at the source resolution (what ``depth_fn`` gets).
+        intrinsics: intrinsics of ``gray``.
+        features: ORB keypoints of ``gray``.
+    """
+
+    index: int
+    gray: np.ndarray
+    image: np.ndarray
+    intrinsics: Intrinsics
+    features: Features = field(default_factory=Features.empty)
+
+
+def _to_gray_u8(frame) -> np.ndarray:
+    gray = getattr(frame, "gray", None)
+    if gray is None:
+        img = np.asarray(frame.image)
+        img8 = np.clip(np.nan_to_num(img) * 255.0 + 0.5, 0, 255).astype(np.uint8) if img.dtype != np.uint8 else img
+        gray = cv2.cvtColor(img8, cv2.COLOR_RGB2GRAY) if img8.ndim == 3 else img8
+    gray = np.asarray(gray)
+    if gray.dtype != np.uint8:
+        gray = np.clip(np.nan_to_num(gray.astype(np.float64)), 0, 255).astype(np.uint8)
+    return gray
+
+
+def prepare_frame(frame, config: FrontendConfig, detector: "OrbDetector") -> FrontFrame:
+    """Resize a :class:`lvo.data.frames.Frame` (anything with ``index``, ``image``, ``gray``,
+    ``intrinsics``) to the front-end resolution and detect its features."""
+    gray = _to_gray_u8(frame)
+    intr: Intrinsics = frame.intrinsics
+    if config.size is not None:
+        h, w = config.size
+        if gray.shape != (h, w):
+            interp = cv2.INTER_AREA if w < gray.shape[1] else cv2.INTER_LINEAR
+            gray = cv2.resize(gray, (w, h), interpolation=interp)
+        if (intr.width, intr.height) != (w, h):
+            intr = intr.resized(w, h)
+    elif (intr.width, intr.height) != (gray.shape[1], gray.shape[0]):
+        intr = intr.resized(gray.shape[1], gray.shape[0])
+    ff = FrontFrame(int(frame.index), gray, frame.image, intr)
+    ff.features = detector.detect(gray)
+    return ff
+
+
+class OrbDetector:
+    """Grid-bucketed ORB detection (cv2.ORB_create) so keypoints spread over the image."""
+
+    def __init__(self, config: FrontendConfig = FrontendConfig()):
+        self.config = config
+        c = config
+        edge = max(3, int(c.patch_size))
+        self._orb_hi = cv2.ORB_create(nfeatures=4 * c.n_features, scaleFactor=c.scale_factor, nlevels=c.n_levels,
+                                      edgeThreshold=edge, patchSize=edge, fastThreshold=c.fast_threshold)
+        self._orb_lo = cv2.ORB_create(nfeatures=4 * c.n_features, scaleFactor=c.scale_factor, nlevels=c.n_levels,
+                                      edgeThreshold=edge, patchSize=edge, fastThreshold=c.min_fast_threshold)
+
+    def detect(self, gray: np.ndarray) -> Features:
+        """Keypoints and descriptors of a uint8 gray image (h, w); an empty, flat, black or
+        saturated image gives zero features (never an exception)."""
+        gray = np.ascontiguousarray(gray)
+        c = self.config
+        h, w = gray.shape[:2]
+        if h < 2 * c.patch_size + 2 or w < 2 * c.patch_size + 2 or gray.max() == gray.min():
+            return Features.empty()
+        rows, cols = c.grid
+        per_cell = max(1, int(np.ceil(c.n_features / (rows * cols))))
+        kps_hi = self._orb_hi.detect(gray, None)
+        cell_of = lambda kp: (min(rows - 1, int(kp.pt[1] * rows / h)), min(cols - 1, int(kp.pt[0] * cols / w)))
+        buckets: dict[tuple[int, int], list] = {}
+        for kp in kps_hi:
+            buckets.setdefault(cell_of(kp), []).append(kp)
+        short = [(r, q) for r in range(rows) for q in range(cols) if len(buckets.get((r, q), [])) < per_cell]
+        if short and c.min_fast_threshold < c.fast_threshold:
+            short_set = set(short)
+            seen = {(round(k.pt[0], 1), round(k.pt[1], 1), k.octave) for k in kps_hi}
+            for kp in self._orb_lo.detect(gray, None):
+                cell = cell_of(kp)
+                if cell in short_set and (round(kp.pt[0], 1), round(kp.pt[1], 1), kp.octave) not in seen:
+                    buckets.setdefault(cell, []).append(kp)
+        chosen = []
+        for kps in buckets.values():
+            kps.sort(key=lambda k: -k.response)
+            chosen.extend(kps[:per_cell])
+        if not chosen:
+            return Features.empty()
+        chosen, desc = self._orb_hi.compute(gray, chosen)
+        if desc is None or len(chosen) == 0:
+            return Features.empty()
+        uv = np.array([k.pt for k in chosen], dtype=np.float64)
+        octave = np.array([k.octave for k in chosen], dtype=int)
+        resp = np.array([k.response for k in chosen], dtype=np.float32)
+        return Features(uv, np.ascontiguousarray(desc, dtype=np.uint8), octave, resp)
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise Hamming distances of two (N, 32) uint8 descriptor arrays -> (N,) int."""
+    return np.bitwise_count(np.bitwise_xor(a, b)).sum(axis=-1).astype(np.int64)
+
+
+def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8, max_hamming: int = 64,
+                      cross_check: bool = True) -> np.ndarray:
+    """Global matching (cv2.BFMatcher, Hamming): Lowe ratio test, distance cap, optional mutual check.
+
+    Args:
+        desc_a: (Na, 32) uint8; desc_b: (Nb, 32) uint8.
+    Returns:
+        (K, 2) int64 index pairs ``(i_a, i_b)``, sorted by ``i_a``.
+    """
+    if len(desc_a) < 2 or len(desc_b) < 2:
+        return np.zeros((0, 2), np.int64)
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
+    knn = bf.knnMatch(desc_a, desc_b, k=2)
+    pairs = []
+    for m in knn:
+        if len(m) < 2:
+            continue
+        best, second = m
+        if best.distance <= max_hamming and best.distance < ratio * second.distance:
+            pairs.append((best.queryIdx, best.trainIdx))
+    if not pairs:
+        return np.zeros((0, 2), np.int64)
+    pairs = np.array(pairs, np.int64)
+    if cross_check:
+        back = bf.match(desc_b, desc_a)
+        best_a_of_b = np.full(len(desc_b), -1, np.int64)
+        for m in back:
+            best_a_of_b[m.queryIdx] = m.trainIdx
+        pairs = pairs[best_a_of_b[pairs[:, 1]] == pairs[:, 0]]
+    else:
+        # still one-to-one: a keypoint of b keeps only its closest a
+        pairs = _unique_by_distance(pairs, hamming(desc_a[pairs[:, 0]], desc_b[pairs[:, 1]]))
+    return pairs[np.argsort(pairs[:, 0])]
+
+
+def _unique_by_distance(pairs: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Keep, for every second index, the pair with the smallest distance."""
+    if len(pairs) == 0:
+        return pairs
+    order = np.lexsort((dist, pairs[:, 1]))
+    p = pairs[order]
+    first = np.ones(len(p), bool)
+    first[1:] = p[1:, 1] != p[:-1, 1]
+    return p[first]
+
+
+def guided_match(pred_uv: np.ndarray, desc_a: np.ndarray, feats: Features, radius: float,
+                 max_hamming: int = 80, ratio: float = 0.9, valid: np.ndarray | None = None) -> np.ndarray:
+    """Projection-guided matching: each predicted pixel takes the best keypoint within ``radius``.
+
+    Args:
+        pred_uv: (Na, 2) predicted pixels of the items to match (landmarks projected with a pose
+            hypothesis); rows with non-finite values or ``valid == False`` are skipped.
+        desc_a: (Na, 32) their descriptors.
+        feats: the keypoints to search.
+        radius: search radius in pixels.
+    Returns:
+        (K, 2) int64 pairs ``(i_a, i_feature)``, one-to-one (a keypoint claimed twice keeps the
+        closer descriptor).
+    """
+    if len(feats) == 0 or len(pred_uv) == 0:
+        return np.zeros((0, 2), np.int64)
+    ok = np.all(np.isfinite(pred_uv), axis=1)
+    if valid is not None:
+        ok &= valid
+    idx_a = np.nonzero(ok)[0]
+    if len(idx_a) == 0:
+        return np.zeros((0, 2), np.int64)
+    tree = cKDTree(feats.uv)
+    cand = tree.query_ball_point(pred_uv[idx_a], r=radius)
+    qa, qb = [], []
+    for i, lst in zip(idx_a, cand):
+        if lst:
+            qa.extend([i] * len(lst))
+            qb.extend(lst)
+    if not qa:
+        return np.zeros((0, 2), np.int64)
+    qa = np.array(qa, np.int64)
+    qb = np.array(qb, np.int64)
+    d = hamming(desc_a[qa], feats.descriptors[qb])
+    # best and second best per item a
+    order = np.lexsort((d, qa))
+    qa, qb, d = qa[order], qb[order], d[order]
+    first = np.ones(len(qa), bool)
+    first[1:] = qa[1:] != qa[:-1]
+    starts = np.nonzero(first)[0]
+    best_a, best_b, best_d = qa[starts], qb[starts], d[starts]
+    second_d = np.full(len(starts), np.inf)
+    has_second = np.zeros(len(starts), bool)
+    nxt = starts + 1
+    inb = nxt < len(qa)
+    has_second[inb] = qa[nxt[inb]] == best_a[inb]
+    second_d[has_second] = d[nxt[has_second]]
+    keep = (best_d <= max_hamming) & (best_d < ratio * second_d)
+    pairs = np.stack([best_a[keep], best_b[keep]], 1)
+    pairs = _unique_by_distance(pairs, best_d[keep])
+    return pairs[np.argsort(pairs[:, 0])]

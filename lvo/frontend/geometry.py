@@ -1,0 +1,280 @@
+"""Two-view and PnP geometry for the front end (OpenCV, numpy).
+
+Conventions: ``T_a_b`` (4x4) is T_a->b, frame b expressed in frame a (``p_a = T_a_b p_b``).
+OpenCV's two-view functions return ``(R, t)`` with ``x_b = R x_a + t``, i.e. T_b->a; its PnP
+returns camera_T_world.  Everything here converts at once and hands back our convention.
+Pixels ``uv`` are (column, row); ``K`` is 3x3 at the pixels' resolution.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..geometry import se3
+
+
+def _rt_to_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.ravel(t)
+    return T
+
+
+def finite_pose(T: np.ndarray | None) -> bool:
+    """True for a 4x4 rigid transform with finite entries and a rotation block."""
+    if T is None:
+        return False
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0)
+
+
+def essential_ransac(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, threshold_px: float = 1.5,
+                     prob: float = 0.999) -> tuple[np.ndarray | None, np.ndarray]:
+    """Essential matrix with RANSAC (cv2.findEssentialMat).
+
+    Returns:
+        (E 3x3 or None, inlier mask (N,) bool).
+    """
+    n = len(uv_a)
+    if n < 8:
+        return None, np.zeros(n, bool)
+    try:  # degenerate input (e.g. identical images: zero motion) can make OpenCV's solver assert
+        E, mask = cv2.findEssentialMat(uv_a.astype(np.float64), uv_b.astype(np.float64), K,
+                                       method=cv2.RANSAC, prob=prob, threshold=float(threshold_px))
+    except cv2.error:
+        return None, np.zeros(n, bool)
+    if E is None or mask is None:
+        return None, np.zeros(n, bool)
+    if E.shape != (3, 3):  # several solutions stacked: keep the first
+        E = E[:3]
+    if not np.all(np.isfinite(E)):
+        return None, np.zeros(n, bool)
+    return E, mask.ravel().astype(bool)
+
+
+def recover_pose(E: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray,
+                 mask: np.ndarray) -> np.ndarray | None:
+    """Decompose E with the cheirality test (cv2.recoverPose) -> T_a->b with unit translation."""
+    if mask.sum() < 5:
+        return None
+    try:
+        _, R, t, _ = cv2.recoverPose(E, uv_a.astype(np.float64), uv_b.astype(np.float64), K,
+                                     mask=mask.astype(np.uint8).reshape(-1, 1).copy())
+    except cv2.error:
+        return None
+    T_b_a = _rt_to_T(R, t)
+    if not finite_pose(T_b_a):
+        return None
+    T = se3.invert(T_b_a)
+    nrm = np.linalg.norm(T[:3, 3])
+    if nrm < 1e-12:
+        return None
+    T[:3, 3] /= nrm
+    return T
+
+
+def sampson_errors(T_a_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Sampson distances (pixels, signed) of matches under the relative pose T_a->b."""
+    T_b_a = se3.invert(np.asarray(T_a_b, np.float64))
+    Kinv = np.linalg.inv(K)
+    F = Kinv.T @ se3.skew(T_b_a[:3, 3]) @ T_b_a[:3, :3] @ Kinv
+    ha = np.hstack([uv_a, np.ones((len(uv_a), 1))])
+    hb = np.hstack([uv_b, np.ones((len(uv_b), 1))])
+    Fa = ha @ F.T
+    Fb = hb @ F
+    num = np.sum(hb * Fa, 1)
+    den = np.sqrt(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2)
+    return num / np.maximum(den, 1e-12)
+
+
+def refine_relative_pose(T_a_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray,
+                         loss_scale_px: float = 1.0) -> np.ndarray:
+    """Refine a unit-translation relative pose T_a->b on inlier matches: robust (Huber)
+    least squares of the Sampson distances over the 5 degrees of freedom (rotation and
+    translation direction; OpenCV's RANSAC does no local optimization).  Returns the input if
+    the refinement fails or does not lower the cost."""
+    from scipy.optimize import least_squares
+
+    T0 = np.asarray(T_a_b, np.float64)
+    if len(uv_a) < 8:
+        return T0
+    t0 = T0[:3, 3] / np.linalg.norm(T0[:3, 3])
+    # tangent basis of the unit sphere at t0
+    e = np.eye(3)[np.argmin(np.abs(t0))]
+    b1 = np.cross(t0, e)
+    b1 /= np.linalg.norm(b1)
+    b2 = np.cross(t0, b1)
+
+    def pose(x):
+        T = np.eye(4)
+        T[:3, :3] = T0[:3, :3] @ se3.so3_exp(x[:3])
+        t = t0 + x[3] * b1 + x[4] * b2
+        T[:3, 3] = t / np.linalg.norm(t)
+        return T
+
+    fun = lambda x: sampson_errors(pose(x), uv_a, uv_b, K)
+    try:
+        sol = least_squares(fun, np.zeros(5), loss="huber", f_scale=loss_scale_px, max_nfev=100)
+    except (ValueError, np.linalg.LinAlgError):
+        return T0
+    T = pose(sol.x)
+    if not finite_pose(T) or sol.cost > 0.5 * np.sum(_huber(fun(np.zeros(5)), loss_scale_px)):
+        return T0
+    return T
+
+
+def _huber(r: np.ndarray, s: float) -> np.ndarray:
+    z = (r / s) ** 2
+    return s * s * np.where(z <= 1, z, 2 * np.sqrt(z) - 1)
+
+
+@dataclass
+class Triangulation:
+    """Points triangulated from two views, in frame a, with their quality.
+
+    Attributes:
+        points_a: (N, 3) points in frame a.
+        depth_a, depth_b: (N,) z in each camera.
+        err_a, err_b: (N,) reprojection errors in pixels.
+        parallax_deg: (N,) angle between the two viewing rays, degrees.
+    """
+
+    points_a: np.ndarray
+    depth_a: np.ndarray
+    depth_b: np.ndarray
+    err_a: np.ndarray
+    err_b: np.ndarray
+    parallax_deg: np.ndarray
+
+    def good(self, max_err_px: float, min_parallax_deg: float = 0.0) -> np.ndarray:
+        """Mask of points in front of both cameras, reprojecting within ``max_err_px`` in both
+        views, with at least ``min_parallax_deg`` parallax; never true for non-finite points."""
+        fin = np.all(np.isfinite(self.points_a), axis=1)
+        with np.errstate(invalid="ignore"):
+            return (fin & (self.depth_a > 0) & (self.depth_b > 0) & (self.err_a < max_err_px)
+                    & (self.err_b < max_err_px) & (self.parallax_deg >= min_parallax_deg))
+
+
+def triangulate(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, T_a_b: np.ndarray) -> Triangulation:
+    """Linear triangulation (cv2.triangulatePoints) of matched pixels seen from a and b."""
+    uv_a = np.asarray(uv_a, np.float64).reshape(-1, 2)
+    uv_b = np.asarray(uv_b, np.float64).reshape(-1, 2)
+    n = len(uv_a)
+    if n == 0:
+        z = np.zeros(0)
+        return Triangulation(np.zeros((0, 3)), z, z, z, z, z)
+    T_b_a = se3.invert(np.asarray(T_a_b, np.float64))
+    P_a = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P_b = K @ T_b_a[:3, :4]
+    X = cv2.triangulatePoints(P_a, P_b, uv_a.T.copy(), uv_b.T.copy())
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pts = (X[:3] / X[3]).T
+    pts = np.where(np.isfinite(pts), pts, np.nan)
+    pb = pts @ T_b_a[:3, :3].T + T_b_a[:3, 3]
+    err_a = _reproj_err(pts, uv_a, K)
+    err_b = _reproj_err(pb, uv_b, K)
+    c_b = T_a_b[:3, 3]
+    ra = pts
+    rb = pts - c_b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cosang = np.sum(ra * rb, 1) / (np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1))
+    par = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    par = np.where(np.isfinite(par), par, 0.0)
+    return Triangulation(pts, pts[:, 2], pb[:, 2], err_a, err_b, par)
+
+
+def _reproj_err(points_cam: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixel error of the viewing ray through the point (sign of z ignored: a far point with
+    tiny parallax may triangulate behind the cameras; cheirality is tested separately)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = points_cam[:, 2]
+        u = K[0, 0] * points_cam[:, 0] / z + K[0, 2]
+        v = K[1, 1] * points_cam[:, 1] / z + K[1, 2]
+        e = np.hypot(u - uv[:, 0], v - uv[:, 1])
+    return np.where(np.isfinite(e), e, np.inf)
+
+
+def project_world(points_w: np.ndarray, T_w_c: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) seen from camera pose T_w_c -> pixels (N, 2) and depth z (N,);
+    points behind the camera get NaN pixels."""
+    T_c_w = se3.invert(np.asarray(T_w_c, np.float64))
+    pc = points_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zs = np.where(z > 1e-6, z, np.nan)
+        uv = np.stack([K[0, 0] * pc[:, 0] / zs + K[0, 2], K[1, 1] * pc[:, 1] / zs + K[1, 2]], 1)
+    return uv, z
+
+
+def reprojection_errors(points_w: np.ndarray, uv: np.ndarray, T_w_c: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixel distance between observed ``uv`` and the projection of ``points_w`` (inf behind)."""
+    p, _ = project_world(points_w, T_w_c, K)
+    e = np.hypot(p[:, 0] - uv[:, 0], p[:, 1] - uv[:, 1])
+    return np.where(np.isfinite(e), e, np.inf)
+
+
+def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px: float = 2.5,
+               iterations: int = 300, T_w_guess: np.ndarray | None = None,
+               min_inliers: int = 6) -> tuple[np.ndarray | None, np.ndarray]:
+    """Camera pose from 3-D-2-D matches: cv2.solvePnPRansac, then Levenberg-Marquardt
+    refinement on the inliers (cv2.solvePnPRefineLM) and a final inlier test.
+
+    Args:
+        points_w: (N, 3) world points; uv: (N, 2) their pixels in the camera.
+        T_w_guess: optional initial pose T_w_c (used as the extrinsic guess).
+    Returns:
+        (T_w_c 4x4 or None, inlier mask (N,) bool).  OpenCV's camera_T_world is inverted here.
+    """
+    n = len(points_w)
+    none = (None, np.zeros(n, bool))
+    if n < max(6, min_inliers):
+        return none
+    obj = np.ascontiguousarray(points_w, np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(uv, np.float64).reshape(-1, 1, 2)
+    if not (np.all(np.isfinite(obj)) and np.all(np.isfinite(img))):
+        return none
+    kw = dict(iterationsCount=int(iterations), reprojectionError=float(threshold_px), confidence=0.999,
+              flags=cv2.SOLVEPNP_EPNP)
+    try:
+        if T_w_guess is not None and finite_pose(T_w_guess):
+            T_c_w = se3.invert(np.asarray(T_w_guess, np.float64))
+            rvec0, _ = cv2.Rodrigues(T_c_w[:3, :3])
+            tvec0 = T_c_w[:3, 3].reshape(3, 1).copy()
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, rvec0.copy(), tvec0, True, **kw)
+        else:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, **kw)
+    except cv2.error:
+        return none
+    if not ok or inl is None or len(inl) < min_inliers:
+        return none
+    inl = inl.ravel()
+    try:
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    except cv2.error:
+        pass
+    R, _ = cv2.Rodrigues(rvec)
+    T_c_w = _rt_to_T(R, tvec)
+    if not finite_pose(T_c_w):
+        return none
+    T_w_c = se3.invert(T_c_w)
+    err = reprojection_errors(points_w, uv, T_w_c, K)
+    mask = err < threshold_px
+    if mask.sum() < min_inliers:
+        return none
+    if mask.sum() >= 6:  # second refinement on the final inlier set
+        try:
+            rvec, tvec = cv2.solvePnPRefineLM(obj[mask], img[mask], K, None, rvec, tvec)
+            R, _ = cv2.Rodrigues(rvec)
+            T2 = se3.invert(_rt_to_T(R, tvec))
+            if finite_pose(T2):
+                m2 = reprojection_errors(points_w, uv, T2, K) < threshold_px
+                if m2.sum() >= mask.sum():
+                    T_w_c, mask = T2, m2
+        except cv2.error:
+            pass
+    return T_w_c, mask

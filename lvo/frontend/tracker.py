@@ -1,0 +1,526 @@
+"""Tracking against a local map of landmarks after initialization.
+
+Each frame: ORB features, projection-guided matching of the map's landmarks (pose guess: the
+caller's ``T_w_guess``, else a constant-velocity prediction), PnP RANSAC (OpenCV returns
+camera_T_world; inverted here to T_w_c), a second guided search with the PnP pose and a final
+refinement on the inliers.  The inlier observations (landmark id, pixel) are what the pipeline
+turns into reprojection factors.
+
+Keyframes: a frame becomes a keyframe when it tracks fewer than ``keyframe_min_tracked_ratio``
+of the inliers of the last keyframe, fewer than ``keyframe_min_inliers`` inliers, moved more than
+``keyframe_baseline_ratio`` of the median landmark depth or turned more than
+``keyframe_rotation_deg`` since the last keyframe, or is ``keyframe_max_interval`` frames after
+it.  On a keyframe, unmatched features get new landmarks: triangulated against the previous
+keyframe where the parallax allows, and seeded from ``depth_fn`` otherwise.
+
+Scale: the map's unit is fixed at initialization (the depth function's unit for the depth-aided
+initializer, the unit initial baseline for ORB-only).  Depth-seeded landmarks added later are
+rescaled into the map's unit by the median ratio of tracked-landmark depth to predicted depth at
+the same pixels (at least ``depth_scale_min_samples`` of them), so an up-to-scale depth network
+whose scale wanders from frame to frame cannot change the map's scale.
+
+Memory: landmarks not matched for ``cull_after_frames`` frames, or found in fewer than
+``cull_min_found_ratio`` of the frames they were predicted visible in (after 5 such frames), are
+dropped; the map never exceeds ``max_landmarks`` (least recently seen go first).
+
+Faults (black / saturated frames, too few matches, NaN depth) give ``TrackResult(ok=False)``
+with a reason, never an exception or a NaN; ``n_lost`` counts them, ``consecutive_failures``
+says when the pipeline should re-initialize (through the same :class:`Initializer`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry import se3
+from ..geometry.camera import Intrinsics, backproject_points
+from .depth import DepthFn, call_depth, sample_depth
+from .features import (FrontendConfig, FrontFrame, OrbDetector, _unique_by_distance, guided_match, hamming,
+                       match_descriptors, prepare_frame)
+from .geometry import finite_pose, pnp_ransac, project_world, triangulate
+from .initializer import InitResult
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracking thresholds (pixels at the front-end resolution); see the module docstring."""
+
+    min_inliers: int = 30
+    pnp_threshold_px: float = 2.5
+    pnp_iterations: int = 200
+    keyframe_min_tracked_ratio: float = 0.6
+    keyframe_min_inliers: int = 100
+    keyframe_baseline_ratio: float = 0.08
+    keyframe_rotation_deg: float = 10.0
+    keyframe_max_interval: int = 10
+    new_landmarks: str = "auto"  # "auto" (both if depth_fn else triangulate), "depth", "triangulate", "both"
+    triangulate_min_parallax_deg: float = 1.0
+    reproj_threshold_px: float = 2.0
+    epipolar_threshold_px: float = 2.0
+    depth_scale_min_samples: int = 10
+    depth_edge_tolerance: float | None = 0.1
+    max_landmarks: int = 4000
+    cull_after_frames: int = 30
+    cull_min_found_ratio: float = 0.25
+
+
+@dataclass
+class NewLandmarks:
+    """Landmarks created on a keyframe.
+
+    Attributes:
+        ids: (K,) int64; points_w: (K, 3) world positions; uv: (K, 2) pixels in this keyframe;
+        depth: (K,) z in this keyframe's camera (map units; for depth-seeded ones the rescaled
+        predicted depth, usable as a depth prior); source: (K,) "depth" | "triangulated".
+        prev_frame: index of the previous keyframe (the triangulation's other view) or -1;
+        prev_uv: (K, 2) pixels there, meaningful only where source == "triangulated" (a copy
+        of ``uv`` elsewhere).
+    """
+
+    ids: np.ndarray
+    points_w: np.ndarray
+    uv: np.ndarray
+    depth: np.ndarray
+    source: np.ndarray
+    prev_frame: int = -1
+    prev_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    @classmethod
+    def empty(cls) -> "NewLandmarks":
+        return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, "<U12"))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+@dataclass
+class TrackResult:
+    """The outcome of :meth:`Tracker.track` for one frame.
+
+    Attributes:
+        frame_index: ``Frame.index``.
+        ok: False when tracking failed (``reason`` says why; ``T_w_c`` is then the guess used,
+            finite, but not a measurement).
+        T_w_c: (4, 4) camera pose in the map's world frame.
+        landmark_ids: (K,) int64 ids of the inlier landmarks; uv: (K, 2) their pixels
+            (front-end resolution); points_w: (K, 3) their current world positions.
+        n_matches: guided/global matches before PnP; n_inliers: PnP inliers (= K).
+        is_keyframe / keyframe_reason: keyframe decision ("" if not a keyframe).
+        new_landmarks: landmarks created on this keyframe.
+        intrinsics: the front end's intrinsics (for the reprojection factors).
+    """
+
+    frame_index: int
+    ok: bool
+    T_w_c: np.ndarray
+    landmark_ids: np.ndarray
+    uv: np.ndarray
+    points_w: np.ndarray
+    n_matches: int
+    n_inliers: int
+    is_keyframe: bool
+    keyframe_reason: str
+    new_landmarks: NewLandmarks
+    intrinsics: Intrinsics
+    reason: str = ""
+
+
+class LocalMap:
+    """Landmarks: world points (N, 3), descriptors (N, 32) uint8, ids (N,) and bookkeeping."""
+
+    def __init__(self):
+        self.points = np.zeros((0, 3))
+        self.descriptors = np.zeros((0, 32), np.uint8)
+        self.ids = np.zeros(0, np.int64)
+        self.source = np.zeros(0, "<U12")
+        self.last_seen = np.zeros(0, np.int64)
+        self.n_found = np.zeros(0, np.int64)
+        self.n_visible = np.zeros(0, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def add(self, ids, points, descriptors, source, frame_no: int) -> None:
+        k = len(ids)
+        self.points = np.concatenate([self.points, np.asarray(points, np.float64).reshape(-1, 3)])
+        self.descriptors = np.concatenate([self.descriptors, np.asarray(descriptors, np.uint8).reshape(-1, 32)])
+        self.ids = np.concatenate([self.ids, np.asarray(ids, np.int64)])
+        self.source = np.concatenate([self.source, np.asarray(source, "<U12")])
+        self.last_seen = np.concatenate([self.last_seen, np.full(k, frame_no, np.int64)])
+        self.n_found = np.concatenate([self.n_found, np.ones(k, np.int64)])
+        self.n_visible = np.concatenate([self.n_visible, np.ones(k, np.int64)])
+
+    def keep(self, mask: np.ndarray) -> None:
+        for name in ("points", "descriptors", "ids", "source", "last_seen", "n_found", "n_visible"):
+            setattr(self, name, getattr(self, name)[mask])
+
+    def rows(self, ids: np.ndarray) -> np.ndarray:
+        """Row of each id (-1 where the id is not in the map)."""
+        ids = np.asarray(ids, np.int64)
+        if len(self.ids) == 0:
+            return np.full(len(ids), -1, np.int64)
+        order = np.argsort(self.ids)
+        pos = np.searchsorted(self.ids[order], ids)
+        pos = np.clip(pos, 0, len(order) - 1)
+        rows = order[pos]
+        return np.where(self.ids[rows] == ids, rows, -1)
+
+
+class Tracker:
+    """PnP tracking against a local map, keyframes, new landmarks and culling.
+
+    Args:
+        depth_fn: RGB float32 (H, W, 3) in [0, 1] -> depth (up to scale), or None.
+        config: :class:`TrackerConfig`; frontend: :class:`FrontendConfig` (use the
+            initializer's, so features and intrinsics agree).
+
+    Build one with :meth:`from_init`; after tracking is lost, re-initialize with the same
+    :class:`Initializer` and call :meth:`reinitialize` (landmark ids keep growing, so they
+    stay unique over the whole run).
+    """
+
+    def __init__(self, depth_fn: DepthFn | None = None, config: TrackerConfig = TrackerConfig(),
+                 frontend: FrontendConfig = FrontendConfig(), detector: OrbDetector | None = None):
+        if config.new_landmarks not in ("auto", "depth", "triangulate", "both"):
+            raise ValueError(f"new_landmarks must be auto, depth, triangulate or both, got {config.new_landmarks!r}")
+        self.depth_fn = depth_fn
+        self.config = config
+        self.frontend = frontend
+        self.detector = detector or OrbDetector(frontend)
+        self.map = LocalMap()
+        self.next_id = 0
+        self.n_frames = 0
+        self.n_lost = 0
+        self.consecutive_failures = 0
+        self.n_keyframes = 0
+        self._kf: FrontFrame | None = None
+        self._kf_assoc = np.zeros(0, np.int64)
+        self._T_w_kf = np.eye(4)
+        self._kf_inliers = 0
+        self._kf_frame_no = 0
+        self._T_prev: np.ndarray | None = None
+        self._T_last: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_init(cls, init: InitResult, depth_fn: DepthFn | None = None, config: TrackerConfig = TrackerConfig(),
+                  frontend: FrontendConfig = FrontendConfig(), T_w_ref: np.ndarray | None = None,
+                  detector: OrbDetector | None = None) -> "Tracker":
+        """A tracker whose map is ``init``'s landmarks (world = ``T_w_ref`` @ reference camera)."""
+        tr = cls(depth_fn, config, frontend, detector)
+        tr.reinitialize(init, T_w_ref)
+        return tr
+
+    def reinitialize(self, init: InitResult, T_w_ref: np.ndarray | None = None) -> NewLandmarks:
+        """Replace the map by ``init``'s landmarks, the current frame of ``init`` being the first
+        keyframe; returns the landmarks as created (ids, world points, pixels in the current
+        frame, depth there).  ``T_w_ref`` (default identity) places the reference camera."""
+        T_w_ref = np.eye(4) if T_w_ref is None or not finite_pose(T_w_ref) else np.asarray(T_w_ref, np.float64)
+        T_w_cur = T_w_ref @ init.T_ref_cur
+        self.map = LocalMap()
+        n = len(init)
+        ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+        self.next_id += n
+        pts_w = init.points @ T_w_ref[:3, :3].T + T_w_ref[:3, 3]
+        self.n_frames += 1
+        self.map.add(ids, pts_w, init.descriptors, init.source, self.n_frames)
+        cur = init.cur_frame
+        self._kf = cur
+        self._kf_assoc = np.full(len(cur.features), -1, np.int64)
+        self._kf_assoc[init.cur_feature_idx] = ids
+        self._T_w_kf = T_w_cur
+        self._kf_inliers = n
+        self._kf_frame_no = self.n_frames
+        self._T_prev, self._T_last = T_w_ref, T_w_cur
+        self.consecutive_failures = 0
+        self.n_keyframes += 1
+        z_cur = (pts_w @ se3.invert(T_w_cur)[:3, :3].T + se3.invert(T_w_cur)[:3, 3])[:, 2]
+        created = NewLandmarks(ids, pts_w, init.uv_cur.copy(), z_cur, init.source.copy(), init.ref_index,
+                               init.uv_ref.copy())
+        mode = self._landmark_mode()
+        if mode in ("depth", "both"):  # seed the first keyframe's unmatched features from depth
+            inl_rows = self.map.rows(ids)
+            extra = self._seed_from_depth(cur, T_w_cur, init.cur_feature_idx, inl_rows, self._kf_assoc)
+            if len(extra):
+                created = _concat_new(created, extra)
+        return created
+
+    @property
+    def pose(self) -> np.ndarray | None:
+        """The last successfully tracked pose T_w_c."""
+        return None if self._T_last is None else self._T_last.copy()
+
+    def set_pose(self, T_w_c: np.ndarray) -> None:
+        """Overwrite the last pose (after the back end optimized it)."""
+        if finite_pose(T_w_c):
+            self._T_last = np.asarray(T_w_c, np.float64).copy()
+
+    def update_landmarks(self, ids: np.ndarray, points_w: np.ndarray) -> None:
+        """Overwrite landmark positions (after optimization); unknown ids or non-finite rows are ignored."""
+        rows = self.map.rows(ids)
+        pts = np.asarray(points_w, np.float64).reshape(-1, 3)
+        ok = (rows >= 0) & np.all(np.isfinite(pts), axis=1)
+        self.map.points[rows[ok]] = pts[ok]
+
+    def _landmark_mode(self) -> str:
+        m = self.config.new_landmarks
+        if m == "auto":
+            return "both" if self.depth_fn is not None else "triangulate"
+        if m in ("depth", "both") and self.depth_fn is None:
+            return "triangulate"
+        return m
+
+    # ------------------------------------------------------------------ tracking
+    def _guess(self, T_w_guess) -> np.ndarray:
+        if T_w_guess is not None and finite_pose(T_w_guess):
+            return np.asarray(T_w_guess, np.float64)
+        if self._T_last is None:
+            return np.eye(4)
+        if self._T_prev is None:
+            return self._T_last
+        vel = se3.invert(self._T_prev) @ self._T_last
+        return self._T_last @ vel
+
+    def _fail(self, ff: FrontFrame, guess: np.ndarray, reason: str, n_matches: int = 0) -> TrackResult:
+        self.n_lost += 1
+        self.consecutive_failures += 1
+        return TrackResult(ff.index, False, guess.copy(), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3)),
+                           n_matches, 0, False, "", NewLandmarks.empty(), ff.intrinsics, reason)
+
+    def track(self, frame, T_w_guess: np.ndarray | None = None) -> TrackResult:
+        """Track one :class:`lvo.data.frames.Frame` against the map.
+
+        Args:
+            T_w_guess: optional pose prior T_w_c (e.g. the last pose composed with the pose
+                network's T_last->cur); default a constant-velocity prediction.
+        """
+        c = self.config
+        fc = self.frontend
+        self.n_frames += 1
+        ff = prepare_frame(frame, fc, self.detector)
+        guess = self._guess(T_w_guess)
+        if not finite_pose(guess):
+            guess = np.eye(4) if self._T_last is None else self._T_last
+        if len(self.map) == 0:
+            return self._fail(ff, guess, "empty map")
+        if len(ff.features) < c.min_inliers:
+            return self._fail(ff, guess, f"too few features ({len(ff.features)})")
+        K = ff.intrinsics.K
+        w, h = ff.intrinsics.width, ff.intrinsics.height
+        radius = fc.guided_radius * w if fc.guided_radius < 1 else fc.guided_radius
+        pred, z = project_world(self.map.points, guess, K)
+        visible = _in_image(pred, w, h) & (z > 0)
+        pairs = guided_match(pred, self.map.descriptors, ff.features, 3.0 * radius, fc.guided_max_hamming,
+                             fc.guided_ratio, visible)
+        T, inl = (None, None)
+        if len(pairs) >= c.min_inliers:
+            T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], K, c.pnp_threshold_px,
+                                c.pnp_iterations, T_w_guess=guess)
+        if T is None or inl.sum() < c.min_inliers:  # the guess was poor: global descriptor matching
+            pairs = match_descriptors(self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming,
+                                      fc.cross_check)
+            T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], K, c.pnp_threshold_px,
+                                c.pnp_iterations) if len(pairs) >= 6 else (None, None)
+        if T is None:
+            return self._fail(ff, guess, "PnP failed", len(pairs))
+        best_T, best = T, pairs[inl]
+        pred, z = project_world(self.map.points, best_T, K)
+        visible = _in_image(pred, w, h) & (z > 0)
+        g = guided_match(pred, self.map.descriptors, ff.features, radius, fc.guided_max_hamming, fc.guided_ratio,
+                         visible)
+        if len(g) >= c.min_inliers:
+            T2, inl2 = pnp_ransac(self.map.points[g[:, 0]], ff.features.uv[g[:, 1]], K, c.pnp_threshold_px,
+                                  c.pnp_iterations, T_w_guess=best_T)
+            if T2 is not None and inl2.sum() >= len(best):
+                best_T, best = T2, g[inl2]
+        n_matches = max(len(pairs), len(g))
+        if len(best) < c.min_inliers or not finite_pose(best_T):
+            return self._fail(ff, guess, f"too few inliers ({len(best)})", n_matches)
+        # map bookkeeping
+        self.map.n_visible[visible] += 1
+        self.map.n_found[best[:, 0]] += 1
+        self.map.last_seen[best[:, 0]] = self.n_frames
+        self._T_prev, self._T_last = self._T_last, best_T
+        self.consecutive_failures = 0
+        ids = self.map.ids[best[:, 0]].copy()
+        res = TrackResult(ff.index, True, best_T.copy(), ids, ff.features.uv[best[:, 1]].copy(),
+                          self.map.points[best[:, 0]].copy(), n_matches, len(best), False, "", NewLandmarks.empty(),
+                          ff.intrinsics)
+        reason = self._keyframe_reason(best_T, len(best), best[:, 0])
+        if reason:
+            res.is_keyframe = True
+            res.keyframe_reason = reason
+            res.new_landmarks = self._make_keyframe(ff, best_T, best)
+        self._cull()
+        return res
+
+    def _keyframe_reason(self, T_w_c: np.ndarray, n_inl: int, rows: np.ndarray) -> str:
+        c = self.config
+        if n_inl < c.keyframe_min_tracked_ratio * self._kf_inliers:
+            return "tracked_ratio"
+        if n_inl < c.keyframe_min_inliers:
+            return "few_tracked"
+        T_kf_c = se3.invert(self._T_w_kf) @ T_w_c
+        if np.degrees(float(se3.rotation_angle(T_kf_c))) > c.keyframe_rotation_deg:
+            return "rotation"
+        pc = self.map.points[rows] @ se3.invert(T_w_c)[:3, :3].T + se3.invert(T_w_c)[:3, 3]
+        med = float(np.median(pc[:, 2])) if len(pc) else 0.0
+        if med > 0 and np.linalg.norm(T_kf_c[:3, 3]) > c.keyframe_baseline_ratio * med:
+            return "baseline"
+        if self.n_frames - self._kf_frame_no >= c.keyframe_max_interval:
+            return "interval"
+        return ""
+
+    # ------------------------------------------------------------------ keyframes and landmarks
+    def _make_keyframe(self, ff: FrontFrame, T_w_c: np.ndarray, best: np.ndarray) -> NewLandmarks:
+        assoc = np.full(len(ff.features), -1, np.int64)
+        assoc[best[:, 1]] = self.map.ids[best[:, 0]]
+        mode = self._landmark_mode()
+        out = NewLandmarks.empty()
+        if mode in ("triangulate", "both") and self._kf is not None:
+            out = self._triangulate_new(ff, T_w_c, assoc)
+        if mode in ("depth", "both"):
+            extra = self._seed_from_depth(ff, T_w_c, best[:, 1], best[:, 0], assoc)
+            if len(extra):
+                out = _concat_new(out, extra) if len(out) else extra
+        self._kf = ff
+        self._kf_assoc = assoc
+        self._T_w_kf = T_w_c.copy()
+        self._kf_inliers = len(best)
+        self._kf_frame_no = self.n_frames
+        self.n_keyframes += 1
+        return out
+
+    def _new_ids(self, k: int) -> np.ndarray:
+        ids = np.arange(self.next_id, self.next_id + k, dtype=np.int64)
+        self.next_id += k
+        return ids
+
+    def _triangulate_new(self, ff: FrontFrame, T_w_c: np.ndarray, assoc: np.ndarray) -> NewLandmarks:
+        c = self.config
+        fc = self.frontend
+        kf = self._kf
+        K = ff.intrinsics.K
+        free_kf = np.nonzero(self._kf_assoc < 0)[0]
+        free_cur = np.nonzero(assoc < 0)[0]
+        if len(free_kf) < 2 or len(free_cur) < 2:
+            return NewLandmarks.empty()
+        T_kf_c = se3.invert(self._T_w_kf) @ T_w_c
+        if np.linalg.norm(T_kf_c[:3, 3]) < 1e-9:
+            return NewLandmarks.empty()
+        # epipolar-guided search (ORB-SLAM's SearchForTriangulation): a free keyframe feature is
+        # matched to the best free current feature within epipolar_threshold_px of its epipolar line
+        T_c_kf = se3.invert(T_kf_c)
+        Kinv = np.linalg.inv(K)
+        Fm = Kinv.T @ se3.skew(T_c_kf[:3, 3]) @ T_c_kf[:3, :3] @ Kinv
+        ua_all = kf.features.uv[free_kf]
+        ub_all = ff.features.uv[free_cur]
+        lines = np.hstack([ua_all, np.ones((len(ua_all), 1))]) @ Fm.T  # (Na, 3)
+        hb = np.hstack([ub_all, np.ones((len(ub_all), 1))])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dist = np.abs(lines @ hb.T) / np.hypot(lines[:, 0], lines[:, 1])[:, None]
+        qa, qb = np.nonzero(np.isfinite(dist) & (dist < c.epipolar_threshold_px))
+        if len(qa) == 0:
+            return NewLandmarks.empty()
+        d = hamming(kf.features.descriptors[free_kf[qa]], ff.features.descriptors[free_cur[qb]])
+        pairs = _best_with_ratio(qa, qb, d, fc.ratio, fc.max_hamming)
+        if len(pairs) == 0:
+            return NewLandmarks.empty()
+        ia, ib = free_kf[pairs[:, 0]], free_cur[pairs[:, 1]]
+        ua, ub = kf.features.uv[ia], ff.features.uv[ib]
+        tri = triangulate(ua, ub, K, T_kf_c)
+        good = tri.good(c.reproj_threshold_px, c.triangulate_min_parallax_deg)
+        if not np.any(good):
+            return NewLandmarks.empty()
+        ia, ib = ia[good], ib[good]
+        pts_w = tri.points_a[good] @ self._T_w_kf[:3, :3].T + self._T_w_kf[:3, 3]
+        ids = self._new_ids(len(ib))
+        self.map.add(ids, pts_w, ff.features.descriptors[ib], np.full(len(ib), "triangulated"), self.n_frames)
+        assoc[ib] = ids
+        return NewLandmarks(ids, pts_w, ff.features.uv[ib].copy(), tri.depth_b[good].copy(),
+                            np.full(len(ib), "triangulated", dtype="<U12"), kf.index, kf.features.uv[ia].copy())
+
+    def _seed_from_depth(self, ff: FrontFrame, T_w_c: np.ndarray, inl_feat: np.ndarray, inl_rows: np.ndarray,
+                         assoc: np.ndarray) -> NewLandmarks:
+        c = self.config
+        depth = call_depth(self.depth_fn, ff.image)
+        if depth is None:
+            return NewLandmarks.empty()
+        w, h = ff.intrinsics.width, ff.intrinsics.height
+        z, valid = sample_depth(depth, ff.features.uv, w, h, c.depth_edge_tolerance)
+        # scale of the depth function relative to the map, from the tracked landmarks
+        T_c_w = se3.invert(T_w_c)
+        ok_rows = inl_rows >= 0
+        inl_feat, inl_rows = np.asarray(inl_feat)[ok_rows], np.asarray(inl_rows)[ok_rows]
+        z_map = (self.map.points[inl_rows] @ T_c_w[:3, :3].T + T_c_w[:3, 3])[:, 2]
+        sel = valid[inl_feat] & (z_map > 0)
+        if sel.sum() < c.depth_scale_min_samples:
+            return NewLandmarks.empty()
+        s = float(np.median(z_map[sel] / z[inl_feat][sel]))
+        if not np.isfinite(s) or s <= 0:
+            return NewLandmarks.empty()
+        free = np.nonzero((assoc < 0) & valid)[0]
+        if len(free) == 0:
+            return NewLandmarks.empty()
+        zz = s * z[free]
+        pc = backproject_points(ff.features.uv[free], zz, ff.intrinsics.K)
+        pts_w = pc @ T_w_c[:3, :3].T + T_w_c[:3, 3]
+        ok = np.all(np.isfinite(pts_w), axis=1)
+        free, zz, pts_w = free[ok], zz[ok], pts_w[ok]
+        ids = self._new_ids(len(free))
+        self.map.add(ids, pts_w, ff.features.descriptors[free], np.full(len(free), "depth"), self.n_frames)
+        assoc[free] = ids
+        uv = ff.features.uv[free].copy()
+        return NewLandmarks(ids, pts_w, uv, zz, np.full(len(free), "depth", dtype="<U12"), -1, uv.copy())
+
+    def _cull(self) -> None:
+        c = self.config
+        m = self.map
+        if len(m) == 0:
+            return
+        keep = (self.n_frames - m.last_seen) <= c.cull_after_frames
+        keep &= ~((m.n_visible >= 5) & (m.n_found < c.cull_min_found_ratio * m.n_visible))
+        if keep.sum() > c.max_landmarks:
+            order = np.argsort(-m.last_seen[keep], kind="stable")
+            idx = np.nonzero(keep)[0][order[:c.max_landmarks]]
+            keep = np.zeros(len(m), bool)
+            keep[idx] = True
+        if not keep.all():
+            m.keep(keep)
+            # keyframe associations to culled landmarks are dropped
+            if len(self._kf_assoc):
+                gone = (self._kf_assoc >= 0) & (m.rows(np.maximum(self._kf_assoc, 0)) < 0)
+                self._kf_assoc[gone] = -1
+
+
+def _in_image(uv: np.ndarray, w: int, h: int) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+
+
+def _concat_new(a: NewLandmarks, b: NewLandmarks) -> NewLandmarks:
+    prev_uv_b = b.prev_uv if len(b.prev_uv) == len(b) else b.uv
+    prev_uv_a = a.prev_uv if len(a.prev_uv) == len(a) else a.uv
+    return NewLandmarks(np.concatenate([a.ids, b.ids]), np.concatenate([a.points_w, b.points_w]),
+                        np.concatenate([a.uv, b.uv]), np.concatenate([a.depth, b.depth]),
+                        np.concatenate([a.source, b.source]), a.prev_frame if len(a) else b.prev_frame,
+                        np.concatenate([prev_uv_a, prev_uv_b]))
+
+
+def _best_with_ratio(qa: np.ndarray, qb: np.ndarray, d: np.ndarray, ratio: float, max_hamming: int) -> np.ndarray:
+    """Candidate pairs (qa, qb) with distances d -> one-to-one pairs passing the ratio test per qa."""
+    order = np.lexsort((d, qa))
+    qa, qb, d = qa[order], qb[order], d[order]
+    first = np.ones(len(qa), bool)
+    first[1:] = qa[1:] != qa[:-1]
+    starts = np.nonzero(first)[0]
+    nxt = starts + 1
+    second = np.full(len(starts), np.inf)
+    has = np.zeros(len(starts), bool)
+    inb = nxt < len(qa)
+    has[inb] = qa[nxt[inb]] == qa[starts[inb]]
+    second[has] = d[nxt[has]]
+    keep = (d[starts] <= max_hamming) & (d[starts] < ratio * second)
+    pairs = np.stack([qa[starts][keep], qb[starts][keep]], 1)
+    return _unique_by_distance(pairs, d[starts][keep])

@@ -1,0 +1,295 @@
+"""Front end: ORB matching, the Algorithm-1 initializer and PnP tracking against ground truth.
+
+References: the synthetic world's exact depth and poses (lvo.data.synthetic) and the real
+KITTI sample's ground-truth poses (epipolar geometry).
+"""
+import hashlib
+
+import numpy as np
+import pytest
+
+from lvo.data.frames import Frame
+from lvo.data.kitti import KittiOdometrySequence
+from lvo.data.synthetic import SyntheticSequence
+from lvo.frontend import (FrontendConfig, Initializer, OrbDetector, Tracker, match_descriptors, prepare_frame,
+                          sample_depth)
+from lvo.geometry import se3
+from lvo.geometry.camera import backproject_points
+
+H, W = 192, 640
+N_FRAMES = 22
+FE = FrontendConfig(size=(H, W))
+
+
+class GTDepth:
+    """Depth function returning the synthetic ground truth of a known image (keyed by its bytes)."""
+
+    def __init__(self, frames, scale=1.0):
+        self.table = {self.key(f.image): f.depth for f in frames}
+        self.scale = scale
+        self.calls = 0
+
+    @staticmethod
+    def key(img):
+        return hashlib.blake2b(np.ascontiguousarray(img, np.float32).tobytes(), digest_size=16).digest()
+
+    def __call__(self, img):
+        self.calls += 1
+        return self.table[self.key(img)] * self.scale
+
+
+@pytest.fixture(scope="module")
+def synth():
+    seq = SyntheticSequence(9, N_FRAMES, H, W, seed=0)
+    frames = [seq.frame(i) for i in range(N_FRAMES)]
+    return seq, frames
+
+
+@pytest.fixture(scope="module")
+def kitti_seq(kitti_mini):
+    return KittiOdometrySequence(kitti_mini, "seq1")
+
+
+def _angle_deg(a, b):
+    c = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _rot_err_deg(T_a, T_b):
+    return float(np.degrees(se3.rotation_angle(se3.invert(T_a) @ T_b)))
+
+
+def _black(frame, value=0.0):
+    img = np.full_like(frame.image, value)
+    return Frame(frame.index, frame.timestamp, img, np.full(frame.gray.shape, int(value * 255), np.uint8),
+                 frame.intrinsics, "", None)
+
+
+# ----------------------------------------------------------------------------- matching
+def test_matches_agree_with_synthetic_geometry(synth):
+    seq, frames = synth
+    det = OrbDetector(FE)
+    a, b = (prepare_frame(frames[i], FE, det) for i in (3, 4))
+    assert len(a.features) > 800
+    # keypoints are spread over the image (bucketed): every column quarter holds some
+    quarters = np.histogram(a.features.uv[:, 0], bins=4, range=(0, W))[0]
+    assert quarters.min() > 0.1 * len(a.features)
+    pairs = match_descriptors(a.features.descriptors, b.features.descriptors)
+    assert len(pairs) > 150
+    K = a.intrinsics.K
+    z, valid = sample_depth(frames[3].depth.astype(np.float64), a.features.uv[pairs[:, 0]], W, H)
+    p_a = backproject_points(a.features.uv[pairs[:, 0]][valid], z[valid], K)
+    T_b_a = se3.relative(seq.poses[4], seq.poses[3])  # p_b = T_b->a p_a
+    p_b = se3.transform_points(T_b_a, p_a)
+    uv_pred = (p_b[:, :2] / p_b[:, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    err = np.linalg.norm(uv_pred - b.features.uv[pairs[:, 1]][valid], axis=1)
+    assert valid.sum() > 100
+    assert np.mean(err < 3.0) > 0.9, np.median(err)
+
+
+def test_matches_satisfy_kitti_epipolar_geometry(kitti_seq):
+    gt = kitti_seq.ground_truth.poses
+    fe = FrontendConfig()
+    det = OrbDetector(fe)
+    a, b = (prepare_frame(kitti_seq[i], fe, det) for i in (0, 1))
+    pairs = match_descriptors(a.features.descriptors, b.features.descriptors)
+    assert len(pairs) > 150
+    K = a.intrinsics.K
+    T_b_a = se3.invert(se3.relative(gt[0], gt[1]))
+    F = np.linalg.inv(K).T @ se3.skew(T_b_a[:3, 3]) @ T_b_a[:3, :3] @ np.linalg.inv(K)
+    ha = np.c_[a.features.uv[pairs[:, 0]], np.ones(len(pairs))]
+    hb = np.c_[b.features.uv[pairs[:, 1]], np.ones(len(pairs))]
+    lines = ha @ F.T
+    d = np.abs(np.sum(lines * hb, 1)) / np.hypot(lines[:, 0], lines[:, 1])
+    assert np.median(d) < 1.5 and np.mean(d < 2.0) > 0.85
+
+
+# ----------------------------------------------------------------------------- initializer
+@pytest.mark.parametrize("mode", ["orb_only", "depth_aided"])
+def test_initializer_pose_agrees_with_gt(synth, mode):
+    seq, frames = synth
+    depth = GTDepth(frames) if mode == "depth_aided" else None
+    init = Initializer(mode, depth, frontend=FE)
+    res = None
+    for f in frames[5:15]:
+        res = init.push(f)
+        if res is not None:
+            break
+    assert res is not None
+    assert res.frames_used == res.cur_index - 5 + 1  # counted from the first pushed frame, inclusive
+    T_gt = se3.relative(seq.poses[res.ref_index], seq.poses[res.cur_index])
+    # two views at 640x192 and 1.3 m of forward motion: the translation direction is noise-limited
+    # to a few degrees for the essential matrix (the refined estimate fits the matches better than
+    # the ground truth does); PnP against depth-seeded points pins it much tighter
+    assert _angle_deg(res.T_ref_cur[:3, 3], T_gt[:3, 3]) < (4.0 if mode == "orb_only" else 1.5)
+    assert _rot_err_deg(res.T_ref_cur, T_gt) < (0.3 if mode == "orb_only" else 0.1)
+    assert len(res) >= init.M and np.all(np.isfinite(res.points))
+    if mode == "orb_only":
+        assert res.method == "essential" and np.isclose(np.linalg.norm(res.T_ref_cur[:3, 3]), 1.0)
+        assert set(res.source) == {"triangulated"}
+    else:
+        assert res.method == "depth_pnp" and depth.calls >= 1
+        # metric depth in -> metric translation out
+        assert abs(np.linalg.norm(res.T_ref_cur[:3, 3]) / np.linalg.norm(T_gt[:3, 3]) - 1) < 0.03
+
+
+def test_depth_aided_landmarks_match_gt(synth):
+    seq, frames = synth
+    init = Initializer("depth_aided", GTDepth(frames, scale=1.0), frontend=FE)
+    res = None
+    for f in frames[0:10]:
+        res = init.push(f)
+        if res is not None:
+            break
+    assert res is not None and "depth" in set(res.source)
+    # independent reference: the landmarks seen from the *current* camera (GT pose) must land on
+    # the current frame's GT depth at their current-frame observations
+    T_cur_ref = se3.relative(seq.poses[res.cur_index], seq.poses[res.ref_index])
+    p_cur = se3.transform_points(T_cur_ref, res.points)
+    z_gt, valid = sample_depth(frames[res.cur_index].depth.astype(np.float64), res.uv_cur, W, H)
+    rel = np.abs(p_cur[valid, 2] - z_gt[valid]) / z_gt[valid]
+    assert valid.sum() > 50 and np.median(rel) < 0.02 and np.mean(rel < 0.1) > 0.85
+    K = res.intrinsics.K
+    uv = p_cur[:, :2] / p_cur[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    assert np.median(np.linalg.norm(uv - res.uv_cur, axis=1)) < 1.0
+
+
+def test_orb_only_initializer_on_kitti(kitti_seq):
+    gt = kitti_seq.ground_truth.poses
+    init = Initializer("orb_only")
+    res = None
+    for i in range(20, 30):
+        res = init.push(kitti_seq[i])
+        if res is not None:
+            break
+    assert res is not None and res.frames_used == res.cur_index - 20 + 1
+    T_gt = se3.relative(gt[res.ref_index], gt[res.cur_index])
+    assert _angle_deg(res.T_ref_cur[:3, 3], T_gt[:3, 3]) < 6.0
+    assert _rot_err_deg(res.T_ref_cur, T_gt) < 0.5
+
+
+def test_degenerate_motion(synth):
+    """No motion and pure rotation: ORB-only refuses (no parallax); depth-aided needs none."""
+    seq, frames = synth
+    f0 = frames[0]
+    # no motion: the same image again and again
+    init = Initializer("orb_only", frontend=FE)
+    assert all(init.push(f0) is None for _ in range(4))
+    assert "parallax" in init.last_attempt.reason or "triangulated" in init.last_attempt.reason
+    # pure rotation: 4 degrees of yaw about the first camera's centre
+    R = se3.so3_exp(np.array([0.0, np.radians(4.0), 0.0]))
+    T_w_rot = se3.make(R, np.zeros(3))
+    rgb, depth = seq.renderer.render(T_w_rot)
+    img = rgb.astype(np.float32)
+    rot = Frame(1, 0.1, img, (np.clip(img @ [0.299, 0.587, 0.114], 0, 1) * 255 + 0.5).astype(np.uint8),
+                seq.intrinsics, "", depth)
+    init = Initializer("orb_only", frontend=FE)
+    assert init.push(f0) is None and init.push(rot) is None and init.push(rot) is None
+    depth_fn = GTDepth([f0, rot])
+    init = Initializer("depth_aided", depth_fn, frontend=FE)
+    init.push(f0)
+    res = init.push(rot)
+    assert res is not None and res.frames_used == 2
+    assert _rot_err_deg(res.T_ref_cur, T_w_rot) < 0.2
+    assert np.linalg.norm(res.T_ref_cur[:3, 3]) < 0.05
+
+
+# ----------------------------------------------------------------------------- faults
+def test_faults_black_saturated_nan_depth(synth):
+    seq, frames = synth
+    nan_depth = lambda img: np.full(img.shape[:2], np.nan)
+    init = Initializer("depth_aided", nan_depth, frontend=FE)
+    assert init.push(_black(frames[0])) is None and init.last_attempt.stage == "skipped"
+    assert init.push(_black(frames[1], 1.0)) is None  # saturated
+    res = None
+    for f in frames[2:8]:
+        res = init.push(f)
+        if res is not None:
+            break
+    # NaN depth: depth-aided falls back to the geometric (ORB-only) test, never a NaN
+    assert res is not None and res.method == "essential"
+    assert res.frames_used == res.cur_index + 1  # the two unusable frames count
+    assert np.all(np.isfinite(res.points)) and np.all(np.isfinite(res.T_ref_cur))
+    # tracking: a black frame is a flagged failure, the next frame tracks again
+    tr = Tracker.from_init(res, depth_fn=nan_depth, frontend=FE)
+    nxt = res.cur_index + 1
+    r1 = tr.track(frames[nxt])
+    bad = tr.track(_black(frames[nxt + 1]))
+    assert r1.ok and not bad.ok and bad.reason and np.all(np.isfinite(bad.T_w_c)) and tr.n_lost == 1
+    r3 = tr.track(frames[nxt + 2])
+    assert r3.ok and tr.consecutive_failures == 0
+    assert np.all(np.isfinite(tr.map.points))
+    assert not np.any(tr.map.source == "depth")  # NaN depth seeded nothing
+
+
+def test_many_bad_frames_in_a_row(synth):
+    seq, frames = synth
+    init = Initializer("orb_only", frontend=FE)
+    for _ in range(30):
+        assert init.push(_black(frames[0])) is None
+    assert init.frames_pushed == 30 and init.reference_index is None
+
+
+# ----------------------------------------------------------------------------- tracking
+def _track(frames, mode, depth):
+    init = Initializer(mode, depth, frontend=FE)
+    res = None
+    for f in frames:
+        res = init.push(f)
+        if res is not None:
+            break
+    tr = Tracker.from_init(res, depth_fn=depth, frontend=FE)
+    poses = {res.ref_index: np.eye(4), res.cur_index: res.T_ref_cur}
+    results = []
+    for f in frames[res.cur_index + 1:]:
+        r = tr.track(f)
+        results.append(r)
+        poses[f.index] = r.T_w_c
+    return res, tr, poses, results
+
+
+def test_tracking_depth_aided_metric(synth):
+    seq, frames = synth
+    res, tr, poses, results = _track(frames, "depth_aided", GTDepth(frames))
+    assert all(r.ok for r in results) and tr.n_lost == 0
+    assert any(r.is_keyframe for r in results) and all(r.keyframe_reason for r in results if r.is_keyframe)
+    idx = sorted(poses)
+    path = np.sum(np.linalg.norm(np.diff(seq.poses[idx][:, :3, 3], axis=0), axis=1))
+    for i in idx:
+        T_gt = se3.relative(seq.poses[res.ref_index], seq.poses[i])
+        assert np.linalg.norm(poses[i][:3, 3] - T_gt[:3, 3]) < 0.015 * path
+        assert _rot_err_deg(poses[i], T_gt) < 0.5
+    # observations: ids are map landmarks, pixels reproject with the tracked pose
+    r = results[-1]
+    assert len(r.landmark_ids) == r.n_inliers >= 30
+    assert np.all(np.isin(r.landmark_ids, tr.map.ids))
+    K = r.intrinsics.K
+    pc = se3.transform_points(se3.invert(r.T_w_c), r.points_w)
+    uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    assert np.max(np.linalg.norm(uv - r.uv, axis=1)) < 2.6
+
+
+def _umeyama_sim3(src, dst):
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    U, S, Vt = np.linalg.svd(xd.T @ xs / len(src))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / (xs ** 2).sum(1).mean()
+    return s, R, mu_d - s * R @ mu_s
+
+
+def test_tracking_orb_only_up_to_scale(synth):
+    seq, frames = synth
+    # the front end alone has no bundle adjustment (the pipeline's keyframe graph is that): an
+    # ORB-only map drifts in scale, so it is checked over 16 tracked frames, up to Sim(3)
+    res, tr, poses, results = _track(frames[:18], "orb_only", None)
+    assert len(results) >= 15 and all(r.ok for r in results)
+    idx = [i for i in sorted(poses)]
+    est = np.array([poses[i][:3, 3] for i in idx])
+    gt = np.array([se3.relative(seq.poses[res.ref_index], seq.poses[i])[:3, 3] for i in idx])
+    s, R, t = _umeyama_sim3(est, gt)
+    ate = np.sqrt(np.mean(np.sum((est @ (s * R).T + t - gt) ** 2, 1)))
+    path = np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1))
+    assert ate < 0.02 * path, (ate, path)
