@@ -22,3 +22,14 @@ def kitti_mini(shared_dir) -> Path:
 @pytest.fixture(scope="session")
 def trajectories_dir(shared_dir) -> Path:
     return TRAJECTORIES
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory) -> Path:
+    """Synthetic sequences 09 (with a 90-degree turn) and 10, 80 frames at 128x416."""
+    from lvo.data.synthetic import write_synthetic_dataset
+
+    root = tmp_path_factory.mktemp("synth")
+    write_synthetic_dataset(root, [9, 10], frames=80, height=128, width=416, texture="normal",
+                            lighting="normal", seed=0, progress=False)
+    return root

@@ -170,6 +170,14 @@ def clean_pose(T, tol: float = 1e-6, reject: float = 1e-2):
     return A, "ok"
 
 
+def _named_key(message: str) -> int | None:
+    """The variable a gtsam IndeterminantLinearSystem message names ("Symbol: l1122"), if any."""
+    import re
+
+    m = re.search(r"Symbol: ([A-Za-z])(\d+)", message)
+    return None if m is None else gtsam.symbol(m.group(1), int(m.group(2)))
+
+
 @dataclass
 class _Factor:
     handle: int
@@ -734,22 +742,42 @@ class KeyframeGraph:
             x = self._read(est, k) if est is not None and est.exists(k) else None
             if x is not None:
                 start[k] = x
-        self._isam = self._new_isam()
         self._remove.clear()
         self._pending = {h: r for h, r in self._pending.items() if not r.ever_committed}
-        graph = gtsam.NonlinearFactorGraph()
-        for rec in keep:
-            graph.add(self._build(rec))
-        self._committed = set()
         self.rebuilds += 1
-        if keep:
-            result = self._isam.update(graph, self._values_for(sorted(committed), start))
-            for rec, idx in zip(keep, result.getNewFactorsIndices()):
-                rec.isam_index = int(idx)
-            self._committed = committed
-        newest = self._newest_committed()
-        self._newest = newest
-        self._newest_pose = None if newest is None else self._isam.calculateEstimatePose3(newest).matrix()
+        for _attempt in range(8):
+            keep = [r for r in self._factors.values() if r.ever_committed]
+            self._isam = self._new_isam()
+            self._committed = set()
+            try:
+                if keep:
+                    graph = gtsam.NonlinearFactorGraph()
+                    for rec in keep:
+                        graph.add(self._build(rec))
+                    result = self._isam.update(graph, self._values_for(sorted(committed), start))
+                    for rec, idx in zip(keep, result.getNewFactorsIndices()):
+                        rec.isam_index = int(idx)
+                    self._committed = set(committed)
+                newest = self._newest_committed()
+                self._newest = newest
+                self._newest_pose = None if newest is None else self._isam.calculateEstimatePose3(newest).matrix()
+                break
+            except Exception as again:  # the kept factors are ill-posed themselves: drop the variable named
+                self.errors.append(f"{type(again).__name__} while rebuilding: {again}")
+                key = _named_key(str(again))
+                if key is None or key not in committed:
+                    key = None
+                culprits = [r for r in keep if key is not None and key in r.keys and
+                            (r.kind in ("projection", "depth") or not self._is_pose(key))]
+                if not culprits:  # nothing identifiable: fall back to the pose chain alone
+                    culprits = [r for r in keep if r.kind in ("projection", "depth")]
+                    if not culprits:
+                        raise
+                for rec in culprits:
+                    self._drop(rec)
+                    self._reject("dropped_ill_posed")
+                orphan = {k for k in committed if not self._is_pose(k) and not self._var_factors.get(k)}
+                committed -= orphan
         self._batch = None
 
     def _read(self, values: gtsam.Values, key: int):
@@ -773,6 +801,30 @@ class KeyframeGraph:
             if rec.handle in hs:
                 hs.remove(rec.handle)
 
+    def _safe_estimate(self) -> gtsam.Values:
+        """iSAM2's full estimate; where back-substitution hits an ill-posed variable, each committed
+        variable is read on its own and the ones that cannot be read keep their initial guess."""
+        try:
+            return self._isam.calculateEstimate()
+        except RuntimeError as exc:
+            self.errors.append(f"calculateEstimate: {str(exc).strip().splitlines()[0]}")
+        out = gtsam.Values()
+        for k in self._committed:
+            x0 = self._initial[k]
+            try:
+                if isinstance(x0, Pose3):
+                    out.insert(k, self._isam.calculateEstimatePose3(k))
+                elif isinstance(x0, float):
+                    out.insert(k, self._isam.calculateEstimateDouble(k))
+                else:
+                    out.insertPoint3(k, self._isam.calculateEstimatePoint3(k))
+            except RuntimeError:
+                if isinstance(x0, Pose3) or isinstance(x0, float):
+                    out.insert(k, x0)
+                else:
+                    out.insertPoint3(k, np.asarray(x0, dtype=np.float64))
+        return out
+
     def optimize_batch(self, max_iterations: int | None = None) -> np.ndarray:
         """Levenberg-Marquardt (MULTIFRONTAL_QR) over every committed factor, from the iSAM2 estimate.
 
@@ -788,7 +840,7 @@ class KeyframeGraph:
                 graph.add(self._build(rec))
         if graph.size() == 0:
             return self._initial_poses()
-        initial = self._isam.calculateEstimate()
+        initial = self._safe_estimate()
         params = gtsam.LevenbergMarquardtParams()
         params.setLinearSolverType("MULTIFRONTAL_QR")
         params.setOrderingType(str(self.config.batch_ordering).upper())
@@ -837,12 +889,12 @@ class KeyframeGraph:
         """Current iSAM2 estimate of all nodes, (N, 4, 4) in id order (full calculateEstimate, O(N))."""
         if not self._committed:
             return self._initial_poses()
-        return self._poses_from(self._isam.calculateEstimate())
+        return self._poses_from(self._safe_estimate())
 
     def landmarks(self, source: str = "isam") -> tuple[np.ndarray, np.ndarray]:
         """``(ids (M,), points (M, 3))`` of all landmarks from iSAM2 (or ``source="batch"``)."""
         vals = self._batch if source == "batch" and self._batch is not None else (
-            self._isam.calculateEstimate() if self._committed else gtsam.Values())
+            self._safe_estimate() if self._committed else gtsam.Values())
         ids = np.array(self.landmark_ids(), dtype=np.int64)
         pts = [vals.atPoint3(self._landmarks[i]) if vals.exists(self._landmarks[i]) else self._initial[self._landmarks[i]]
                for i in ids]

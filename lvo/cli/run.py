@@ -1,0 +1,88 @@
+"""``lvo-run``: the main job.  Thin over :mod:`lvo.vo` (the pipeline) and :mod:`lvo.outputs`."""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import sys
+import tempfile
+from pathlib import Path
+
+from ..errors import InputError, cli_entry
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lvo-run",
+        description="Run learned-depth visual odometry on KITTI-layout sequences and report ATE, "
+                    "snippet ATE and KITTI t_err/r_err for the raw network and the optimized trajectory.")
+    p.add_argument("--root", help="KITTI odometry root (holding sequences/ and poses/)")
+    p.add_argument("--sequence", nargs="+", help="sequence name(s), e.g. 09 10 or seq1")
+    p.add_argument("--checkpoint", help="model checkpoint (default: the shipped demo model)")
+    p.add_argument("--config", help="run config YAML (default: configs/run_default.yaml values)")
+    p.add_argument("--out", help="output folder (default: runs/<sequence>-<time>)")
+    p.add_argument("--max-frames", type=int, help="use only the first N frames of each sequence")
+    p.add_argument("--compare", nargs="+", default=[], metavar="FILE",
+                   help="reference trajectories to compare with (KITTI format; SEQ=FILE with several sequences)")
+    p.add_argument("--geometry-only", action="store_true", help="no network priors: ORB geometry alone")
+    p.add_argument("--demo", action="store_true",
+                   help="render a short synthetic sequence and run it with the shipped demo model")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _compare_map(items: list[str], sequences: list[str]) -> dict[str, list[Path]]:
+    out: dict[str, list[Path]] = {s: [] for s in sequences}
+    for item in items:
+        seq, sep, path = item.partition("=")
+        if sep and seq in out:
+            out[seq].append(Path(path))
+        elif len(sequences) == 1:
+            out[sequences[0]].append(Path(item))
+        else:
+            raise InputError("with several sequences give --compare as SEQ=FILE", item)
+    for paths in out.values():
+        for path in paths:
+            if not path.is_file():
+                raise InputError("comparison trajectory not found", path)
+    return out
+
+
+@cli_entry
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from .. import outputs, vo  # heavy imports after argument parsing
+
+    if args.max_frames is not None and args.max_frames < 2:
+        raise InputError("must be at least 2", "--max-frames")
+    config = vo.load_run_config(args.config)
+    if args.demo:
+        if args.root or args.sequence:
+            raise InputError("--demo takes no --root/--sequence", "--demo")
+        out = Path(args.out) if args.out else Path("runs") / f"demo-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        with tempfile.TemporaryDirectory(prefix="lvo-demo-") as tmp:
+            root, sequences = vo.render_demo_sequence(Path(tmp), progress=not args.no_progress)
+            summary = _run(root, sequences, args, config, out, outputs, vo)
+    else:
+        if not args.root or not args.sequence:
+            raise InputError("give --root and --sequence (or --demo)", "lvo-run")
+        out = Path(args.out) if args.out else \
+            Path("runs") / f"{'-'.join(args.sequence)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        summary = _run(Path(args.root), args.sequence, args, config, out, outputs, vo)
+    print(summary)
+    print(f"outputs in {out}")
+    return 0
+
+
+def _run(root, sequences, args, config, out, outputs, vo) -> str:
+    compare = _compare_map(args.compare, list(sequences))
+    seqs = [vo.open_sequence(root, name, config) for name in sequences]  # validate all before running
+    predictor = None if args.geometry_only else vo.load_predictor(args.checkpoint)
+    results = []
+    for seq in seqs:
+        results.append(vo.run_sequence(seq, predictor, config, max_frames=args.max_frames,
+                                       progress=not args.no_progress))
+    return outputs.write_outputs(out, results, compare)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,659 @@
+"""The run-time pipeline: frames -> networks -> front end -> gtsam -> trajectories.
+
+One pass over a sequence (:func:`run_sequence`):
+
+1. **Networks.** The pose network sees a sliding window of the last n frames and predicts the
+   n-1 adjacent poses ``T_i->i+1``; every window goes into the graph with its adjacent AND its
+   composed non-adjacent poses (``KeyframeGraph.add_window``), so each relative pose is
+   constrained n-1 times.  The depth network runs on demand (initialization, keyframes).
+   The *raw* trajectory chains, for every pair (i, i+1), the prediction of the window that
+   starts at frame i (the last window supplies the final pairs).
+2. **Front end.** The depth-aided initializer (the paper's Algorithm 1,
+   :class:`lvo.frontend.initializer.Initializer`) builds the first map; the tracker localizes
+   each frame by PnP against it, selects keyframes and creates landmarks (seeded from the
+   predicted depth or triangulated).  Lost tracking re-initializes through Algorithm 1.
+3. **Graph.** Every frame is a node X(t).  Factors: the network windows; a geometry between
+   factor for each pair of consecutively tracked frames (the PnP relative pose); on keyframes,
+   ``GenericProjectionFactorCal3_S2`` reprojection factors of the tracked landmarks and, for
+   each landmark created there, the learned depth prior (a ``CustomFactor`` on its depth in
+   that keyframe).  iSAM2 (QR) runs every frame; an optional batch LM pass runs at the end.
+   Frames that no factor reaches (lost before any initialization, say) are interpolated.
+
+**One scale.** The map's unit is the depth network's: the depth-aided initializer seeds the
+first landmarks with the predicted depth (the tracker keeps later depth-seeded landmarks in
+that unit), and the depth priors measure ``z = s_map * d_net`` with the map scale ``s_map``
+fixed at initialization (1 for a depth-aided initialization).  The pose network is trained
+jointly with the depth network, so its translations share that unit up to the error of the
+networks; the residual ratio is estimated robustly from the tracked geometry
+(:class:`lvo.graph.scale.ScaleTracker`: median of ``|t_geometry| / |t_network|`` over recent
+frames) and multiplies every network translation before it enters the graph.
+
+**Weighting by agreement.** The network priors are weighted by how well they agree with the
+feature geometry: the running median disagreement between the network's ``T_t-1->t`` and the
+PnP relative pose (rotation angle, translation difference) over recent frames sets a sigma
+multiplier ``max(1, rot_err / rot_sigma, trans_err / trans_sigma)`` for every new network
+factor, and the running median of ``|log(z_map / (s_map d_net))|`` on re-observed landmarks
+inflates the depth-prior sigmas likewise.  Out of the networks' domain (real images on a
+synthetic-trained model) the multipliers grow, and the geometry dominates.  A domain check
+at the start (the networks' rotations against the essential-matrix rotations of the first
+frame pairs) switches to geometry-first mode (ORB-only initialization, triangulated
+landmarks, no depth priors, network factors only bridging lost frames) when the network is
+far off.
+"""
+from __future__ import annotations
+
+import dataclasses
+import resource
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L
+
+from .config import from_dict, load_config
+from .data.kitti import KittiOdometrySequence
+from .data.trajectory import Trajectory
+from .errors import InputError
+from .frontend.depth import sample_depth
+from .frontend.features import FrontendConfig
+from .frontend.geometry import essential_ransac, recover_pose
+from .frontend.initializer import InitConfig, Initializer
+from .frontend.tracker import Tracker, TrackerConfig
+from .geometry import se3
+from .graph.scale import ScaleTracker
+from .graph.smoother import GraphConfig, KeyframeGraph
+
+
+# --------------------------------------------------------------------------- configuration
+@dataclass
+class WeightingConfig:
+    """How network priors are weighted against the feature geometry."""
+
+    window: int = 30                 # frames in the running medians
+    min_samples: int = 5             # before that, multiplier 1
+    max_multiplier: float = 1000.0
+    depth_min_samples: int = 20
+    domain_check_pairs: int = 6      # frame pairs compared at the start (0 = no check)
+    domain_rot_deg: float = 2.0      # median rotation disagreement that marks "out of domain"
+    domain_dir_deg: float = 30.0     # median translation-direction disagreement, likewise
+
+
+@dataclass
+class RunConfig:
+    """Settings of :func:`run_sequence` (YAML: ``configs/run_default.yaml``)."""
+
+    frontend: dict = field(default_factory=dict)   # lvo.frontend.features.FrontendConfig fields
+    init: dict = field(default_factory=dict)       # lvo.frontend.initializer.InitConfig fields
+    tracker: dict = field(default_factory=dict)    # lvo.frontend.tracker.TrackerConfig fields
+    graph: dict = field(default_factory=dict)      # lvo.graph.smoother.GraphConfig fields
+    weighting: WeightingConfig = field(default_factory=WeightingConfig)
+    camera: int | None = None         # KITTI camera (2 colour, 0 gray; None: 2, else 0)
+    use_network_poses: bool = True
+    use_depth_priors: bool = True
+    geometry_rot_sigma: float = 0.005  # rad, PnP relative pose between consecutive frames
+    geometry_trans_sigma: float = 0.05  # map units
+    bridge_rot_sigma: float = 0.2     # rad, constant-velocity bridge over lost frames (no network)
+    bridge_trans_sigma: float = 2.0
+    reinit_after_failures: int = 3    # consecutive tracking failures before re-initializing
+    batch_lm: bool = True             # a batch Levenberg-Marquardt pass at the end
+    max_new_landmarks: int = 60       # landmarks entering the graph per keyframe
+    max_projections: int = 150        # reprojection factors per keyframe
+    landmark_prior_ratio: float = 1.0  # weak point prior: sigma = ratio x depth in the first keyframe
+
+
+def _dataclass_from(cls, d: dict, where: str):
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise InputError(f"unknown key {unknown[0]!r} in section {where} (known: {', '.join(sorted(names))})", where)
+    kwargs = {}
+    for k, v in d.items():
+        default = getattr(cls(), k) if not isinstance(names[k].default, dataclasses._MISSING_TYPE) or \
+            not isinstance(names[k].default_factory, dataclasses._MISSING_TYPE) else None
+        kwargs[k] = tuple(v) if isinstance(v, list) and isinstance(default, tuple) else v
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise InputError(str(exc), where) from None
+
+
+@dataclass
+class Components:
+    frontend: FrontendConfig
+    init: InitConfig
+    tracker: TrackerConfig
+    graph: GraphConfig
+
+
+# Run-time defaults of the front end where they differ from the library's (keyframes every few
+# metres rather than every frame: the graph's cost grows with the keyframes).
+TRACKER_DEFAULTS = {"keyframe_baseline_ratio": 0.25, "keyframe_min_inliers": 60, "keyframe_max_interval": 8}
+
+
+def components(config: RunConfig, source: str = "config") -> Components:
+    return Components(
+        _dataclass_from(FrontendConfig, config.frontend, f"{source}: frontend"),
+        _dataclass_from(InitConfig, config.init, f"{source}: init"),
+        _dataclass_from(TrackerConfig, {**TRACKER_DEFAULTS, **config.tracker}, f"{source}: tracker"),
+        GraphConfig.from_dict(config.graph, source),
+    )
+
+
+def load_run_config(path: str | Path | None = None) -> RunConfig:
+    """The run config from YAML (unknown keys and wrong types refused), or the defaults."""
+    cfg = RunConfig() if path is None else load_config(path, RunConfig)
+    components(cfg, str(path) if path else "defaults")  # validate every section now
+    return cfg
+
+
+# --------------------------------------------------------------------------- inputs
+def open_sequence(root: str | Path, name: str, config: RunConfig | None = None) -> KittiOdometrySequence:
+    """A KITTI-layout sequence at its native resolution (the front end picks its own size)."""
+    camera = None if config is None else config.camera
+    return KittiOdometrySequence(root, name, camera=camera)
+
+
+def load_predictor(checkpoint: str | Path | None = None):
+    """The networks (the shipped demo model when ``checkpoint`` is None)."""
+    from .nets.inference import NetworkPredictor
+
+    return NetworkPredictor.from_checkpoint(checkpoint)
+
+
+DEMO_SEQUENCE = 9
+DEMO_FRAMES = 200
+
+
+def render_demo_sequence(out: Path, frames: int = DEMO_FRAMES, progress: bool = True) -> tuple[Path, list[str]]:
+    """Render synthetic sequence 09 (held out from the demo model's training) for ``lvo-run --demo``."""
+    from .data.synthetic import sequence_name, write_synthetic_dataset
+
+    write_synthetic_dataset(out, [DEMO_SEQUENCE], frames=frames, height=128, width=416,
+                            texture="normal", lighting="normal", seed=0, progress=progress)
+    return out, [sequence_name(DEMO_SEQUENCE)]
+
+
+# --------------------------------------------------------------------------- results
+@dataclass
+class RunResult:
+    sequence: str
+    raw: Trajectory | None          # chained network poses (None without a network)
+    optimized: Trajectory
+    ground_truth: Trajectory | None
+    stats: dict
+
+
+def peak_memory_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class _RunningMedian:
+    def __init__(self, n: int):
+        self.values: deque = deque(maxlen=n)
+
+    def add(self, v: float) -> None:
+        if np.isfinite(v):
+            self.values.append(float(v))
+
+    def median(self) -> float | None:
+        return float(np.median(self.values)) if self.values else None
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+
+class _DepthCache:
+    """The depth network as the front end's ``depth_fn``, remembering its last outputs by image."""
+
+    def __init__(self, predictor, keep: int = 4):
+        self.predictor = predictor
+        self.cache: deque = deque(maxlen=keep)
+        self.calls = 0
+        self.seconds = 0.0
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        for key, depth in self.cache:
+            if key is image:
+                return depth
+        t0 = time.perf_counter()
+        depth = self.predictor.predict_depth(np.asarray(image, np.float32)[None])[0]
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        self.cache.append((image, depth))
+        return depth
+
+
+def _rotation_deg(T: np.ndarray) -> float:
+    return float(np.degrees(se3.rotation_angle(T)))
+
+
+def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na < 1e-9 or nb < 1e-9:
+        return float("nan")
+    return float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0))))
+
+
+def network_in_domain(seq, predictor, comps: Components, cfg: WeightingConfig, start: int = 0) -> dict:
+    """Compare the pose network with the essential-matrix geometry on the first frame pairs.
+
+    Rotation and translation direction are scale-free, so they can be compared before any map
+    exists.  Returns ``{"in_domain": bool, "rot_deg": median, "dir_deg": median, "pairs": k}``.
+    """
+    from .frontend.features import OrbDetector, match_descriptors, prepare_frame
+
+    n = predictor.n_frames
+    k = min(cfg.domain_check_pairs, len(seq) - n + 1 - start)
+    if cfg.domain_check_pairs <= 0 or k <= 0:
+        return {"in_domain": True, "rot_deg": None, "dir_deg": None, "pairs": 0}
+    det = OrbDetector(comps.frontend)
+    rot, dirs = [], []
+    frames = [seq[start + i] for i in range(k + n - 1)]
+    ffs = [prepare_frame(f, comps.frontend, det) for f in frames]
+    windows = np.stack([np.stack([frames[i + j].image for j in range(n)]) for i in range(k)])
+    preds = predictor.predict_poses_batch(windows)
+    for i in range(k):
+        a, b = ffs[i], ffs[i + 1]
+        pairs = match_descriptors(a.features.descriptors, b.features.descriptors, comps.frontend.ratio,
+                                  comps.frontend.max_hamming, comps.frontend.cross_check)
+        if len(pairs) < 30:
+            continue
+        uva, uvb = a.features.uv[pairs[:, 0]], b.features.uv[pairs[:, 1]]
+        E, mask = essential_ransac(uva, uvb, a.intrinsics.K)
+        if E is None:
+            continue
+        T_geo = recover_pose(E, uva, uvb, a.intrinsics.K, mask)
+        if T_geo is None or not np.all(np.isfinite(T_geo)):
+            continue
+        T_net = preds[i, 0]
+        rot.append(_rotation_deg(se3.invert(T_net) @ T_geo))
+        dirs.append(_angle_between(T_net[:3, 3], T_geo[:3, 3]))
+    if not rot:
+        return {"in_domain": True, "rot_deg": None, "dir_deg": None, "pairs": 0}
+    r, d = float(np.median(rot)), float(np.nanmedian(dirs)) if np.any(np.isfinite(dirs)) else float("nan")
+    ok = r <= cfg.domain_rot_deg and not (np.isfinite(d) and d > cfg.domain_dir_deg)
+    return {"in_domain": bool(ok), "rot_deg": r, "dir_deg": d, "pairs": len(rot)}
+
+
+# --------------------------------------------------------------------------- the pipeline
+def _rescale_init(init, length: float):
+    """An ORB-only (unit-baseline) initialization rescaled so its baseline is ``length``."""
+    T = init.T_ref_cur.copy()
+    n = np.linalg.norm(T[:3, 3])
+    s = float(length) / n if n > 1e-12 and np.isfinite(length) and length > 0 else 1.0
+    T[:3, 3] *= s
+    return dataclasses.replace(init, T_ref_cur=T, points=init.points * s)
+
+
+class Pipeline:
+    """One run over one sequence; :func:`run_sequence` drives it frame by frame."""
+
+    def __init__(self, predictor, config: RunConfig, comps: Components, full: bool):
+        self.cfg = config
+        self.comps = comps
+        self.predictor = predictor
+        self.full = full                      # networks in their domain: depth-aided, depth priors
+        self.use_net = predictor is not None and config.use_network_poses
+        self.depth_fn = _DepthCache(predictor) if full else None
+        self.initializer = Initializer("depth_aided" if full else "orb_only", self.depth_fn, comps.init,
+                                       comps.frontend)
+        self.tracker = Tracker(self.depth_fn, comps.tracker, comps.frontend, self.initializer.detector)
+        self.initialized = False
+        self.graph = KeyframeGraph(comps.graph)
+        self.n_win = predictor.n_frames if predictor is not None else 0
+        self.buffer: deque = deque(maxlen=max(self.n_win, 1))
+        self.raw_adj: dict[int, np.ndarray] = {}
+        self.scale = ScaleTracker(window=30) if self.use_net else None
+        w = config.weighting
+        self.rot_dis, self.trans_dis = _RunningMedian(w.window), _RunningMedian(w.window)
+        self.depth_dis = _RunningMedian(w.window * 10)
+        self.tracked: dict[int, np.ndarray] = {}   # frame -> PnP pose (graph frame)
+        self.keyframes: list[int] = []
+        self.init_frames: list[int] = []
+        self.lost: list[int] = []
+        self.net_failures = 0
+        self.net_seconds = 0.0
+        self.s_map = 1.0                           # depth-prior scale: map unit per network depth unit
+        self.last_pose = np.eye(4)
+        self.first_seen: dict[int, tuple] = {}     # landmark -> (keyframe, uv, network depth) until a 2nd view
+
+    # ------------------------------------------------------------------ weights
+    def net_scale(self) -> float:
+        return 1.0 if self.scale is None else float(self.scale.scale)
+
+    def net_multiplier(self) -> float:
+        w = self.cfg.weighting
+        if not self.full:
+            return w.max_multiplier
+        if len(self.rot_dis) < w.min_samples:
+            return 1.0
+        gc = self.comps.graph
+        m = max(1.0, self.rot_dis.median() / gc.rot_sigma, self.trans_dis.median() / gc.trans_sigma)
+        return float(min(m, w.max_multiplier))
+
+    def depth_sigma(self, d: float) -> float:
+        gc = self.comps.graph
+        base = gc.depth_sigma_a + gc.depth_sigma_b * d * d
+        if len(self.depth_dis) >= self.cfg.weighting.depth_min_samples:
+            base = max(base, 1.5 * self.depth_dis.median() * d)
+        return base
+
+    def _scaled_net(self, T_net: np.ndarray) -> np.ndarray:
+        return se3.make(T_net[:3, :3], T_net[:3, 3] * self.net_scale())
+
+    def pose_of(self, t: int) -> np.ndarray:
+        if t in self.graph._nodes:
+            return self.graph.pose(t)
+        return self.tracked.get(t, self.last_pose)
+
+    # ------------------------------------------------------------------ stages
+    def network_step(self, t: int, frame) -> np.ndarray | None:
+        """Feed the pose network; the window's adjacent poses (n-1, 4, 4) once it is full."""
+        if self.predictor is None:
+            return None
+        self.buffer.append(frame.image)
+        if len(self.buffer) < self.n_win:
+            return None
+        t0 = time.perf_counter()
+        adj = self.predictor.predict_poses(np.stack(self.buffer))
+        self.net_seconds += time.perf_counter() - t0
+        if not np.all(np.isfinite(adj)):
+            self.net_failures += 1
+            return None
+        first = t - self.n_win + 1
+        for k in range(self.n_win - 1):
+            self.raw_adj.setdefault(first + k, adj[k])
+        return adj
+
+    def frontend_step(self, t: int, frame, adj: np.ndarray | None):
+        """Initialize or track.  Returns ``(kind, new_landmarks, observations)`` or None where
+        kind is "init" or "keyframe" or "frame"."""
+        tr = self.tracker
+        if not self.initialized or tr.consecutive_failures >= self.cfg.reinit_after_failures:
+            init = self.initializer.push(frame)
+            if init is None:
+                if self.initialized:
+                    self.lost.append(t)
+                return None
+            T_w_ref = self.pose_of(init.ref_index)
+            if init.scale == "unit_baseline" and self.initialized:
+                init = _rescale_init(init, self._recent_speed() * max(1, init.cur_index - init.ref_index))
+            created = tr.reinitialize(init, T_w_ref)
+            self.initialized = True
+            self.init_frames.append(int(init.frames_used))
+            if self.graph.calibration is None:
+                self.graph.calibration = KeyframeGraph._to_cal(init.intrinsics.K)
+            self.tracked[init.ref_index] = T_w_ref
+            self.tracked[t] = T_w_ref @ init.T_ref_cur
+            self._n_init_matched = len(init)
+            self._init_intrinsics = init.intrinsics
+            self._init_pair = (init.ref_index, init.T_ref_cur)
+            return ("init", created, None)
+        guess = None
+        if adj is not None and tr.pose is not None:
+            guess = tr.pose @ self._scaled_net(adj[-1])
+        res = tr.track(frame, guess)
+        if not res.ok:
+            self.lost.append(t)
+            return None
+        self.tracked[t] = res.T_w_c
+        return ("keyframe" if res.is_keyframe else "frame", res.new_landmarks, res)
+
+    def _recent_speed(self) -> float:
+        ks = sorted(self.tracked)[-6:]
+        d = [np.linalg.norm(self.tracked[b][:3, 3] - self.tracked[a][:3, 3]) / (b - a) for a, b in zip(ks, ks[1:])]
+        return float(np.median(d)) if d else 1.0
+
+    def graph_step(self, t: int, frame, adj: np.ndarray | None, front) -> None:
+        g = self.graph
+        kind = None if front is None else front[0]
+        # node t with its initial guess
+        if t in self.tracked:
+            guess = self.tracked[t]
+        elif adj is not None and (t - 1) in g._nodes:
+            guess = g.pose(t - 1) @ self._scaled_net(adj[-1])
+        else:
+            guess = self.last_pose
+        if not g.add_node(t, guess, prior=(t == 0)):
+            g.add_node(t, self.last_pose, prior=(t == 0))
+        both_tracked = t in self.tracked and (t - 1) in self.tracked and kind != "init"
+        T_geo = se3.relative(self.tracked[t - 1], self.tracked[t]) if both_tracked else None
+        # how well the network agrees with the geometry, and the scale between them
+        if adj is not None and T_geo is not None:
+            if self.scale is not None:
+                self.scale.observe(adj[-1], T_geo)
+            Tn = self._scaled_net(adj[-1])
+            self.rot_dis.add(se3.rotation_angle(se3.invert(Tn) @ T_geo))
+            self.trans_dis.add(np.linalg.norm(Tn[:3, 3] - T_geo[:3, 3]))
+        # the network window: adjacent and composed between factors
+        if adj is not None and self.use_net:
+            ids = list(range(t - self.n_win + 1, t + 1))
+            g.add_window(ids, adj, sigma_scale=self.net_multiplier(), translation_scale=self.net_scale())
+        # geometry between consecutive tracked frames
+        if T_geo is not None:
+            g.add_between(t - 1, t, T_geo, sigmas=np.array([self.cfg.geometry_rot_sigma] * 3 +
+                                                           [self.cfg.geometry_trans_sigma] * 3), source="geometry")
+        elif not self.use_net and t > 0 and (t - 1) in g._nodes and t not in self.tracked:
+            # no network: bridge an untracked frame with constant velocity, loosely
+            g.add_between(t - 1, t, self._velocity(t), sigmas=np.array([self.cfg.bridge_rot_sigma] * 3 +
+                                                                       [self.cfg.bridge_trans_sigma] * 3),
+                          source="bridge")
+        if kind == "init":
+            # the initialization's relative pose: with the first prior it fixes the map's gauge and scale
+            ref, T_ref_cur = self._init_pair
+            if ref in g._nodes and ref != t:
+                g.add_between(ref, t, T_ref_cur, sigmas=np.array([self.cfg.geometry_rot_sigma] * 3 +
+                                                                 [self.cfg.geometry_trans_sigma] * 3),
+                              source="geometry")
+        if kind in ("init", "keyframe"):
+            self._keyframe_factors(t, frame, front)
+        g.update()
+        if g.is_committed(t):
+            self.last_pose = g.pose(t)
+            if kind in ("init", "keyframe"):
+                self.tracker.set_pose(self.last_pose)
+                self.tracked[t] = self.last_pose
+        else:
+            self.last_pose = guess
+
+    def _velocity(self, t: int) -> np.ndarray:
+        if (t - 2) in self.graph._nodes and (t - 1) in self.graph._nodes:
+            return se3.relative(self.graph.pose(t - 2), self.graph.pose(t - 1))
+        return np.eye(4)
+
+    def _keyframe_factors(self, t: int, frame, front) -> None:
+        """Reprojection factors and depth priors of one keyframe.
+
+        A landmark enters the graph once two keyframes have seen it (its first sighting is
+        remembered until then): its world point, both projections, the learned depth prior at
+        its first keyframe (the network's depth at that pixel, ``s_map * d``) and a weak prior
+        on the point (sigma ``landmark_prior_ratio`` x its depth) that keeps nearly degenerate
+        points from making the system indeterminate.  Later keyframes add their projections.
+        At most ``max_new_landmarks`` enter and ``max_projections`` projections are added per
+        keyframe, best-spread first, so iSAM2's work per keyframe stays bounded.
+        """
+        from .frontend.depth import sanitize_depth
+
+        g = self.graph
+        kind, nl, res = front
+        self.keyframes.append(t)
+        cfgw = self.cfg.weighting
+        depth_map = None
+        if self.full and self.cfg.use_depth_priors and self.depth_fn is not None:
+            depth_map = sanitize_depth(self.depth_fn(frame.image))
+        if res is not None:
+            intr, T_w_c = res.intrinsics, res.T_w_c
+            ids, uvs, pts = res.landmark_ids, res.uv, res.points_w
+        else:  # the initialization: the current frame sees every initial landmark
+            intr, T_w_c = self._init_intrinsics, self.tracked[t]
+            ids, uvs, pts = nl.ids, nl.uv, nl.points_w
+        Tc = se3.invert(T_w_c)
+        z_net, ok_net = (sample_depth(depth_map, uvs, intr.width, intr.height) if depth_map is not None
+                         else (np.zeros(len(ids)), np.zeros(len(ids), bool)))
+        order = _spread_order(uvs, intr.width, intr.height)
+        n_proj = n_new = 0
+        for j in order:
+            lid = int(ids[j])
+            if lid in g._landmarks:
+                if n_proj < self.cfg.max_projections and g.add_projection(t, lid, uvs[j]) is not None:
+                    n_proj += 1
+                    if ok_net[j]:
+                        z_map = (Tc[:3, :3] @ pts[j] + Tc[:3, 3])[2]
+                        if z_map > 0:
+                            self.depth_dis.add(abs(np.log(z_map / (z_net[j] * self.s_map))))
+                continue
+            first = self.first_seen.get(lid)
+            if first is None or first[0] == t:
+                continue
+            if n_new >= self.cfg.max_new_landmarks:
+                continue
+            if self._add_landmark(lid, pts[j], [first[:2], (t, uvs[j])], first[2]):
+                n_new += 1
+                n_proj += 1
+            self.first_seen.pop(lid, None)
+        # landmarks created here: remember the first sighting (with the network's depth there)
+        if len(nl):
+            z_new, ok_new = (sample_depth(depth_map, nl.uv, intr.width, intr.height) if depth_map is not None
+                             else (np.zeros(len(nl)), np.zeros(len(nl), bool)))
+            prev = nl.prev_frame if nl.prev_frame in g._nodes else None
+            n_both = self._n_init_matched if kind == "init" else 0
+            for j, lid in enumerate(nl.ids):
+                d = float(z_new[j]) * self.s_map if ok_new[j] else None
+                two_view = prev is not None and prev != t and (j < n_both or nl.source[j] == "triangulated")
+                if two_view and n_new < self.cfg.max_new_landmarks:
+                    if self._add_landmark(int(lid), nl.points_w[j], [(prev, nl.prev_uv[j]), (t, nl.uv[j])], None,
+                                          depth_at=(t, d)):
+                        n_new += 1
+                        continue
+                self.first_seen[int(lid)] = (t, nl.uv[j], d)
+        if kind == "init" and nl.prev_frame in g._nodes and nl.prev_frame not in self.keyframes:
+            self.keyframes.append(nl.prev_frame)
+        # forget first sightings that no later keyframe confirmed
+        if len(self.first_seen) > 20000:
+            old = sorted(self.first_seen.items(), key=lambda kv: kv[1][0])[: len(self.first_seen) - 10000]
+            for lid, _ in old:
+                self.first_seen.pop(lid, None)
+
+    def _add_landmark(self, lid: int, p_w, observations, depth_first, depth_at=None) -> bool:
+        g = self.graph
+        if not g.add_landmark(lid, p_w):
+            return False
+        n_ok = sum(g.add_projection(node, lid, uv) is not None for node, uv in observations)
+        if n_ok == 0:
+            return False
+        if self.full and self.cfg.use_depth_priors:
+            node, d = (observations[0][0], depth_first) if depth_at is None else depth_at
+            if d is not None and d > 0:
+                g.add_depth_prior(node, lid, d, self.depth_sigma(d))
+        T = self.pose_of(observations[0][0])
+        z = (se3.invert(T)[:3, :3] @ np.asarray(p_w) + se3.invert(T)[:3, 3])[2]
+        sigma = max(self.cfg.landmark_prior_ratio * abs(z), 1e-3)
+        g.add_custom_factor(gtsam.PriorFactorPoint3(L(lid), np.asarray(p_w, np.float64),
+                                                    gtsam.noiseModel.Isotropic.Sigma(3, sigma)), source="landmark_prior")
+        return True
+
+
+def _spread_order(uv: np.ndarray, width: int, height: int, cells=(4, 8)) -> np.ndarray:
+    """Indices of ``uv`` ordered so that consecutive picks cover the image grid (round robin)."""
+    if len(uv) == 0:
+        return np.zeros(0, np.int64)
+    r = np.clip((uv[:, 1] / max(height, 1) * cells[0]).astype(int), 0, cells[0] - 1)
+    c = np.clip((uv[:, 0] / max(width, 1) * cells[1]).astype(int), 0, cells[1] - 1)
+    cell = r * cells[1] + c
+    rank = np.zeros(len(uv), np.int64)
+    for k in np.unique(cell):
+        idx = np.flatnonzero(cell == k)
+        rank[idx] = np.arange(len(idx))
+    return np.lexsort((cell, rank))
+
+
+def _chain_raw(raw_adj: dict[int, np.ndarray], n: int) -> np.ndarray | None:
+    if not raw_adj:
+        return None
+    rel = [raw_adj.get(i, np.eye(4)) for i in range(n - 1)]
+    return se3.chain(np.array(rel))
+
+
+def run_sequence(seq, predictor, config: RunConfig | None = None, max_frames: int | None = None,
+                 progress: bool = True) -> RunResult:
+    """Run the pipeline over a sequence (``len``, ``[i] -> Frame``, ``name``, ``times``,
+    ``ground_truth``).  ``predictor`` None: the geometry-only pipeline (ORB initialization,
+    PnP, reprojection factors; no network factors, no depth priors)."""
+    config = config or RunConfig()
+    comps = components(config)
+    n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
+    if n < 2:
+        raise InputError("a sequence needs at least 2 frames", getattr(seq, "dir", "sequence"))
+    if predictor is not None and n < predictor.n_frames:
+        raise InputError(f"the pose network needs {predictor.n_frames} frames, the sequence has {n}",
+                         getattr(seq, "dir", "sequence"))
+    t0 = time.perf_counter()
+    domain = {"in_domain": predictor is not None, "rot_deg": None, "dir_deg": None, "pairs": 0}
+    if predictor is not None:
+        domain = network_in_domain(seq, predictor, comps, config.weighting)
+    full = predictor is not None and domain["in_domain"]
+    pipe = Pipeline(predictor, config, comps, full)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc=f"lvo-run {getattr(seq, 'name', '')}", unit="frame", dynamic_ncols=True)
+    for t in range(n):
+        frame = seq[t]
+        adj = pipe.network_step(t, frame)
+        front = pipe.frontend_step(t, frame, adj)
+        pipe.graph_step(t, frame, adj, front)
+        if bar is not None:
+            bar.update(1)
+            if t % 10 == 0:
+                bar.set_postfix(kf=len(pipe.keyframes), lost=len(pipe.lost))
+    if bar is not None:
+        bar.close()
+    seconds_online = time.perf_counter() - t0
+    g = pipe.graph
+    poses = g.optimize_batch() if config.batch_lm else g.poses()
+    committed = np.array([g.is_committed(i) for i in g.node_ids()])
+    ids = np.array(g.node_ids())
+    times = np.asarray(seq.times[:n], dtype=np.float64)
+    known = ids[committed]
+    if len(known) == 0:
+        est = np.tile(np.eye(4), (n, 1, 1))
+    else:
+        est = se3.interpolate(times[known], poses[committed], times)
+    # first pose is the identity (KITTI convention)
+    est = se3.invert(est[0]) @ est
+    seconds = time.perf_counter() - t0
+    name = str(getattr(seq, "name", "seq"))
+    optimized = Trajectory(est, times, name=f"{name}_optimized")
+    raw_poses = _chain_raw(pipe.raw_adj, n) if predictor is not None else None
+    raw = None if raw_poses is None else Trajectory(raw_poses, times, name=f"{name}_raw")
+    gt = getattr(seq, "ground_truth", None)
+    if gt is not None and len(gt) != n:
+        gt = Trajectory(gt.poses[:n], gt.timestamps[:n] if gt.timestamps is not None else times, name=gt.name)
+    gstats = g.stats()
+    stats = {
+        "mode": "full" if full else ("geometry_only" if predictor is None else "geometry_first"),
+        "frames": n,
+        "seconds": seconds,
+        "fps": n / seconds if seconds > 0 else None,
+        "fps_online": n / seconds_online if seconds_online > 0 else None,
+        "keyframes": len(set(pipe.keyframes)),
+        "frames_lost": len(pipe.lost),
+        "lost_frames": pipe.lost[:200],
+        "frames_interpolated": int((~committed).sum()) + (n - len(ids)),
+        "init_frames": pipe.init_frames,
+        "initializations": len(pipe.init_frames),
+        "network_failures": pipe.net_failures,
+        "network_scale": pipe.net_scale(),
+        "network_sigma_multiplier": pipe.net_multiplier() if predictor is not None else None,
+        "domain_check": domain,
+        "depth_calls": pipe.depth_fn.calls if pipe.depth_fn is not None else 0,
+        "landmarks": gstats.get("landmarks"),
+        "rejected_factors": gstats.get("rejected_total"),
+        "failed_updates": gstats.get("failed_updates", 0),
+        "peak_mb": peak_memory_mb(),
+    }
+    return RunResult(name, raw, optimized, gt, stats)

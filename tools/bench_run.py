@@ -1,0 +1,98 @@
+#!/usr/bin/env python
+"""End-to-end speed, memory and accuracy of ``lvo-run`` against a plain OpenCV monocular VO.
+
+Both run in this process on the same frames, in separate child processes so that peak memory
+is each one's own.  Prints one JSON object::
+
+    {"lvo": {"fps", "peak_mb", "ate_rmse", ...}, "baseline": {"fps", "peak_mb", "ate_rmse", ...},
+     "fps_ratio": lvo_fps / baseline_fps, ...}
+
+ATE is Sim(3)-aligned (evo).  Default data: a synthetic 128x416 sequence rendered here.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q):
+    from lvo import vo
+    from lvo.eval import ate
+
+    cfg = vo.load_run_config()
+    seq = vo.open_sequence(root, sequence, cfg)
+    predictor = None if geometry_only else vo.load_predictor(checkpoint)
+    res = vo.run_sequence(seq, predictor, cfg, max_frames=max_frames, progress=False)
+    out = {"fps": res.stats["fps"], "peak_mb": vo.peak_memory_mb(), "frames": res.stats["frames"],
+           "keyframes": res.stats["keyframes"], "frames_lost": res.stats["frames_lost"],
+           "mode": res.stats["mode"]}
+    if res.ground_truth is not None:
+        out["ate_rmse"] = ate(res.ground_truth, res.optimized, align="sim3")["rmse"]
+        if res.raw is not None:
+            out["raw_ate_rmse"] = ate(res.ground_truth, res.raw, align="sim3")["rmse"]
+    q.put(out)
+
+
+def _baseline(root, sequence, max_frames, q):
+    from lvo.baselines import opencv_mono_vo
+    from lvo.data.kitti import KittiOdometrySequence
+    from lvo.data.trajectory import Trajectory
+    from lvo.eval import ate
+    from lvo.vo import peak_memory_mb
+
+    seq = KittiOdometrySequence(root, sequence)
+    n = len(seq) if max_frames is None else min(len(seq), max_frames)
+    t0 = time.perf_counter()
+    traj, stats = opencv_mono_vo(seq[i] for i in range(n))
+    secs = time.perf_counter() - t0
+    out = {"fps": n / secs, "peak_mb": peak_memory_mb(), "frames": n, "failures": stats["failures"]}
+    if seq.ground_truth is not None:
+        gt = Trajectory(seq.ground_truth.poses[:n], seq.ground_truth.timestamps[:n])
+        out["ate_rmse"] = ate(gt, traj, align="sim3")["rmse"]
+    q.put(out)
+
+
+def _in_child(target, *args):
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=target, args=(*args, q))
+    p.start()
+    out = q.get()
+    p.join()
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--root", help="KITTI-layout root (default: render a synthetic sequence)")
+    ap.add_argument("--sequence", default="09")
+    ap.add_argument("--frames", type=int, default=300, help="frames to render for the default data")
+    ap.add_argument("--max-frames", type=int)
+    ap.add_argument("--checkpoint")
+    ap.add_argument("--geometry-only", action="store_true")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="lvo-bench-run-") as tmp:
+        root = args.root
+        if root is None:
+            from lvo.data.synthetic import write_synthetic_dataset
+
+            root = tmp
+            write_synthetic_dataset(tmp, [int(args.sequence)], frames=args.frames, height=128, width=416,
+                                    texture="normal", lighting="normal", seed=0, progress=False)
+        lvo = _in_child(_lvo, root, args.sequence, args.checkpoint, args.max_frames, args.geometry_only)
+        base = _in_child(_baseline, root, args.sequence, args.max_frames)
+    result = {"lvo": lvo, "baseline": base, "fps_ratio": lvo["fps"] / base["fps"],
+              "data": {"root": args.root or "synthetic", "sequence": args.sequence,
+                       "resolution": "128x416" if args.root is None else "native"}}
+    json.dump(result, sys.stdout, indent=2)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
