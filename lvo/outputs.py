@@ -1,4 +1,5 @@
-"""What ``lvo-run`` leaves on disk: trajectories (KITTI and TUM), report.json/.md and plots.
+"""What ``lvo-run`` leaves on disk: trajectories (KITTI and TUM), report.json/.md, evo result
+archives (``<name>_ape.zip``, readable by ``evo_res``) and plots.
 
 Everything is computed first and written afterwards, each file atomically, so a failure never
 leaves a half-written file behind.
@@ -8,12 +9,19 @@ from __future__ import annotations
 from pathlib import Path
 
 from .data.trajectory import Trajectory, read_kitti, write_kitti, write_tum
+from .errors import InputError
 from .eval import report as rep
 
 
-def trajectory_files(out: Path, name: str, traj: Trajectory) -> None:
-    write_kitti(out / f"{name}.txt", traj)
-    write_tum(out / f"{name}.tum", traj)
+def read_comparison(path: Path, like: Trajectory) -> Trajectory:
+    """A reference trajectory (KITTI format, one pose per frame) given with ``--compare``."""
+    traj = read_kitti(path)
+    if len(traj) != len(like):
+        raise InputError(f"{len(traj)} poses, but the run has {len(like)} frames (KITTI files need one pose "
+                         "per frame)", path)
+    traj.timestamps = like.timestamps.copy()
+    traj.name = Path(path).stem
+    return traj
 
 
 def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]) -> str:
@@ -21,6 +29,7 @@ def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]
     out = Path(out)
     figures: dict[str, dict] = {}
     run_info: dict[str, dict] = {}
+    evaluations: dict[str, object] = {}
     plots = []
     for res in results:
         seq = res.sequence
@@ -29,23 +38,26 @@ def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]
             estimates[f"{seq}_raw"] = res.raw
         estimates[f"{seq}_optimized"] = res.optimized
         for path in compare.get(seq, []):
-            ref_traj = read_kitti(path, res.optimized.timestamps if
-                                  len(res.optimized) == sum(1 for _ in open(path) if _.strip()) else None)
-            estimates[Path(path).stem] = ref_traj
+            estimates[f"{seq}_{Path(path).stem}"] = read_comparison(path, res.optimized)
+        figures[seq] = {}
         if res.ground_truth is not None:
-            figures[seq] = rep.evaluate(res.ground_truth, estimates, fmt="kitti", align="sim3")
-        else:
-            figures[seq] = {}
+            evs = rep.evaluate_all(res.ground_truth, estimates, fmt="kitti", align="sim3")
+            figures[seq] = {name: ev.figures for name, ev in evs.items()}
+            evaluations.update(evs)
         run_info[seq] = res.stats
         plots.append((seq, res.ground_truth, estimates))
     out.mkdir(parents=True, exist_ok=True)
     for res in results:
         if res.raw is not None:
-            trajectory_files(out, f"{res.sequence}_raw", res.raw)
-        trajectory_files(out, f"{res.sequence}_optimized", res.optimized)
+            write_kitti(out / f"{res.sequence}_raw.txt", res.raw)
+            write_tum(out / f"{res.sequence}_raw.tum", res.raw)
+        write_kitti(out / f"{res.sequence}_optimized.txt", res.optimized)
+        write_tum(out / f"{res.sequence}_optimized.tum", res.optimized)
     for seq, gt, estimates in plots:
         rep.plot_top_view(out / f"{seq}_top_view.png", gt, estimates)
         if gt is not None:
             rep.plot_error_over_distance(out / f"{seq}_error_over_distance.png", gt, estimates)
+    if evaluations:
+        rep.save_ape_results(out, evaluations)
     rep.write_report(out, figures, run_info)
     return rep.console_table(figures, run_info)
