@@ -98,7 +98,7 @@ class RunConfig:
     bridge_rot_sigma: float = 0.2     # rad, constant-velocity bridge over lost frames (no network)
     bridge_trans_sigma: float = 2.0
     reinit_after_failures: int = 3    # consecutive tracking failures before re-initializing
-    batch_lm: bool = True             # a batch Levenberg-Marquardt pass at the end
+    batch_lm: bool = False            # a batch Levenberg-Marquardt pass at the end (--batch-lm)
     max_new_landmarks: int = 60       # landmarks entering the graph per keyframe
     max_projections: int = 150        # reprojection factors per keyframe
     landmark_prior_ratio: float = 1.0  # weak point prior: sigma = ratio x depth in the first keyframe
@@ -130,12 +130,14 @@ class Components:
 
 # Run-time defaults of the front end where they differ from the library's (keyframes every few
 # metres rather than every frame: the graph's cost grows with the keyframes).
-TRACKER_DEFAULTS = {"keyframe_baseline_ratio": 0.25, "keyframe_min_inliers": 60, "keyframe_max_interval": 8}
+TRACKER_DEFAULTS = {"keyframe_baseline_ratio": 0.25, "keyframe_min_inliers": 60, "keyframe_max_interval": 8,
+                    "max_landmarks": 2000}
+FRONTEND_DEFAULTS = {"n_features": 1000}
 
 
 def components(config: RunConfig, source: str = "config") -> Components:
     return Components(
-        _dataclass_from(FrontendConfig, config.frontend, f"{source}: frontend"),
+        _dataclass_from(FrontendConfig, {**FRONTEND_DEFAULTS, **config.frontend}, f"{source}: frontend"),
         _dataclass_from(InitConfig, config.init, f"{source}: init"),
         _dataclass_from(TrackerConfig, {**TRACKER_DEFAULTS, **config.tracker}, f"{source}: tracker"),
         GraphConfig.from_dict(config.graph, source),

@@ -137,3 +137,14 @@ def test_run_config_refuses_unknown_keys(tmp_path):
     p.write_text("max_projections: many\n")
     with pytest.raises(InputError, match="max_projections"):
         vo.load_run_config(p)
+
+
+def test_shipped_run_config_is_the_default():
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "run_default.yaml"
+    shipped, builtin = vo.load_run_config(path), vo.load_run_config()
+    assert vo.components(shipped) == vo.components(builtin)
+    for f in ("batch_lm", "use_network_poses", "use_depth_priors", "geometry_rot_sigma", "max_new_landmarks",
+              "max_projections", "landmark_prior_ratio", "reinit_after_failures", "weighting"):
+        assert getattr(shipped, f) == getattr(builtin, f), f

@@ -26,6 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--geometry-only", action="store_true", help="no network priors: ORB geometry alone")
     p.add_argument("--demo", action="store_true",
                    help="render a short synthetic sequence and run it with the shipped demo model")
+    p.add_argument("--batch-lm", action="store_true",
+                   help="finish with a batch Levenberg-Marquardt pass over the whole graph")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -55,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_frames is not None and args.max_frames < 2:
         raise InputError("must be at least 2", "--max-frames")
     config = vo.load_run_config(args.config)
+    if args.batch_lm:
+        config.batch_lm = True
     if args.demo:
         if args.root or args.sequence:
             raise InputError("--demo takes no --root/--sequence", "--demo")
