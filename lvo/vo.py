@@ -37,8 +37,8 @@ inflates the depth-prior sigmas likewise.  Out of the networks' domain (real ima
 synthetic-trained model) the multipliers grow, and the geometry dominates.  A domain check
 at the start (the networks' rotations against the essential-matrix rotations of the first
 frame pairs) switches to geometry-first mode (ORB-only initialization, triangulated
-landmarks, no depth priors, network factors only bridging lost frames) when the network is
-far off.
+landmarks, no depth priors, no network factors: the raw network trajectory is still
+reported) when the network is far off.
 """
 from __future__ import annotations
 
@@ -298,7 +298,8 @@ class Pipeline:
         self.comps = comps
         self.predictor = predictor
         self.full = full                      # networks in their domain: depth-aided, depth priors
-        self.use_net = predictor is not None and config.use_network_poses
+        # out of domain (geometry first) the network's poses give no factors at all
+        self.use_net = predictor is not None and config.use_network_poses and full
         self.depth_fn = _DepthCache(predictor) if full else None
         self.initializer = Initializer("depth_aided" if full else "orb_only", self.depth_fn, comps.init,
                                        comps.frontend)
@@ -395,7 +396,7 @@ class Pipeline:
             self._init_pair = (init.ref_index, init.T_ref_cur)
             return ("init", created, None)
         guess = None
-        if adj is not None and tr.pose is not None:
+        if adj is not None and tr.pose is not None and self.full:
             guess = tr.pose @ self._scaled_net(adj[-1])
         res = tr.track(frame, guess)
         if not res.ok:
@@ -415,7 +416,7 @@ class Pipeline:
         # node t with its initial guess
         if t in self.tracked:
             guess = self.tracked[t]
-        elif adj is not None and (t - 1) in g._nodes:
+        elif adj is not None and (t - 1) in g._nodes and self.full:
             guess = g.pose(t - 1) @ self._scaled_net(adj[-1])
         else:
             guess = self.last_pose
