@@ -33,3 +33,5 @@ weighting:
   domain_check_pairs: 6
   domain_rot_deg: 2.0
   domain_dir_deg: 30.0
+  domain_depth_inlier_fraction: 0.7
+  depth_check_gap: 2

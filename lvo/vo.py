@@ -49,6 +49,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L
@@ -79,6 +80,8 @@ class WeightingConfig:
     domain_check_pairs: int = 6      # frame pairs compared at the start (0 = no check)
     domain_rot_deg: float = 2.0      # median rotation disagreement that marks "out of domain"
     domain_dir_deg: float = 30.0     # median translation-direction disagreement, likewise
+    domain_depth_inlier_fraction: float = 0.7  # PnP-consistent fraction of depth-seeded matches, at least
+    depth_check_gap: int = 2         # frames between the two views of the depth check
 
 
 @dataclass
@@ -102,6 +105,9 @@ class RunConfig:
     max_new_landmarks: int = 60       # landmarks entering the graph per keyframe
     max_projections: int = 150        # reprojection factors per keyframe
     landmark_prior_ratio: float = 1.0  # weak point prior: sigma = ratio x depth in the first keyframe
+    nominal_depth: float = 15.0       # m: the median landmark depth of a street scene.  Monocular maps
+                                      # have no metric unit: translation sigmas (given in metres) are
+                                      # scaled by median initial landmark depth / nominal_depth
 
 
 def _dataclass_from(cls, d: dict, where: str):
@@ -240,44 +246,91 @@ def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def network_in_domain(seq, predictor, comps: Components, cfg: WeightingConfig, start: int = 0) -> dict:
-    """Compare the pose network with the essential-matrix geometry on the first frame pairs.
+    """Compare the networks with two-view geometry on the first frames, before any map exists.
 
-    Rotation and translation direction are scale-free, so they can be compared before any map
-    exists.  Returns ``{"in_domain": bool, "rot_deg": median, "dir_deg": median, "pairs": k}``.
+    Poses: the pose network's rotation and translation direction (both scale-free) against the
+    essential-matrix pose of each of the first frame pairs.  Depth: the features of a frame,
+    back-projected with the predicted depth, localize the frame ``depth_check_gap`` later by
+    PnP RANSAC (2 px); the median fraction of consistent matches measures how distorted the
+    predicted depth is, whatever its scale (about 0.85 with true depth on the synthetic world).
+    Returns ``{"in_domain", "rot_deg", "dir_deg", "depth_inlier_fraction", "pairs"}``.
     """
+    from .frontend.depth import sanitize_depth
     from .frontend.features import OrbDetector, match_descriptors, prepare_frame
+    from .geometry.camera import backproject_points
 
     n = predictor.n_frames
+    gap = cfg.depth_check_gap
     k = min(cfg.domain_check_pairs, len(seq) - n + 1 - start)
+    out = {"in_domain": True, "rot_deg": None, "dir_deg": None, "depth_inlier_fraction": None, "pairs": 0}
     if cfg.domain_check_pairs <= 0 or k <= 0:
-        return {"in_domain": True, "rot_deg": None, "dir_deg": None, "pairs": 0}
+        return out
     det = OrbDetector(comps.frontend)
-    rot, dirs = [], []
-    frames = [seq[start + i] for i in range(k + n - 1)]
+    count = min(len(seq) - start, max(k + n - 1, 3 * gap + 1))
+    frames = [seq[start + i] for i in range(count)]
     ffs = [prepare_frame(f, comps.frontend, det) for f in frames]
     windows = np.stack([np.stack([frames[i + j].image for j in range(n)]) for i in range(k)])
     preds = predictor.predict_poses_batch(windows)
-    for i in range(k):
-        a, b = ffs[i], ffs[i + 1]
-        pairs = match_descriptors(a.features.descriptors, b.features.descriptors, comps.frontend.ratio,
-                                  comps.frontend.max_hamming, comps.frontend.cross_check)
+
+    def two_view(a, b):
+        fc = comps.frontend
+        pairs = match_descriptors(a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming,
+                                  fc.cross_check)
         if len(pairs) < 30:
-            continue
+            return None
         uva, uvb = a.features.uv[pairs[:, 0]], b.features.uv[pairs[:, 1]]
         E, mask = essential_ransac(uva, uvb, a.intrinsics.K)
         if E is None:
+            return None
+        T = recover_pose(E, uva, uvb, a.intrinsics.K, mask)
+        if T is None or not np.all(np.isfinite(T)):
+            return None
+        return T, uva[mask], uvb[mask]
+
+    rot, dirs = [], []
+    for i in range(k):
+        res = two_view(ffs[i], ffs[i + 1])
+        if res is None:
             continue
-        T_geo = recover_pose(E, uva, uvb, a.intrinsics.K, mask)
-        if T_geo is None or not np.all(np.isfinite(T_geo)):
-            continue
-        T_net = preds[i, 0]
+        T_geo, T_net = res[0], preds[i, 0]
         rot.append(_rotation_deg(se3.invert(T_net) @ T_geo))
         dirs.append(_angle_between(T_net[:3, 3], T_geo[:3, 3]))
-    if not rot:
-        return {"in_domain": True, "rot_deg": None, "dir_deg": None, "pairs": 0}
-    r, d = float(np.median(rot)), float(np.nanmedian(dirs)) if np.any(np.isfinite(dirs)) else float("nan")
-    ok = r <= cfg.domain_rot_deg and not (np.isfinite(d) and d > cfg.domain_dir_deg)
-    return {"in_domain": bool(ok), "rot_deg": r, "dir_deg": d, "pairs": len(rot)}
+    if rot:
+        out["rot_deg"] = float(np.median(rot))
+        d = np.asarray(dirs, float)
+        out["dir_deg"] = float(np.nanmedian(d)) if np.any(np.isfinite(d)) else None
+        out["pairs"] = len(rot)
+    # depth: back-project frame i's features with the predicted depth and localize frame i+gap
+    # against them (PnP RANSAC); distorted depth leaves few consistent matches, whatever its scale
+    fractions = []
+    for i in range(0, len(ffs) - gap, max(1, gap)):
+        fa, fb = ffs[i], ffs[i + gap]
+        fc = comps.frontend
+        pairs = match_descriptors(fa.features.descriptors, fb.features.descriptors, fc.ratio, fc.max_hamming,
+                                  fc.cross_check)
+        if len(pairs) < 30:
+            continue
+        uva, uvb = fa.features.uv[pairs[:, 0]], fb.features.uv[pairs[:, 1]]
+        E, mask = essential_ransac(uva, uvb, fa.intrinsics.K)
+        if E is None or mask.sum() < 30:
+            continue
+        uva, uvb = uva[mask], uvb[mask]
+        depth = sanitize_depth(predictor.predict_depth(frames[i].image[None])[0])
+        z, ok = sample_depth(depth, uva, fa.intrinsics.width, fa.intrinsics.height)
+        if ok.sum() < 20:
+            continue
+        pts = backproject_points(uva[ok], z[ok], fa.intrinsics.K)
+        found, _, _, inl = cv2.solvePnPRansac(pts, uvb[ok], fa.intrinsics.K, None, reprojectionError=2.0,
+                                              iterationsCount=200, flags=cv2.SOLVEPNP_EPNP)
+        fractions.append(0.0 if not found or inl is None else len(inl) / float(ok.sum()))
+    if fractions:
+        out["depth_inlier_fraction"] = float(np.median(fractions))
+    bad_rot = out["rot_deg"] is not None and out["rot_deg"] > cfg.domain_rot_deg
+    bad_dir = out["dir_deg"] is not None and out["dir_deg"] > cfg.domain_dir_deg
+    frac = out.get("depth_inlier_fraction")
+    bad_depth = frac is not None and frac < cfg.domain_depth_inlier_fraction
+    out["in_domain"] = not (bad_rot or bad_dir or bad_depth)
+    return out
 
 
 # --------------------------------------------------------------------------- the pipeline
@@ -322,6 +375,7 @@ class Pipeline:
         self.s_map = 1.0                           # depth-prior scale: map unit per network depth unit
         self.last_pose = np.eye(4)
         self.first_seen: dict[int, tuple] = {}     # landmark -> (keyframe, uv, network depth) until a 2nd view
+        self.unit = 1.0                            # map units per metre (set at the first initialization)
 
     # ------------------------------------------------------------------ weights
     def net_scale(self) -> float:
@@ -334,15 +388,19 @@ class Pipeline:
         if len(self.rot_dis) < w.min_samples:
             return 1.0
         gc = self.comps.graph
-        m = max(1.0, self.rot_dis.median() / gc.rot_sigma, self.trans_dis.median() / gc.trans_sigma)
+        m = max(1.0, self.rot_dis.median() / gc.rot_sigma, self.trans_dis.median() / (gc.trans_sigma * self.unit))
         return float(min(m, w.max_multiplier))
 
     def depth_sigma(self, d: float) -> float:
         gc = self.comps.graph
-        base = gc.depth_sigma_a + gc.depth_sigma_b * d * d
+        base = gc.depth_sigma_a * self.unit + gc.depth_sigma_b * d * d / self.unit
         if len(self.depth_dis) >= self.cfg.weighting.depth_min_samples:
             base = max(base, 1.5 * self.depth_dis.median() * d)
         return base
+
+    def _sigmas(self, rot: float, trans: float) -> np.ndarray:
+        """gtsam-order sigmas with the translation part in map units (metres x ``unit``)."""
+        return np.array([rot] * 3 + [trans * self.unit] * 3)
 
     def _scaled_net(self, T_net: np.ndarray) -> np.ndarray:
         return se3.make(T_net[:3, :3], T_net[:3, 3] * self.net_scale())
@@ -384,6 +442,11 @@ class Pipeline:
             T_w_ref = self.pose_of(init.ref_index)
             if init.scale == "unit_baseline" and self.initialized:
                 init = _rescale_init(init, self._recent_speed() * max(1, init.cur_index - init.ref_index))
+            if not self.initialized:
+                z = init.points[:, 2]
+                z = z[np.isfinite(z) & (z > 0)]
+                if len(z):
+                    self.unit = float(np.median(z)) / self.cfg.nominal_depth
             created = tr.reinitialize(init, T_w_ref)
             self.initialized = True
             self.init_frames.append(int(init.frames_used))
@@ -434,22 +497,24 @@ class Pipeline:
         # the network window: adjacent and composed between factors
         if adj is not None and self.use_net:
             ids = list(range(t - self.n_win + 1, t + 1))
-            g.add_window(ids, adj, sigma_scale=self.net_multiplier(), translation_scale=self.net_scale())
+            gc = self.comps.graph
+            g.add_window(ids, adj, sigmas=self._sigmas(gc.rot_sigma, gc.trans_sigma),
+                         sigma_scale=self.net_multiplier(), translation_scale=self.net_scale())
         # geometry between consecutive tracked frames
         if T_geo is not None:
-            g.add_between(t - 1, t, T_geo, sigmas=np.array([self.cfg.geometry_rot_sigma] * 3 +
-                                                           [self.cfg.geometry_trans_sigma] * 3), source="geometry")
+            g.add_between(t - 1, t, T_geo, sigmas=self._sigmas(self.cfg.geometry_rot_sigma,
+                                                               self.cfg.geometry_trans_sigma), source="geometry")
         elif not self.use_net and t > 0 and (t - 1) in g._nodes and t not in self.tracked:
             # no network: bridge an untracked frame with constant velocity, loosely
-            g.add_between(t - 1, t, self._velocity(t), sigmas=np.array([self.cfg.bridge_rot_sigma] * 3 +
-                                                                       [self.cfg.bridge_trans_sigma] * 3),
+            g.add_between(t - 1, t, self._velocity(t), sigmas=self._sigmas(self.cfg.bridge_rot_sigma,
+                                                                           self.cfg.bridge_trans_sigma),
                           source="bridge")
         if kind == "init":
             # the initialization's relative pose: with the first prior it fixes the map's gauge and scale
             ref, T_ref_cur = self._init_pair
             if ref in g._nodes and ref != t:
-                g.add_between(ref, t, T_ref_cur, sigmas=np.array([self.cfg.geometry_rot_sigma] * 3 +
-                                                                 [self.cfg.geometry_trans_sigma] * 3),
+                g.add_between(ref, t, T_ref_cur, sigmas=self._sigmas(self.cfg.geometry_rot_sigma,
+                                                                     self.cfg.geometry_trans_sigma),
                               source="geometry")
         if kind in ("init", "keyframe"):
             self._keyframe_factors(t, frame, front)
