@@ -5,8 +5,12 @@ camera: null               # KITTI camera: 2 (colour), 0 (gray); null = 2 if pre
 use_network_poses: true    # pose-network windows as between factors
 use_depth_priors: true     # learned depth priors on landmarks
 batch_lm: false            # a batch Levenberg-Marquardt pass over the whole graph at the end
-geometry_rot_sigma: 0.005  # rad: PnP relative pose between consecutive tracked frames
-geometry_trans_sigma: 0.05 # map units
+geometry_rot_sigma: 0.01   # rad: PnP relative pose between consecutive tracked frames
+geometry_trans_sigma: 0.05 # m (scaled to map units): geometry alone
+geometry_trans_sigma_fused: 1.0  # m: beside the networks (the PnP translation carries the map's drifting scale)
+feedback_landmarks: true   # optimized landmarks go back into the tracker's map
+network_scale_frames: 0    # >0: rescale network translations by |t_PnP|/|t_net| measured over N frames
+nominal_depth: 15.0        # m: median landmark depth of a street scene (map unit = median depth / this)
 max_new_landmarks: 60      # landmarks entering the graph per keyframe
 max_projections: 150       # reprojection factors per keyframe
 landmark_prior_ratio: 1.0  # weak prior on each landmark: sigma = ratio x its depth
@@ -26,7 +30,7 @@ graph:
   kernel: cauchy           # robust kernel of the network factors: cauchy, huber, tukey, gemanmcclure, none
   pixel_sigma: 1.0
   depth_sigma_a: 0.05      # depth prior sigma = a + b d^2 (inflated where the network disagrees)
-  depth_sigma_b: 0.01
+  depth_sigma_b: 0.003
   factorization: QR        # iSAM2; Cholesky fails on long chains
 weighting:
   window: 30

@@ -20,13 +20,17 @@ One pass over a sequence (:func:`run_sequence`):
    Frames that no factor reaches (lost before any initialization, say) are interpolated.
 
 **One scale.** The map's unit is the depth network's: the depth-aided initializer seeds the
-first landmarks with the predicted depth (the tracker keeps later depth-seeded landmarks in
-that unit), and the depth priors measure ``z = s_map * d_net`` with the map scale ``s_map``
-fixed at initialization (1 for a depth-aided initialization).  The pose network is trained
-jointly with the depth network, so its translations share that unit up to the error of the
-networks; the residual ratio is estimated robustly from the tracked geometry
-(:class:`lvo.graph.scale.ScaleTracker`: median of ``|t_geometry| / |t_network|`` over recent
-frames) and multiplies every network translation before it enters the graph.
+first landmarks with the predicted depth, and the depth priors measure ``z = s_map * d_net``
+with the map scale ``s_map`` fixed at initialization (1 for a depth-aided initialization), so
+every keyframe pulls the map back to the depth network's unit and the tracker's scale drift is
+corrected (optimized landmarks are fed back into the tracker's map).  The pose network is
+trained jointly with the depth network through the photometric loss, so its translations are
+in the same unit: by default they enter the graph as predicted.  For networks trained apart,
+``network_scale_frames: N`` measures the ratio ``|t_PnP| / |t_network|`` over the first N
+tracked frames after initialization (:class:`lvo.graph.scale.ScaleTracker`, a robust median),
+freezes it and multiplies every network translation by it.  The measured ratio over the run is
+reported either way (``network_scale_measured``).  On the synthetic 09/10 with the demo model,
+applying an early estimate (0.95 and 0.79) tripled the ATE against trusting the joint unit.
 
 **Weighting by agreement.** The network priors are weighted by how well they agree with the
 feature geometry: the running median disagreement between the network's ``T_t-1->t`` and the
@@ -96,8 +100,14 @@ class RunConfig:
     camera: int | None = None         # KITTI camera (2 colour, 0 gray; None: 2, else 0)
     use_network_poses: bool = True
     use_depth_priors: bool = True
-    geometry_rot_sigma: float = 0.005  # rad, PnP relative pose between consecutive frames
-    geometry_trans_sigma: float = 0.05  # map units
+    geometry_rot_sigma: float = 0.01  # rad, PnP relative pose between consecutive frames
+    geometry_trans_sigma: float = 0.05  # m (scaled to map units), geometry alone
+    geometry_trans_sigma_fused: float = 1.0  # m, beside the networks: the PnP translation carries
+                                      # the map's drifting scale, the depth priors and the network fix it
+    feedback_landmarks: bool = True   # optimized landmarks go back into the tracker's map
+    network_scale_frames: int = 0     # frames after the first initialization over which the ratio
+                                      # |t_PnP| / |t_net| ties the pose network's unit to the depth
+                                      # network's (the map's); then frozen (0: trust the joint training)
     bridge_rot_sigma: float = 0.2     # rad, constant-velocity bridge over lost frames (no network)
     bridge_trans_sigma: float = 2.0
     reinit_after_failures: int = 3    # consecutive tracking failures before re-initializing
@@ -139,6 +149,7 @@ class Components:
 TRACKER_DEFAULTS = {"keyframe_baseline_ratio": 0.25, "keyframe_min_inliers": 60, "keyframe_max_interval": 8,
                     "max_landmarks": 2000}
 FRONTEND_DEFAULTS = {"n_features": 1000}
+GRAPH_DEFAULTS = {"depth_sigma_b": 0.003}
 
 
 def components(config: RunConfig, source: str = "config") -> Components:
@@ -146,7 +157,7 @@ def components(config: RunConfig, source: str = "config") -> Components:
         _dataclass_from(FrontendConfig, {**FRONTEND_DEFAULTS, **config.frontend}, f"{source}: frontend"),
         _dataclass_from(InitConfig, config.init, f"{source}: init"),
         _dataclass_from(TrackerConfig, {**TRACKER_DEFAULTS, **config.tracker}, f"{source}: tracker"),
-        GraphConfig.from_dict(config.graph, source),
+        GraphConfig.from_dict({**GRAPH_DEFAULTS, **config.graph}, source),
     )
 
 
@@ -367,7 +378,9 @@ class Pipeline:
         self.n_win = predictor.n_frames if predictor is not None else 0
         self.buffer: deque = deque(maxlen=max(self.n_win, 1))
         self.raw_adj: dict[int, np.ndarray] = {}
-        self.scale = ScaleTracker(window=30) if self.use_net else None
+        self.scale_measured = ScaleTracker(window=50) if self.use_net else None
+        n_scale = config.network_scale_frames
+        self.scale = ScaleTracker(window=n_scale, min_pairs=min(3, n_scale)) if self.use_net and n_scale > 0 else None
         w = config.weighting
         self.rot_dis, self.trans_dis = _RunningMedian(w.window), _RunningMedian(w.window)
         self.depth_dis = _RunningMedian(w.window * 10)
@@ -494,8 +507,10 @@ class Pipeline:
         T_geo = se3.relative(self.tracked[t - 1], self.tracked[t]) if both_tracked else None
         # how well the network agrees with the geometry, and the scale between them
         if adj is not None and T_geo is not None:
-            if self.scale is not None:
+            if self.scale is not None and len(self.scale) < self.cfg.network_scale_frames:
                 self.scale.observe(adj[-1], T_geo)
+            if self.scale_measured is not None:
+                self.scale_measured.observe(adj[-1], T_geo)
             Tn = self._scaled_net(adj[-1])
             self.rot_dis.add(se3.rotation_angle(se3.invert(Tn) @ T_geo))
             self.trans_dis.add(np.linalg.norm(Tn[:3, 3] - T_geo[:3, 3]))
@@ -507,8 +522,9 @@ class Pipeline:
                          sigma_scale=self.net_multiplier(), translation_scale=self.net_scale())
         # geometry between consecutive tracked frames
         if T_geo is not None:
-            g.add_between(t - 1, t, T_geo, sigmas=self._sigmas(self.cfg.geometry_rot_sigma,
-                                                               self.cfg.geometry_trans_sigma), source="geometry")
+            trans = self.cfg.geometry_trans_sigma if not self.use_net else self.cfg.geometry_trans_sigma_fused
+            g.add_between(t - 1, t, T_geo, sigmas=self._sigmas(self.cfg.geometry_rot_sigma, trans),
+                          source="geometry")
         elif not self.use_net and t > 0 and (t - 1) in g._nodes and t not in self.tracked:
             # no network: bridge an untracked frame with constant velocity, loosely
             g.add_between(t - 1, t, self._velocity(t), sigmas=self._sigmas(self.cfg.bridge_rot_sigma,
@@ -527,8 +543,14 @@ class Pipeline:
         if g.is_committed(t):
             self.last_pose = g.pose(t)
             if kind in ("init", "keyframe"):
+                # local mapping: the tracker continues from the optimized pose and landmarks
                 self.tracker.set_pose(self.last_pose)
                 self.tracked[t] = self.last_pose
+                if self.cfg.feedback_landmarks:
+                    seen = front[2].landmark_ids if front[2] is not None else front[1].ids
+                    ids, pts = g.landmark_estimates(seen)
+                    if len(ids):
+                        self.tracker.update_landmarks(ids, pts)
         else:
             self.last_pose = guess
 
@@ -721,6 +743,8 @@ def run_sequence(seq, predictor, config: RunConfig | None = None, max_frames: in
         "initializations": len(pipe.init_frames),
         "network_failures": pipe.net_failures,
         "network_scale": pipe.net_scale(),
+        "network_scale_measured": None if pipe.scale_measured is None or len(pipe.scale_measured) < 3
+        else float(pipe.scale_measured.scale),
         "network_sigma_multiplier": pipe.net_multiplier() if predictor is not None else None,
         "domain_check": domain,
         "depth_calls": pipe.depth_fn.calls if pipe.depth_fn is not None else 0,

@@ -59,11 +59,13 @@ def test_full_pipeline_beats_raw_network_and_geometry(full_run, geometry_run):
 
 
 def test_network_and_depth_scales_are_tied(seq):
-    """Depth at half the metric scale and pose translations at twice that: the pipeline measures
-    the pose network's translation against the depth-scaled geometry and rescales it."""
+    """Depth at half the metric scale and pose translations at twice that (networks trained
+    apart): with ``network_scale_frames`` the pipeline measures the pose network's translation
+    against the depth-scaled geometry and rescales it."""
     pred = OraclePredictor(seq, depth_scale=0.5, bias=2.0, trans_noise=0.01, rot_noise=0.002, seed=2)
-    res = vo.run_sequence(seq, pred, vo.RunConfig(), max_frames=40, progress=False)
+    res = vo.run_sequence(seq, pred, vo.RunConfig(network_scale_frames=20), max_frames=40, progress=False)
     assert res.stats["network_scale"] == pytest.approx(0.5, rel=0.05)
+    assert res.stats["network_scale_measured"] == pytest.approx(0.5, rel=0.05)
     # the optimized trajectory is in the map's (depth) unit: half of metric
     gt_len = res.ground_truth.path_lengths()[-1]
     assert res.optimized.path_lengths()[-1] == pytest.approx(0.5 * gt_len, rel=0.05)
@@ -145,6 +147,7 @@ def test_shipped_run_config_is_the_default():
     path = Path(__file__).resolve().parents[1] / "configs" / "run_default.yaml"
     shipped, builtin = vo.load_run_config(path), vo.load_run_config()
     assert vo.components(shipped) == vo.components(builtin)
-    for f in ("batch_lm", "use_network_poses", "use_depth_priors", "geometry_rot_sigma", "max_new_landmarks",
+    for f in ("batch_lm", "use_network_poses", "use_depth_priors", "geometry_rot_sigma", "geometry_trans_sigma",
+              "geometry_trans_sigma_fused", "feedback_landmarks", "network_scale_frames", "nominal_depth", "max_new_landmarks",
               "max_projections", "landmark_prior_ratio", "reinit_after_failures", "weighting"):
         assert getattr(shipped, f) == getattr(builtin, f), f

@@ -878,6 +878,23 @@ class KeyframeGraph:
     def is_committed(self, node_id: int) -> bool:
         return self._nodes.get(int(node_id)) in self._committed
 
+    def landmark_estimates(self, landmark_ids) -> tuple[np.ndarray, np.ndarray]:
+        """Current iSAM2 estimates of the given landmarks that are in iSAM2 (cheap per landmark):
+        ``(ids (K,), points (K, 3))``; unknown, uncommitted or unreadable ones are left out."""
+        ids, pts = [], []
+        for lid in np.asarray(landmark_ids, dtype=np.int64).ravel():
+            k = self._landmarks.get(int(lid))
+            if k is None or k not in self._committed:
+                continue
+            try:
+                p = np.asarray(self._isam.calculateEstimatePoint3(k), dtype=np.float64)
+            except RuntimeError:
+                continue
+            if np.all(np.isfinite(p)):
+                ids.append(int(lid))
+                pts.append(p)
+        return np.array(ids, dtype=np.int64), np.array(pts, dtype=np.float64).reshape(-1, 3)
+
     def pose(self, node_id: int) -> np.ndarray:
         """Current iSAM2 estimate of T_w (4x4) of one node (cheap), the initial guess if uncommitted."""
         k = self._nodes[int(node_id)]
