@@ -112,6 +112,9 @@ class RunConfig:
     bridge_trans_sigma: float = 2.0
     reinit_after_failures: int = 3    # consecutive tracking failures before re-initializing
     batch_lm: bool = False            # a batch Levenberg-Marquardt pass at the end (--batch-lm)
+    segment_frames: int = 400         # the graph is closed every N frames and a new one continues from
+                                      # its last poses (held by priors): memory and iSAM2 time stay
+                                      # bounded on long sequences (0: one graph for the whole run)
     max_new_landmarks: int = 60       # landmarks entering the graph per keyframe
     max_projections: int = 150        # reprojection factors per keyframe
     landmark_prior_ratio: float = 1.0  # weak point prior: sigma = ratio x depth in the first keyframe
@@ -375,6 +378,9 @@ class Pipeline:
         self.tracker = Tracker(self.depth_fn, comps.tracker, comps.frontend, self.initializer.detector)
         self.initialized = False
         self.graph = KeyframeGraph(comps.graph)
+        self.segment_start = 0
+        self.closed: dict[int, np.ndarray] = {}   # frame -> pose from graph segments already closed
+        self.closed_stats: list[dict] = []
         self.n_win = predictor.n_frames if predictor is not None else 0
         self.buffer: deque = deque(maxlen=max(self.n_win, 1))
         self.raw_adj: dict[int, np.ndarray] = {}
@@ -426,7 +432,35 @@ class Pipeline:
     def pose_of(self, t: int) -> np.ndarray:
         if t in self.graph._nodes:
             return self.graph.pose(t)
+        if t in self.closed:
+            return self.closed[t]
         return self.tracked.get(t, self.last_pose)
+
+    def maybe_close_segment(self, t: int) -> None:
+        """Close the graph after ``segment_frames`` frames: keep its poses, start a new graph
+        holding the last ``n`` frames (the pose window's reach) with tight priors at their
+        estimates, so the next windows and keyframes attach to them."""
+        seg = self.cfg.segment_frames
+        if seg <= 0 or t - self.segment_start < seg:
+            return
+        g = self.graph
+        ids = g.node_ids()
+        committed = [i for i in ids if g.is_committed(i)]
+        if len(committed) < 2 or not g.is_committed(t):
+            return
+        est = g.poses()
+        for i, T in zip(ids, est):
+            if g.is_committed(i):
+                self.closed[i] = T
+        self.closed_stats.append(g.stats())
+        keep = [i for i in range(max(0, t - max(self.n_win, 2) + 1), t + 1) if i in self.closed]
+        new = KeyframeGraph(self.comps.graph, calibration=g.calibration)
+        for i in keep:
+            new.add_node(i, self.closed[i], prior=True)
+        self.graph = new
+        self.segment_start = t
+        kf_keep = set(keep)
+        self.first_seen = {lid: v for lid, v in self.first_seen.items() if v[0] in kf_keep}
 
     # ------------------------------------------------------------------ stages
     def network_step(self, t: int, frame) -> np.ndarray | None:
@@ -601,7 +635,10 @@ class Pipeline:
                             self.depth_dis.add(abs(np.log(z_map / (z_net[j] * self.s_map))))
                 continue
             first = self.first_seen.get(lid)
-            if first is None or first[0] == t:
+            if first is None:  # tracked but never in the graph (a new segment, or over the cap)
+                self.first_seen[lid] = (t, uvs[j], float(z_net[j]) * self.s_map if ok_net[j] else None)
+                continue
+            if first[0] == t:
                 continue
             if n_new >= self.cfg.max_new_landmarks:
                 continue
@@ -701,6 +738,7 @@ def run_sequence(seq, predictor, config: RunConfig | None = None, max_frames: in
         adj = pipe.network_step(t, frame)
         front = pipe.frontend_step(t, frame, adj)
         pipe.graph_step(t, frame, adj, front)
+        pipe.maybe_close_segment(t)
         if bar is not None:
             bar.update(1)
             if t % 10 == 0:
@@ -710,14 +748,16 @@ def run_sequence(seq, predictor, config: RunConfig | None = None, max_frames: in
     seconds_online = time.perf_counter() - t0
     g = pipe.graph
     poses = g.optimize_batch() if config.batch_lm else g.poses()
-    committed = np.array([g.is_committed(i) for i in g.node_ids()])
-    ids = np.array(g.node_ids())
+    final = dict(pipe.closed)
+    for i, T in zip(g.node_ids(), poses):
+        if g.is_committed(i):
+            final[i] = T
     times = np.asarray(seq.times[:n], dtype=np.float64)
-    known = ids[committed]
+    known = np.array(sorted(final), dtype=np.int64)
     if len(known) == 0:
         est = np.tile(np.eye(4), (n, 1, 1))
     else:
-        est = se3.interpolate(times[known], poses[committed], times)
+        est = se3.interpolate(times[known], np.array([final[i] for i in known]), times)
     # first pose is the identity (KITTI convention)
     est = se3.invert(est[0]) @ est
     seconds = time.perf_counter() - t0
@@ -728,7 +768,10 @@ def run_sequence(seq, predictor, config: RunConfig | None = None, max_frames: in
     gt = getattr(seq, "ground_truth", None)
     if gt is not None and len(gt) != n:
         gt = Trajectory(gt.poses[:n], gt.timestamps[:n] if gt.timestamps is not None else times, name=gt.name)
-    gstats = g.stats()
+    seg_stats = pipe.closed_stats + [g.stats()]
+    gstats = {"landmarks": sum(st["landmarks"] for st in seg_stats),
+              "rejected_total": sum(st["rejected_total"] for st in seg_stats),
+              "failed_updates": sum(st["failed_updates"] for st in seg_stats)}
     stats = {
         "mode": "full" if full else ("geometry_only" if predictor is None else "geometry_first"),
         "frames": n,
@@ -738,7 +781,7 @@ def run_sequence(seq, predictor, config: RunConfig | None = None, max_frames: in
         "keyframes": len(set(pipe.keyframes)),
         "frames_lost": len(pipe.lost),
         "lost_frames": pipe.lost[:200],
-        "frames_interpolated": int((~committed).sum()) + (n - len(ids)),
+        "frames_interpolated": int(n - len(known)),
         "init_frames": pipe.init_frames,
         "initializations": len(pipe.init_frames),
         "network_failures": pipe.net_failures,
@@ -750,6 +793,7 @@ def run_sequence(seq, predictor, config: RunConfig | None = None, max_frames: in
         "depth_calls": pipe.depth_fn.calls if pipe.depth_fn is not None else 0,
         "landmarks": gstats.get("landmarks"),
         "rejected_factors": gstats.get("rejected_total"),
+        "graph_segments": len(seg_stats),
         "failed_updates": gstats.get("failed_updates", 0),
         "peak_mb": peak_memory_mb(),
     }
