@@ -1,0 +1,57 @@
+"""``lvo-train``: self-supervised depth and pose training.  Thin over :func:`lvo.learn.trainer.train`.
+
+    lvo-train --config configs/NAME.yaml [--data ROOT] [--out DIR] [--max-steps N] [--resume]
+
+Data-parallel: ``torchrun --nproc_per_node=2 -m lvo.cli.train --config ...`` (gloo on CPU,
+nccl on GPU).  Bad input (config, data root, checkpoint) gives one line
+``error: FILE[:LINE]: message`` on stderr and exit status 2; a NaN/inf loss exits with status 3
+naming the step, leaving the last good checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+# On a shared CPU, spinning OpenMP threads slow every process down badly (measured: 2 busy-waiting
+# threads ran 3-5x slower than 1 while other jobs ran).  Passive waiting must be set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from ..errors import cli_entry
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lvo-train", description="Train the depth and pose networks from unlabeled "
+                                "video (photometric loss with window composition).")
+    p.add_argument("--config", required=True, type=Path, help="training config (YAML), e.g. configs/synthetic_cpu.yaml")
+    p.add_argument("--data", type=Path, help="data root (overrides data.root): a KITTI odometry layout "
+                                             "(sequences/, poses/) or a KITTI raw root for data.kind kitti_raw")
+    p.add_argument("--out", type=Path, help="output folder (default runs/<config name>)")
+    p.add_argument("--max-steps", type=int, help="total optimizer steps (overrides optim.max_steps)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+@cli_entry
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from ..learn.config import load_train_config
+    from ..learn.trainer import TrainingDiverged, dist_info, train
+
+    cfg = load_train_config(args.config)
+    out = args.out if args.out is not None else Path("runs") / cfg.name
+    try:
+        summary = train(cfg, out, args.data, args.max_steps, args.resume, progress=not args.no_progress)
+    except TrainingDiverged as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
+    if dist_info()[0] == 0:
+        print(json.dumps(summary, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

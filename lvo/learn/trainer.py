@@ -1,0 +1,436 @@
+"""The training loop: single process or ``torch.distributed`` data-parallel.
+
+``train(cfg, out_dir, ...)`` runs steps ``start .. max_steps-1``; each step:
+
+1. the batch of windows for this step (a deterministic function of the seed and the step, see
+   :class:`lvo.data.windows.WindowBatchSampler`; each rank takes its slice of the global batch);
+2. depth of the target frame at 4 scales and the window's adjacent poses (mixed precision on
+   CUDA; the geometry and the loss run in float32);
+3. the loss (:func:`lvo.learn.losses.window_loss`); a NaN or infinite loss on any rank stops
+   training with :class:`TrainingDiverged` naming the step, before the optimizer touches the
+   weights, so the last checkpoint on disk stays the last good one;
+4. backward (DDP averages the gradients across ranks), Adam step.
+
+Around the steps: a JSONL log ``out/log.jsonl`` (one object per line: ``event`` = ``train`` with
+every loss term, ``consistency``, ``validation``), a tqdm bar with the loss and steps/s,
+periodic validation (depth metrics and snippet ATE where ground truth exists, plus the
+validation loss), the gtsam window-consistency check every ``train.consistency_every`` steps,
+and atomic checkpoints ``out/checkpoint.pt`` every ``train.checkpoint_every`` steps and at the
+end, plus ``out/model.pt`` (inference only) at the end.  ``resume=True`` restores model,
+optimizer, step and RNG states from ``out/checkpoint.pt`` and continues as if uninterrupted.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+import yaml
+from tqdm import tqdm
+
+from .. import __version__
+from ..data.windows import WindowBatchSampler, WindowDataset, odometry_sources, raw_list_sources
+from ..errors import InputError
+from ..eval.snippet import mean_motion
+from ..fileio import atomic_write_text
+from ..geometry import se3_torch
+from ..nets import checkpoint as ckpt_mod
+from ..nets.inference import NetworkPredictor
+from . import consistency
+from .config import Config, config_to_dict
+from .losses import LossOptions, window_loss
+from .validate import evaluate_depth, evaluate_snippets, evenly_spaced
+
+CHECKPOINT_NAME = "checkpoint.pt"
+MODEL_NAME = "model.pt"
+LOG_NAME = "log.jsonl"
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite at ``step``; the last good checkpoint is left in place."""
+
+    def __init__(self, step: int, value: float, checkpoint: Path | None, checkpoint_step: int | None):
+        self.step = step
+        where = (f"last good checkpoint: {checkpoint} (step {checkpoint_step})" if checkpoint is not None
+                 else "no checkpoint was written")
+        super().__init__(f"loss is {value} at step {step}; training stopped; {where}")
+
+
+class Networks(nn.Module):
+    """Depth and pose networks in one module (one DDP wrapper, one state)."""
+
+    def __init__(self, depth: nn.Module, pose: nn.Module, target: int):
+        super().__init__()
+        self.depth = depth
+        self.pose = pose
+        self.target = target
+
+    def forward(self, images: torch.Tensor):
+        disps = self.depth(images[:, self.target])
+        adjacent, direct = self.pose(images)
+        return disps, adjacent, direct
+
+
+def loss_options(cfg: Config) -> LossOptions:
+    L = cfg.loss
+    return LossOptions(smooth_weight=L.smooth_weight, smooth_scale_decay=L.smooth_scale_decay,
+                       num_scales=L.num_scales, ssim=L.ssim, min_reprojection=L.min_reprojection,
+                       automask=L.automask, edge_aware_smoothness=L.edge_aware_smoothness,
+                       normalize_smoothness=L.normalize_smoothness,
+                       direct_weight=L.direct_weight if cfg.model.direct else 0.0)
+
+
+def amp_dtype(device: torch.device, enabled: bool) -> torch.dtype | None:
+    """Mixed-precision dtype: bfloat16 on CUDA where supported, else float16; None = off (CPU)."""
+    if not enabled or device.type != "cuda":
+        return None
+    return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+
+
+def compute_loss(nets: nn.Module, batch: dict, cfg: Config, opts: LossOptions, device: torch.device,
+                 amp: torch.dtype | None) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
+    """Forward pass and loss of one batch: (terms dict, adjacent (B, n-1, 4, 4), direct | None).
+
+    The networks run under autocast with dtype ``amp`` (None: full precision); their outputs are
+    cast to float32 before the geometry and the loss.
+    """
+    images = batch["images"].to(device, non_blocking=True)
+    K = batch["K"].to(device, non_blocking=True)
+    with torch.autocast(device_type=device.type, dtype=amp or torch.float32, enabled=amp is not None):
+        disps, adj_vec, direct_vec = nets(images)
+    disps = [d.float() for d in disps]
+    adjacent = se3_torch.vec_to_mat(adj_vec.float())
+    direct = se3_torch.vec_to_mat(direct_vec.float()) if direct_vec is not None else None
+    terms = window_loss(images, K, disps, adjacent, cfg.target_index, opts, direct)
+    return terms, adjacent, direct
+
+
+# ----------------------------------------------------------------------------- distributed
+def dist_info() -> tuple[int, int, int]:
+    """(rank, world size, local rank) from the torchrun environment (1 process when unset)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    return rank, world, local
+
+
+def pick_device(cfg: Config, local_rank: int) -> torch.device:
+    want = cfg.train.device
+    if want == "cuda" and not torch.cuda.is_available():
+        raise InputError("train.device is cuda but no CUDA device is available")
+    if want == "cuda" or (want == "auto" and torch.cuda.is_available()):
+        torch.cuda.set_device(local_rank)
+        return torch.device("cuda", local_rank)
+    return torch.device("cpu")
+
+
+# ----------------------------------------------------------------------------- data
+def build_datasets(cfg: Config, root: Path) -> tuple[WindowDataset, WindowDataset | None, list, list]:
+    """(training windows, held-out windows or None, validation sequences [(sequence, lo, hi)],
+    training ground-truth trajectories (N, 4, 4) for the mean-odometry baseline)."""
+    d = cfg.data
+    n = cfg.model.n_frames
+    val_sources = []
+    if d.kind == "kitti_odometry":
+        hi = 1.0 - d.holdout_fraction
+        sources = odometry_sources(root, d.sequences, d.camera, (0.0, hi))
+        for s in sources:
+            if len(s) < n:
+                raise InputError(f"window of {n} frames is longer than sequence {s.name} "
+                                 f"({len(s)} training frames)", s.sequence.dir)
+        val = []
+        if d.holdout_fraction > 0:
+            val_sources = odometry_sources(root, d.sequences, d.camera, (hi, 1.0))
+            for s in sources:
+                N = len(s.sequence)
+                val.append((s.sequence, int(np.floor(hi * N)), N))
+        trajs = [s.sequence.ground_truth.poses[: len(s)] for s in sources if s.sequence.ground_truth is not None]
+    else:
+        def _resolve(p):
+            p = Path(p)
+            return p if p.is_absolute() else root / p
+        sources = raw_list_sources(root, _resolve(d.train_list))
+        if d.val_list is not None:
+            val_sources = raw_list_sources(root, _resolve(d.val_list))
+        val, trajs = [], []
+    for name in cfg.validation.sequences:
+        src = odometry_sources(root, [name], d.camera)
+        val_sources += src
+        val.append((src[0].sequence, 0, len(src[0].sequence)))
+    ds = WindowDataset(sources, n, d.height, d.width, augment=True, scale_max=d.scale_max, flip=d.flip,
+                       cache=d.cache, stride=d.stride, where=root)
+    val_sources = [s for s in val_sources if len(s) >= n]
+    val_ds = None
+    if val_sources and cfg.validation.loss_windows > 0:
+        val_ds = WindowDataset(val_sources, n, d.height, d.width, augment=False, where=root)
+    return ds, val_ds, val, trajs
+
+
+# ----------------------------------------------------------------------------- logging
+class JsonlLog:
+    """Append-only JSONL log (flushed per line); on resume, entries after the checkpoint are dropped."""
+
+    def __init__(self, path: Path, enabled: bool, keep_until_step: int | None):
+        self.path = path
+        self.enabled = enabled
+        self.fh = None
+        if not enabled:
+            return
+        if keep_until_step is not None and path.is_file():
+            kept = [ln for ln in path.read_text().splitlines()
+                    if ln.strip() and json.loads(ln).get("step", 0) <= keep_until_step]
+            atomic_write_text(path, "".join(ln + "\n" for ln in kept))
+        elif path.exists():
+            path.unlink()
+        self.fh = open(path, "a")
+
+    def write(self, record: dict) -> None:
+        if self.fh is not None:
+            self.fh.write(json.dumps(record, default=float) + "\n")
+            self.fh.flush()
+
+    def close(self) -> None:
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+
+
+def _scalars(terms: dict) -> dict:
+    return {k: float(v.detach()) for k, v in terms.items() if k != "per_sample" and torch.is_tensor(v) and v.dim() == 0}
+
+
+# ----------------------------------------------------------------------------- validation
+def validation_loss(nets: Networks, cfg: Config, val_ds: WindowDataset, device: torch.device) -> dict:
+    """Mean loss terms over up to ``validation.loss_windows`` evenly spaced held-out windows."""
+    idx = evenly_spaced(0, len(val_ds), cfg.validation.loss_windows)
+    opts = loss_options(cfg)
+    sums: dict[str, float] = {}
+    bs = max(1, cfg.optim.batch_size)
+    with torch.no_grad():
+        for j in range(0, len(idx), bs):
+            batch = torch.utils.data.default_collate([val_ds[i] for i in idx[j:j + bs]])
+            terms, _, _ = compute_loss(nets, batch, cfg, opts, device, None)
+            for k in ("loss", "photo", "smooth"):
+                sums[k] = sums.get(k, 0.0) + float(terms[k]) * len(batch["images"])
+    return {f"val_{k}": v / len(idx) for k, v in sums.items()}
+
+
+def run_validation(nets: Networks, cfg: Config, val: list, trajs: list, device: torch.device,
+                   val_ds: WindowDataset | None = None) -> dict:
+    """Validation loss, depth metrics and snippet ATE on the held-out frames (rank 0 only)."""
+    was_training = nets.training
+    nets.eval()
+    out: dict = validation_loss(nets, cfg, val_ds, device) if val_ds is not None else {}
+    pred = NetworkPredictor(nets.depth, nets.pose, cfg.data.height, cfg.data.width,
+                            ckpt_mod.architecture(cfg.model), device, threads=0)
+    motion = mean_motion(trajs) if trajs else None
+    depth_rows, snip_net, snip_mean = [], [], []
+    per_seq_depth = max(1, cfg.validation.depth_frames // max(1, len(val)))
+    per_seq_snip = max(1, cfg.validation.snippets // max(1, len(val)))
+    for seq, lo, hi in val:
+        dm = evaluate_depth(pred, seq, evenly_spaced(lo, hi, per_seq_depth))
+        if dm is not None:
+            depth_rows.append(dm)
+        sm = evaluate_snippets(pred, seq, evenly_spaced(lo, max(lo, hi - 4), per_seq_snip), motion)
+        if sm is not None and sm["net"]["count"]:
+            snip_net.append(sm["net"])
+            if "mean_odometry" in sm:
+                snip_mean.append(sm["mean_odometry"])
+    if depth_rows:
+        w = np.array([r["count"] for r in depth_rows], float)
+        for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"):
+            out[f"depth_{k}"] = float(np.average([r[k] for r in depth_rows], weights=w))
+    if snip_net:
+        w = np.array([r["count"] for r in snip_net], float)
+        out["snippet_ate"] = float(np.average([r["mean"] for r in snip_net], weights=w))
+        if snip_mean:
+            out["snippet_ate_mean_odometry"] = float(np.average([r["mean"] for r in snip_mean], weights=w))
+    nets.train(was_training)
+    return out
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def _payload(cfg: Config, step: int, nets: Networks, optimizer: torch.optim.Optimizer) -> dict:
+    return {
+        "format": ckpt_mod.TRAIN_FORMAT,
+        "version": __version__,
+        "step": int(step),
+        "config": config_to_dict(cfg),
+        "depth": {k: v.detach().cpu() for k, v in nets.depth.state_dict().items()},
+        "pose": {k: v.detach().cpu() for k, v in nets.pose.state_dict().items()},
+        "optimizer": optimizer.state_dict(),
+        "rng": ckpt_mod.rng_state(),
+    }
+
+
+def load_training_checkpoint(path: Path, cfg: Config, nets: Networks, optimizer) -> int:
+    """Restore nets, optimizer and RNG states from a training checkpoint; returns its step."""
+    ckpt = ckpt_mod.load(path)
+    if ckpt.get("format") != ckpt_mod.TRAIN_FORMAT:
+        raise InputError("not a training checkpoint (cannot resume from an inference model)", path)
+    arch, size = ckpt_mod.checkpoint_architecture(ckpt, path)
+    ckpt_mod.check_architecture(arch, ckpt_mod.architecture(cfg.model), path)
+    ckpt_mod.load_weights(nets.depth, ckpt.get("depth"), path, "depth")
+    ckpt_mod.load_weights(nets.pose, ckpt.get("pose"), path, "pose")
+    try:
+        optimizer.load_state_dict(ckpt["optimizer"])
+        ckpt_mod.set_rng_state(ckpt["rng"])
+        return int(ckpt["step"])
+    except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+        raise InputError(f"checkpoint optimizer/RNG state does not fit ({exc.__class__.__name__}: {exc})", path) from None
+
+
+def _lr_at(cfg: Config, step: int) -> float:
+    k = sum(1 for s in cfg.optim.lr_decay_steps if step >= s)
+    return cfg.optim.lr * cfg.optim.lr_decay_factor ** k
+
+
+# ----------------------------------------------------------------------------- the loop
+def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None, max_steps: int | None = None,
+          resume: bool = False, progress: bool = True, return_networks: bool = False):
+    """Train ``cfg``; returns a summary dict (``step``, last ``loss``, ``checkpoint``, ``validation``,
+    ``model``), or ``(summary, networks)`` with ``return_networks`` (this process's :class:`Networks`).
+
+    ``data_root`` overrides ``cfg.data.root``; ``max_steps`` overrides ``cfg.optim.max_steps``.
+    Bad input (no usable sequences, a window longer than every sequence, an unusable
+    checkpoint) raises InputError before any output is written; a NaN/inf loss raises
+    :class:`TrainingDiverged`.
+    """
+    rank, world, local_rank = dist_info()
+    if max_steps is not None:
+        if max_steps < 0:
+            raise InputError(f"--max-steps must be >= 0, got {max_steps}")
+        cfg = replace(cfg, optim=replace(cfg.optim, max_steps=int(max_steps)))
+    root = data_root if data_root is not None else cfg.data.root
+    if root is None:
+        raise InputError("no data root: pass --data ROOT or set data.root in the config")
+    root = Path(root)
+    cfg = replace(cfg, data=replace(cfg.data, root=str(root)))
+    if cfg.optim.batch_size % world:
+        raise InputError(f"optim.batch_size {cfg.optim.batch_size} is not divisible by {world} processes")
+    out = Path(out_dir)
+    ckpt_path = out / CHECKPOINT_NAME
+    if resume and not ckpt_path.is_file():
+        raise InputError("--resume: no checkpoint to resume from", ckpt_path)
+    if not resume and ckpt_path.is_file():
+        raise InputError("output folder already holds a checkpoint; pass --resume or choose another --out", ckpt_path)
+
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    device = pick_device(cfg, local_rank)
+    distributed = world > 1
+    own_group = distributed and not dist.is_initialized()
+    if own_group:
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    amp = amp_dtype(device, cfg.train.amp)
+    scaler = torch.amp.GradScaler("cuda") if amp == torch.float16 else None
+
+    dataset, val_ds, val, trajs = build_datasets(cfg, root)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed % 2 ** 32)
+    depth, pose = ckpt_mod.build_networks(ckpt_mod.architecture(cfg.model))
+    nets = Networks(depth, pose, cfg.target_index).to(device)
+    optimizer = torch.optim.Adam(nets.parameters(), lr=cfg.optim.lr, betas=(cfg.optim.beta1, cfg.optim.beta2))
+    start = 0
+    if resume:
+        start = load_training_checkpoint(ckpt_path, cfg, nets, optimizer)
+    opts = loss_options(cfg)
+    unused = cfg.model.direct and opts.direct_weight == 0.0
+    model = nn.parallel.DistributedDataParallel(nets, find_unused_parameters=unused) if distributed else nets
+    is_main = rank == 0
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    log = JsonlLog(out / LOG_NAME, is_main, start if resume else None)
+
+    total = cfg.optim.max_steps
+    sampler = WindowBatchSampler(len(dataset), cfg.optim.batch_size, cfg.seed, start, rank, world)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=sampler, num_workers=cfg.data.workers, pin_memory=device.type == "cuda",
+        persistent_workers=False, prefetch_factor=4 if cfg.data.workers > 0 else None,
+        worker_init_fn=_worker_init)
+    summary: dict = {"step": start, "loss": None, "checkpoint": str(ckpt_path) if resume else None,
+                     "validation": None}
+    last_ckpt_step = start if resume else None
+    bar = tqdm(total=total, initial=start, disable=not (progress and is_main), desc=cfg.name,
+               dynamic_ncols=True, mininterval=1.0)
+    t_last, n_last = time.perf_counter(), start
+    rate = 0.0
+    nets.train()
+    try:
+        it = iter(loader) if start < total else None
+        for step in range(start, total):
+            batch = next(it)
+            for g in optimizer.param_groups:
+                g["lr"] = _lr_at(cfg, step)
+            terms, adjacent, direct = compute_loss(model, batch, cfg, opts, device, amp)
+            loss = terms["loss"]
+            bad = torch.tensor([0.0 if torch.isfinite(loss.detach()) else 1.0], device=device)
+            if distributed:
+                dist.all_reduce(bad, op=dist.ReduceOp.MAX)
+            if bad.item() > 0:
+                raise TrainingDiverged(step + 1, float(loss.detach()),
+                                       ckpt_path if last_ckpt_step is not None else None, last_ckpt_step)
+            optimizer.zero_grad(set_to_none=True)
+            if scaler is not None:  # float16 autocast: scaled gradients
+                scaler.scale(loss).backward()
+                scaler.unscale_(optimizer)
+            else:
+                loss.backward()
+            if cfg.optim.grad_clip:
+                torch.nn.utils.clip_grad_norm_(nets.parameters(), cfg.optim.grad_clip)
+            if scaler is not None:
+                scaler.step(optimizer)
+                scaler.update()
+            else:
+                optimizer.step()
+            done = step + 1
+            summary["step"], summary["loss"] = done, float(loss.detach())
+            now = time.perf_counter()
+            if now - t_last > 2.0:
+                rate = (done - n_last) / (now - t_last)
+                t_last, n_last = now, done
+            bar.update(1)
+            bar.set_postfix(loss=f"{summary['loss']:.4f}", steps_s=f"{rate:.2f}", refresh=False)
+            if cfg.train.log_every and (done % cfg.train.log_every == 0 or done == total):
+                log.write({"event": "train", "step": done, "lr": optimizer.param_groups[0]["lr"],
+                           "steps_per_s": rate, **_scalars(terms)})
+            if is_main and cfg.train.consistency_every and done % cfg.train.consistency_every == 0:
+                check = consistency.window_check(adjacent, cfg.target_index, direct)
+                log.write({"event": "consistency", "step": done, **check})
+            if cfg.validation.every and done % cfg.validation.every == 0 and (val or val_ds is not None):
+                if is_main:
+                    summary["validation"] = run_validation(nets, cfg, val, trajs, device, val_ds)
+                    log.write({"event": "validation", "step": done, **summary["validation"]})
+                    bar.write(f"step {done}: " + ", ".join(f"{k} {v:.4f}" for k, v in summary["validation"].items()))
+                if distributed:
+                    dist.barrier()
+            if (cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0) or done == total:
+                if is_main:
+                    ckpt_mod.save(ckpt_path, _payload(cfg, done, nets, optimizer))
+                if distributed:
+                    dist.barrier()
+                last_ckpt_step = done
+                summary["checkpoint"] = str(ckpt_path)
+        if is_main and summary["step"] >= total:
+            ckpt_mod.save(out / MODEL_NAME, ckpt_mod.model_payload(
+                ckpt_mod.architecture(cfg.model), (cfg.data.height, cfg.data.width), nets.depth, nets.pose))
+            summary["model"] = str(out / MODEL_NAME)
+    finally:
+        bar.close()
+        log.close()
+        del loader
+        if own_group:
+            dist.destroy_process_group()
+    return (summary, nets) if return_networks else summary
+
+
+def _worker_init(worker_id: int) -> None:
+    torch.set_num_threads(1)
+
