@@ -41,10 +41,12 @@ def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]
             estimates[f"{seq}_{Path(path).stem}"] = read_comparison(path, res.optimized)
         figures[seq] = {}
         if res.ground_truth is not None:
-            evs = rep.evaluate_all(res.ground_truth, estimates, fmt="kitti", align="sim3")
+            # monocular trajectories have no metric scale: the devkit segments are scored after a
+            # Sim(3) alignment too (as SC-SfMLearner and DF-VO report them)
+            evs = rep.evaluate_all(res.ground_truth, estimates, fmt="kitti", align="sim3", kitti_align="sim3")
             figures[seq] = {name: ev.figures for name, ev in evs.items()}
             evaluations.update(evs)
-        run_info[seq] = res.stats
+        run_info[seq] = {**res.stats, "alignment": "sim3 (ATE, RPE and KITTI t_err/r_err)"}
         plots.append((seq, res.ground_truth, estimates))
     out.mkdir(parents=True, exist_ok=True)
     for res in results:

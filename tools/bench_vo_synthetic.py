@@ -4,7 +4,7 @@
 Renders the held-out synthetic sequences (seed 0, 128x416), runs ``lvo-run``'s pipeline with
 the demo model (or ``--checkpoint``) and without networks (geometry only: ORB initialization,
 PnP, reprojection factors), and prints one JSON object per sequence with full-trajectory ATE
-(Sim(3)-aligned, evo), snippet ATE and KITTI t_err/r_err of the raw chained network poses, the
+(Sim(3)-aligned, evo), snippet ATE and KITTI t_err/r_err (after Sim(3) alignment) of the raw chained network poses, the
 optimized trajectory and the geometry-only run, plus frames/s.
 """
 from __future__ import annotations
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
             full = vo.run_sequence(seq, predictor, cfg, progress=False)
             geo = vo.run_sequence(seq, None, cfg, progress=False)
             figs = report.evaluate(full.ground_truth, {"raw": full.raw, "optimized": full.optimized,
-                                                       "geometry_only": geo.optimized})
+                                                       "geometry_only": geo.optimized}, kitti_align="sim3")
             out[name] = {
                 k: {"ate_rmse": v["ate"]["rmse"], "snippet_ate_mean": v["snippet_ate"]["mean"],
                     "snippet_ate_std": v["snippet_ate"]["std"], "t_err_percent": v["kitti"]["t_err_percent"],
