@@ -9,6 +9,7 @@ geometry_rot_sigma: 0.01   # rad: PnP relative pose between consecutive tracked 
 geometry_trans_sigma: 0.05 # m (scaled to map units): geometry alone
 geometry_trans_sigma_fused: 1.0  # m: beside the networks (the PnP translation carries the map's drifting scale)
 feedback_landmarks: true   # optimized landmarks go back into the tracker's map
+keyframe_pose_from_graph: false  # true: the next PnP relative pose starts from the optimized keyframe
 network_scale_frames: 0    # >0: rescale network translations by |t_PnP|/|t_net| measured over N frames
 nominal_depth: 15.0        # m: median landmark depth of a street scene (map unit = median depth / this)
 segment_frames: 400        # close the graph every N frames, continue from its last poses (0: one graph)

@@ -105,6 +105,7 @@ class RunConfig:
     geometry_trans_sigma_fused: float = 1.0  # m, beside the networks: the PnP translation carries
                                       # the map's drifting scale, the depth priors and the network fix it
     feedback_landmarks: bool = True   # optimized landmarks go back into the tracker's map
+    keyframe_pose_from_graph: bool = False  # the next geometry factor starts from the optimized keyframe pose
     network_scale_frames: int = 0     # frames after the first initialization over which the ratio
                                       # |t_PnP| / |t_net| ties the pose network's unit to the depth
                                       # network's (the map's); then frozen (0: trust the joint training)
@@ -579,7 +580,8 @@ class Pipeline:
             if kind in ("init", "keyframe"):
                 # local mapping: the tracker continues from the optimized pose and landmarks
                 self.tracker.set_pose(self.last_pose)
-                self.tracked[t] = self.last_pose
+                if self.cfg.keyframe_pose_from_graph:
+                    self.tracked[t] = self.last_pose
                 if self.cfg.feedback_landmarks:
                     seen = front[2].landmark_ids if front[2] is not None else front[1].ids
                     ids, pts = g.landmark_estimates(seen)
