@@ -39,5 +39,6 @@ weighting:
   domain_check_pairs: 6
   domain_rot_deg: 2.0
   domain_dir_deg: 30.0
-  domain_depth_inlier_fraction: 0.7
+  domain_depth_inlier_fraction: 0.65
   depth_check_gap: 2
+  depth_check_pairs: 8

@@ -38,7 +38,10 @@ def opencv_mono_vo(frames, n_features: int = 1500, progress=None) -> tuple[Traje
                     p0 = np.float64([prev_kp[m.queryIdx].pt for m in matches])
                     p1 = np.float64([kp[m.trainIdx].pt for m in matches])
                     K = frame.intrinsics.K
-                    E, mask = cv2.findEssentialMat(p0, p1, K, cv2.RANSAC, 0.999, 1.0)
+                    try:  # OpenCV's 5-point solver can assert on degenerate samples
+                        E, mask = cv2.findEssentialMat(p0, p1, K, cv2.RANSAC, 0.999, 1.0)
+                    except cv2.error:
+                        E = None
                     if E is not None and E.shape == (3, 3):
                         n_in, R, t, _ = cv2.recoverPose(E, p0, p1, K, mask=mask)
                         if n_in >= 8:

@@ -84,8 +84,10 @@ class WeightingConfig:
     domain_check_pairs: int = 6      # frame pairs compared at the start (0 = no check)
     domain_rot_deg: float = 2.0      # median rotation disagreement that marks "out of domain"
     domain_dir_deg: float = 30.0     # median translation-direction disagreement, likewise
-    domain_depth_inlier_fraction: float = 0.7  # PnP-consistent fraction of depth-seeded matches, at least
+    domain_depth_inlier_fraction: float = 0.65  # PnP-consistent fraction of depth-seeded matches, at least
+                                     # (demo model: 0.68-0.84 on synthetic, 0.56 on the real kitti_mini)
     depth_check_gap: int = 2         # frames between the two views of the depth check
+    depth_check_pairs: int = 8       # view pairs of the depth check
 
 
 @dataclass
@@ -286,7 +288,7 @@ def network_in_domain(seq, predictor, comps: Components, cfg: WeightingConfig, s
     if cfg.domain_check_pairs <= 0 or k <= 0:
         return out
     det = OrbDetector(comps.frontend)
-    count = min(len(seq) - start, max(k + n - 1, 3 * gap + 1))
+    count = min(len(seq) - start, max(k + n - 1, cfg.depth_check_pairs * gap + 1))
     frames = [seq[start + i] for i in range(count)]
     ffs = [prepare_frame(f, comps.frontend, det) for f in frames]
     windows = np.stack([np.stack([frames[i + j].image for j in range(n)]) for i in range(k)])

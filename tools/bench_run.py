@@ -62,9 +62,12 @@ def _in_child(target, *args):
     q = ctx.Queue()
     p = ctx.Process(target=target, args=(*args, q))
     p.start()
-    out = q.get()
-    p.join()
-    return out
+    while True:
+        try:
+            return q.get(timeout=5)
+        except Exception:
+            if not p.is_alive():
+                raise SystemExit(f"{target.__name__} failed in its child process (exit code {p.exitcode})")
 
 
 def main(argv=None) -> int:
