@@ -126,22 +126,6 @@ class RunConfig:
                                       # scaled by median initial landmark depth / nominal_depth
 
 
-def _dataclass_from(cls, d: dict, where: str):
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - set(names))
-    if unknown:
-        raise InputError(f"unknown key {unknown[0]!r} in section {where} (known: {', '.join(sorted(names))})", where)
-    kwargs = {}
-    for k, v in d.items():
-        default = getattr(cls(), k) if not isinstance(names[k].default, dataclasses._MISSING_TYPE) or \
-            not isinstance(names[k].default_factory, dataclasses._MISSING_TYPE) else None
-        kwargs[k] = tuple(v) if isinstance(v, list) and isinstance(default, tuple) else v
-    try:
-        return cls(**kwargs)
-    except TypeError as exc:
-        raise InputError(str(exc), where) from None
-
-
 @dataclass
 class Components:
     frontend: FrontendConfig
@@ -160,9 +144,9 @@ GRAPH_DEFAULTS = {"depth_sigma_b": 0.003}
 
 def components(config: RunConfig, source: str = "config") -> Components:
     return Components(
-        _dataclass_from(FrontendConfig, {**FRONTEND_DEFAULTS, **config.frontend}, f"{source}: frontend"),
-        _dataclass_from(InitConfig, config.init, f"{source}: init"),
-        _dataclass_from(TrackerConfig, {**TRACKER_DEFAULTS, **config.tracker}, f"{source}: tracker"),
+        from_dict(FrontendConfig, {**FRONTEND_DEFAULTS, **config.frontend}, source, "frontend."),
+        from_dict(InitConfig, config.init, source, "init."),
+        from_dict(TrackerConfig, {**TRACKER_DEFAULTS, **config.tracker}, source, "tracker."),
         GraphConfig.from_dict({**GRAPH_DEFAULTS, **config.graph}, source),
     )
 

@@ -139,6 +139,9 @@ def test_run_config_refuses_unknown_keys(tmp_path):
     p.write_text("max_projections: many\n")
     with pytest.raises(InputError, match="max_projections"):
         vo.load_run_config(p)
+    p.write_text("frontend:\n  n_features: lots\n")
+    with pytest.raises(InputError, match="run.yaml: frontend.n_features: expected an integer"):
+        vo.load_run_config(p)
 
 
 def test_shipped_run_config_is_the_default():
