@@ -115,7 +115,7 @@ class RunConfig:
     bridge_trans_sigma: float = 2.0
     reinit_after_failures: int = 3    # consecutive tracking failures before re-initializing
     batch_lm: bool = False            # a batch Levenberg-Marquardt pass at the end (--batch-lm)
-    segment_frames: int = 400         # the graph is closed every N frames and a new one continues from
+    segment_frames: int = 150         # the graph is closed every N frames and a new one continues from
                                       # its last poses (held by priors): memory and iSAM2 time stay
                                       # bounded on long sequences (0: one graph for the whole run)
     max_new_landmarks: int = 60       # landmarks entering the graph per keyframe
