@@ -597,7 +597,6 @@ class Pipeline:
         g = self.graph
         kind, nl, res = front
         self.keyframes.append(t)
-        cfgw = self.cfg.weighting
         depth_map = None
         if self.full and self.cfg.use_depth_priors and self.depth_fn is not None:
             depth_map = sanitize_depth(self.depth_fn(frame.image))

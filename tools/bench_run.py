@@ -17,7 +17,6 @@ import multiprocessing as mp
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 
 def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q):
