@@ -20,9 +20,8 @@ One pass over a sequence (:func:`run_sequence`):
    Frames that no factor reaches (lost before any initialization, say) are interpolated.
 
 **One scale.** The map's unit is the depth network's: the depth-aided initializer seeds the
-first landmarks with the predicted depth, and the depth priors measure ``z = s_map * d_net``
-with the map scale ``s_map`` fixed at initialization (1 for a depth-aided initialization), so
-every keyframe pulls the map back to the depth network's unit and the tracker's scale drift is
+first landmarks with the predicted depth, and the depth priors measure ``z = d_net`` in that
+same unit (depth priors exist only with a depth-aided initialization), so every keyframe pulls the map back to the depth network's unit and the tracker's scale drift is
 corrected (optimized landmarks are fed back into the tracker's map).  The pose network is
 trained jointly with the depth network through the photometric loss, so its translations are
 in the same unit: by default they enter the graph as predicted.  For networks trained apart,
@@ -36,7 +35,7 @@ applying an early estimate (0.95 and 0.79) tripled the ATE against trusting the 
 feature geometry: the running median disagreement between the network's ``T_t-1->t`` and the
 PnP relative pose (rotation angle, translation difference) over recent frames sets a sigma
 multiplier ``max(1, rot_err / rot_sigma, trans_err / trans_sigma)`` for every new network
-factor, and the running median of ``|log(z_map / (s_map d_net))|`` on re-observed landmarks
+factor, and the running median of ``|log(z_map / d_net)|`` on re-observed landmarks
 inflates the depth-prior sigmas likewise.  Out of the networks' domain (real images on a
 synthetic-trained model) the multipliers grow, and the geometry dominates.  A domain check
 at the start (the networks' rotations against the essential-matrix rotations of the first
@@ -278,7 +277,8 @@ def network_in_domain(seq, predictor, comps: Components, cfg: WeightingConfig, s
     windows = np.stack([np.stack([frames[i + j].image for j in range(n)]) for i in range(k)])
     preds = predictor.predict_poses_batch(windows)
 
-    def two_view(a, b):
+    def essential_inliers(a, b):
+        """Matched pixels of a and b that pass the essential-matrix RANSAC, with E."""
         fc = comps.frontend
         pairs = match_descriptors(a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming,
                                   fc.cross_check)
@@ -288,17 +288,24 @@ def network_in_domain(seq, predictor, comps: Components, cfg: WeightingConfig, s
         E, mask = essential_ransac(uva, uvb, a.intrinsics.K)
         if E is None:
             return None
+        return E, mask, uva, uvb
+
+    def two_view(a, b):
+        res = essential_inliers(a, b)
+        if res is None:
+            return None
+        E, mask, uva, uvb = res
         T = recover_pose(E, uva, uvb, a.intrinsics.K, mask)
         if T is None or not np.all(np.isfinite(T)):
             return None
-        return T, uva[mask], uvb[mask]
+        return T
 
     rot, dirs = [], []
     for i in range(k):
         res = two_view(ffs[i], ffs[i + 1])
         if res is None:
             continue
-        T_geo, T_net = res[0], preds[i, 0]
+        T_geo, T_net = res, preds[i, 0]
         rot.append(_rotation_deg(se3.invert(T_net) @ T_geo))
         dirs.append(_angle_between(T_net[:3, 3], T_geo[:3, 3]))
     if rot:
@@ -310,16 +317,11 @@ def network_in_domain(seq, predictor, comps: Components, cfg: WeightingConfig, s
     # against them (PnP RANSAC); distorted depth leaves few consistent matches, whatever its scale
     fractions = []
     for i in range(0, len(ffs) - gap, max(1, gap)):
-        fa, fb = ffs[i], ffs[i + gap]
-        fc = comps.frontend
-        pairs = match_descriptors(fa.features.descriptors, fb.features.descriptors, fc.ratio, fc.max_hamming,
-                                  fc.cross_check)
-        if len(pairs) < 30:
+        fa = ffs[i]
+        res = essential_inliers(fa, ffs[i + gap])
+        if res is None or res[1].sum() < 30:
             continue
-        uva, uvb = fa.features.uv[pairs[:, 0]], fb.features.uv[pairs[:, 1]]
-        E, mask = essential_ransac(uva, uvb, fa.intrinsics.K)
-        if E is None or mask.sum() < 30:
-            continue
+        _, mask, uva, uvb = res
         uva, uvb = uva[mask], uvb[mask]
         depth = sanitize_depth(predictor.predict_depth(frames[i].image[None])[0])
         z, ok = sample_depth(depth, uva, fa.intrinsics.width, fa.intrinsics.height)
@@ -383,7 +385,6 @@ class Pipeline:
         self.lost: list[int] = []
         self.net_failures = 0
         self.net_seconds = 0.0
-        self.s_map = 1.0                           # depth-prior scale: map unit per network depth unit
         self.last_pose = np.eye(4)
         self.first_seen: dict[int, tuple] = {}     # landmark -> (keyframe, uv, network depth) until a 2nd view
         self.unit = 1.0                            # map units per metre (set at the first initialization)
@@ -586,7 +587,7 @@ class Pipeline:
 
         A landmark enters the graph once two keyframes have seen it (its first sighting is
         remembered until then): its world point, both projections, the learned depth prior at
-        its first keyframe (the network's depth at that pixel, ``s_map * d``) and a weak prior
+        its first keyframe (the network's depth at that pixel) and a weak prior
         on the point (sigma ``landmark_prior_ratio`` x its depth) that keeps nearly degenerate
         points from making the system indeterminate.  Later keyframes add their projections.
         At most ``max_new_landmarks`` enter and ``max_projections`` projections are added per
@@ -619,11 +620,11 @@ class Pipeline:
                     if ok_net[j]:
                         z_map = (Tc[:3, :3] @ pts[j] + Tc[:3, 3])[2]
                         if z_map > 0:
-                            self.depth_dis.add(abs(np.log(z_map / (z_net[j] * self.s_map))))
+                            self.depth_dis.add(abs(np.log(z_map / z_net[j])))
                 continue
             first = self.first_seen.get(lid)
             if first is None:  # tracked but never in the graph (a new segment, or over the cap)
-                self.first_seen[lid] = (t, uvs[j], float(z_net[j]) * self.s_map if ok_net[j] else None)
+                self.first_seen[lid] = (t, uvs[j], float(z_net[j]) if ok_net[j] else None)
                 continue
             if first[0] == t:
                 continue
@@ -640,7 +641,7 @@ class Pipeline:
             prev = nl.prev_frame if nl.prev_frame in g._nodes else None
             n_both = self._n_init_matched if kind == "init" else 0
             for j, lid in enumerate(nl.ids):
-                d = float(z_new[j]) * self.s_map if ok_new[j] else None
+                d = float(z_new[j]) if ok_new[j] else None
                 two_view = prev is not None and prev != t and (j < n_both or nl.source[j] == "triangulated")
                 if two_view and n_new < self.cfg.max_new_landmarks:
                     if self._add_landmark(int(lid), nl.points_w[j], [(prev, nl.prev_uv[j]), (t, nl.uv[j])], None,
