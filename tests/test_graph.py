@@ -162,6 +162,8 @@ def test_robust_kernels_by_name_and_config_errors():
         GraphConfig.from_dict({"kernel": "bogus"})
     with pytest.raises(InputError):
         GraphConfig.from_dict({"no_such_setting": 1})
+    with pytest.raises(InputError, match="graph.rot_sigma: expected a number"):
+        GraphConfig.from_dict({"rot_sigma": "big"})
     assert GraphConfig.from_dict({"kernel": "huber", "rot_sigma": 0.02}).kernel == "huber"
 
 

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 import gtsam
@@ -98,12 +98,9 @@ class GraphConfig:
     @classmethod
     def from_dict(cls, d: dict | None, path=None) -> "GraphConfig":
         """Build from a config mapping (e.g. the ``graph:`` section of a YAML); unknown keys -> InputError."""
-        d = dict(d or {})
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise InputError(f"unknown graph setting(s): {', '.join(unknown)}", path)
-        cfg = cls(**d)
+        from lvo.config import from_dict  # unknown keys and wrong types, named with the file
+
+        cfg = from_dict(cls, dict(d or {}), "<config>" if path is None else str(path), "graph.")
         cfg.validate(path)
         return cfg
 
