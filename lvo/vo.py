@@ -161,7 +161,7 @@ def load_run_config(path: str | Path | None = None) -> RunConfig:
 def open_sequence(root: str | Path, name: str, config: RunConfig | None = None) -> KittiOdometrySequence:
     """A KITTI-layout sequence at its native resolution (the front end picks its own size)."""
     camera = None if config is None else config.camera
-    return KittiOdometrySequence(root, name, camera=camera)
+    return KittiOdometrySequence(root, name, camera=camera, load_depth=False)
 
 
 def load_predictor(checkpoint: str | Path | None = None, threads: int = 1):
@@ -455,11 +455,11 @@ class Pipeline:
         """Feed the pose network; the window's adjacent poses (n-1, 4, 4) once it is full."""
         if self.predictor is None:
             return None
-        self.buffer.append(frame.image)
+        t0 = time.perf_counter()
+        self.buffer.append(self.predictor.prepare_images(frame.image[None])[0])
         if len(self.buffer) < self.n_win:
             return None
-        t0 = time.perf_counter()
-        adj = self.predictor.predict_poses(np.stack(self.buffer))
+        adj = self.predictor.predict_poses_prepared(list(self.buffer))
         self.net_seconds += time.perf_counter() - t0
         if not np.all(np.isfinite(adj)):
             self.net_failures += 1
@@ -561,6 +561,8 @@ class Pipeline:
                               source="geometry")
         if kind in ("init", "keyframe"):
             self._keyframe_factors(t, frame, front)
+        # one iSAM2 step per frame: iSAM2 takes one Gauss-Newton step per update, so fewer updates
+        # also means less convergence (measured: an update every 2 frames doubled the ATE of 4,541 frames)
         g.update()
         if g.is_committed(t):
             self.last_pose = g.pose(t)

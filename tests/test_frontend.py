@@ -11,8 +11,8 @@ import pytest
 from lvo.data.frames import Frame
 from lvo.data.kitti import KittiOdometrySequence
 from lvo.data.synthetic import SyntheticSequence
-from lvo.frontend import (FrontendConfig, Initializer, OrbDetector, Tracker, match_descriptors, prepare_frame,
-                          sample_depth)
+from lvo.frontend import (Features, FrontendConfig, Initializer, OrbDetector, Tracker, guided_match,
+                          match_descriptors, pnp_ransac, pnp_refine, prepare_frame, sample_depth)
 from lvo.geometry import se3
 from lvo.geometry.camera import backproject_points
 
@@ -85,6 +85,55 @@ def test_matches_agree_with_synthetic_geometry(synth):
     err = np.linalg.norm(uv_pred - b.features.uv[pairs[:, 1]][valid], axis=1)
     assert valid.sum() > 100
     assert np.mean(err < 3.0) > 0.9, np.median(err)
+
+
+def _random_scene(rng, n=400, outliers=0.3, noise=0.5):
+    K = np.array([[240.0, 0, 208], [0, 240.0, 64], [0, 0, 1]])
+    T_w_c = se3.vec_to_mat(np.array([0.3, -0.1, 1.2, 0.02, -0.05, 0.01]))
+    pc = np.c_[rng.uniform(-12, 12, n), rng.uniform(-3, 3, n), rng.uniform(4, 40, n)]
+    uv = pc[:, :2] / pc[:, 2:] * 240.0 + [208, 64] + rng.normal(0, noise, (n, 2))
+    bad = rng.random(n) < outliers
+    uv[bad] += rng.uniform(8, 40, (bad.sum(), 2)) * rng.choice([-1, 1], (bad.sum(), 2))
+    return K, T_w_c, se3.transform_points(T_w_c, pc), uv, bad
+
+
+def test_pnp_ransac_and_refine_recover_the_pose():
+    rng = np.random.default_rng(3)
+    K, T_true, pts, uv, bad = _random_scene(rng)
+    T, inl = pnp_ransac(pts, uv, K, 2.5, 200)
+    assert T is not None and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.05
+    assert _rot_err_deg(T, T_true) < 0.1
+    assert np.mean(inl[~bad]) > 0.95 and not np.any(inl[bad])
+    # refinement without RANSAC from a pose several pixels off (0.15 m, 0.5 deg)
+    off = T_true @ se3.vec_to_mat(np.array([0.1, 0.05, -0.1, 0.004, 0.006, -0.003]))
+    T2, inl2 = pnp_refine(pts, uv, K, off, 2.5, 30)
+    assert T2 is not None and np.linalg.norm(T2[:3, 3] - T_true[:3, 3]) < 0.05
+    assert _rot_err_deg(T2, T_true) < 0.1
+    assert np.mean(inl2[~bad]) > 0.95 and not np.any(inl2[bad])
+    # too far off: no pose rather than a wrong one
+    lost = T_true @ se3.vec_to_mat(np.array([3.0, 0.0, 0.0, 0.0, 0.3, 0.0]))
+    assert pnp_refine(pts, uv, K, lost, 2.5, 30)[0] is None
+
+
+def test_guided_match_finds_the_true_keypoint_among_dense_distractors():
+    rng = np.random.default_rng(5)
+    n = 300
+    true_uv = rng.uniform([20, 20], [396, 108], (n, 2))
+    desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    # every true keypoint sits among 40 random neighbours within 12 px
+    d_uv = (true_uv[:, None] + rng.uniform(-12, 12, (n, 40, 2))).reshape(-1, 2)
+    d_desc = rng.integers(0, 256, (n * 40, 32), dtype=np.uint8)
+    noisy = desc.copy()
+    flip = rng.integers(0, 32, (n, 3))
+    np.put_along_axis(noisy, flip, np.take_along_axis(noisy, flip, 1) ^ 1, 1)
+    feats = Features(np.r_[true_uv, d_uv], np.r_[noisy, d_desc], np.zeros(n * 41, int), np.zeros(n * 41, np.float32))
+    pred = true_uv + rng.normal(0, 2.0, (n, 2))
+    pairs = guided_match(pred, desc, feats, radius=8.0)
+    assert len(pairs) > 0.9 * n
+    assert np.all(pairs[:, 0] == pairs[:, 1])            # each item found its own keypoint
+    # a prediction farther off than the radius finds nothing
+    assert len(guided_match(true_uv + 30.0, desc, Features(true_uv, noisy, np.zeros(n, int), np.zeros(n, np.float32)),
+                            radius=8.0)) == 0
 
 
 def test_matches_satisfy_kitti_epipolar_geometry(kitti_seq):

@@ -95,6 +95,11 @@ def test_predictor_round_trip_and_shapes(tmp_path):
     assert batch.shape == (2, 2, 4, 4)
     np.testing.assert_allclose(batch[0], T, atol=1e-6)
     assert pred.predict_direct_batch(window[None]).shape == (1, 1, 4, 4)
+    # frames prepared once (as a run does) give the same poses as the whole window
+    prepared = [pred.prepare_images(window[i:i + 1])[0] for i in range(3)]
+    np.testing.assert_allclose(pred.predict_poses_prepared(prepared), T, atol=1e-6)
+    with pytest.raises(ValueError):
+        pred.predict_poses_prepared(prepared[:2])
 
 
 def test_bad_checkpoints_raise_input_error_naming_the_file(tmp_path):

@@ -223,6 +223,9 @@ def test_cli_writes_a_kitti_dataset(tmp_path, capsys):
             assert np.abs(frame.depth - depth).max() <= 0.5 / 256 + 1e-6
         gray = KittiOdometrySequence(out, name, camera=0)[2]
         assert gray.gray.shape == (64, 208)
+        # odometry runs skip the ground-truth depth reads
+        lean = KittiOdometrySequence(out, name, load_depth=False)[4]
+        assert lean.depth is None and np.array_equal(lean.image, kseq[4].image)
 
 
 @pytest.mark.parametrize("args, word", [

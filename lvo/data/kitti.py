@@ -69,10 +69,12 @@ class KittiOdometrySequence:
         name: the sequence name (``09``, ``seq1``, ...).
         camera: 2 (colour left, falls back to 0 if absent), 0 (gray left), or None (2 then 0).
         size: (height, width) to resize frames to; intrinsics are scaled to match.
+        load_depth: attach the ground-truth depth of ``depth/`` (where present) to each frame;
+            off for odometry runs, which never read it.
     """
 
     def __init__(self, root: str | Path, name: str, camera: int | None = None,
-                 size: tuple[int, int] | None = None):
+                 size: tuple[int, int] | None = None, load_depth: bool = True):
         self.root = Path(root)
         self.name = str(name)
         self.dir = self.root / "sequences" / self.name
@@ -119,6 +121,7 @@ class KittiOdometrySequence:
             gt.timestamps = self.times.copy()
             self._gt = gt
         self.depth_dir = self.dir / "depth"
+        self.load_depth = bool(load_depth)
 
     def __len__(self) -> int:
         return len(self.image_paths)
@@ -146,7 +149,7 @@ class KittiOdometrySequence:
             i += len(self)
         if not 0 <= i < len(self):
             raise IndexError(i)
-        depth = self.depth(i) if self.has_depth else None
+        depth = self.depth(i) if self.load_depth and self.has_depth else None
         return make_frame(i, self.times[i], self.read_raw(i), self.native_intrinsics, self.size,
                           str(self.image_paths[i]), depth)
 

@@ -5,13 +5,13 @@ No torch and no gtsam here: depth enters through a plain callable (:data:`DepthF
 from .depth import DepthFn, call_depth, sample_depth, sanitize_depth
 from .features import (Features, FrontendConfig, FrontFrame, OrbDetector, guided_match, hamming,
                        match_descriptors, prepare_frame)
-from .geometry import (essential_ransac, pnp_ransac, project_world, recover_pose, refine_relative_pose, sampson_errors,
+from .geometry import (essential_ransac, pnp_ransac, pnp_refine, project_world, recover_pose, refine_relative_pose, sampson_errors,
                        triangulate)
 from .initializer import InitAttempt, InitConfig, InitResult, Initializer
 
 __all__ = ["DepthFn", "call_depth", "sample_depth", "sanitize_depth", "Features", "FrontendConfig", "FrontFrame",
            "OrbDetector", "guided_match", "hamming", "match_descriptors", "prepare_frame", "essential_ransac",
-           "pnp_ransac", "project_world", "recover_pose", "refine_relative_pose", "sampson_errors", "triangulate", "InitAttempt", "InitConfig", "InitResult",
+           "pnp_ransac", "pnp_refine", "project_world", "recover_pose", "refine_relative_pose", "sampson_errors", "triangulate", "InitAttempt", "InitConfig", "InitResult",
            "Initializer"]
 from .tracker import LocalMap, NewLandmarks, TrackResult, Tracker, TrackerConfig
 

@@ -155,23 +155,24 @@ class OrbDetector:
             return Features.empty()
         rows, cols = c.grid
         per_cell = max(1, int(np.ceil(c.n_features / (rows * cols))))
-        kps_hi = self._orb_hi.detect(gray, None)
-        cell_of = lambda kp: (min(rows - 1, int(kp.pt[1] * rows / h)), min(cols - 1, int(kp.pt[0] * cols / w)))
-        buckets: dict[tuple[int, int], list] = {}
-        for kp in kps_hi:
-            buckets.setdefault(cell_of(kp), []).append(kp)
-        short = [(r, q) for r in range(rows) for q in range(cols) if len(buckets.get((r, q), [])) < per_cell]
-        if short and c.min_fast_threshold < c.fast_threshold:
-            short_set = set(short)
-            seen = {(round(k.pt[0], 1), round(k.pt[1], 1), k.octave) for k in kps_hi}
-            for kp in self._orb_lo.detect(gray, None):
-                cell = cell_of(kp)
-                if cell in short_set and (round(kp.pt[0], 1), round(kp.pt[1], 1), kp.octave) not in seen:
-                    buckets.setdefault(cell, []).append(kp)
-        chosen = []
-        for kps in buckets.values():
-            kps.sort(key=lambda k: -k.response)
-            chosen.extend(kps[:per_cell])
+        kps = list(self._orb_hi.detect(gray, None))
+        _, cell, resp, key = _keypoint_arrays(kps, rows, cols, h, w)
+        counts = np.bincount(cell, minlength=rows * cols)
+        if c.min_fast_threshold < c.fast_threshold and np.any(counts < per_cell):
+            # refill the buckets left short from a detection at the lower FAST threshold
+            lo = list(self._orb_lo.detect(gray, None))
+            _, cell_lo, resp_lo, key_lo = _keypoint_arrays(lo, rows, cols, h, w)
+            take = (counts[cell_lo] < per_cell) & ~np.isin(key_lo, key)
+            idx = np.flatnonzero(take)
+            kps += [lo[i] for i in idx]
+            cell = np.concatenate([cell, cell_lo[idx]])
+            resp = np.concatenate([resp, resp_lo[idx]])
+        # the strongest per_cell keypoints of every bucket
+        order = np.lexsort((-resp, cell))
+        sorted_cell = cell[order]
+        first = np.searchsorted(sorted_cell, sorted_cell, side="left")
+        rank = np.arange(len(order)) - first
+        chosen = [kps[i] for i in order[rank < per_cell]]
         if not chosen:
             return Features.empty()
         chosen, desc = self._orb_hi.compute(gray, chosen)
@@ -183,8 +184,28 @@ class OrbDetector:
         return Features(uv, np.ascontiguousarray(desc, dtype=np.uint8), octave, resp)
 
 
+def _keypoint_arrays(kps, rows: int, cols: int, h: int, w: int):
+    """Pixels, grid cell, response and a (position, octave) identity key of cv2 keypoints."""
+    if not kps:
+        z = np.zeros(0, np.int64)
+        return np.zeros((0, 2)), z, np.zeros(0), z
+    uv = cv2.KeyPoint_convert(kps).astype(np.float64).reshape(-1, 2)
+    resp = np.fromiter((k.response for k in kps), np.float64, len(kps))
+    octave = np.fromiter((k.octave for k in kps), np.int64, len(kps))
+    r = np.minimum(rows - 1, (uv[:, 1] * rows / h).astype(np.int64))
+    q = np.minimum(cols - 1, (uv[:, 0] * cols / w).astype(np.int64))
+    tenths = np.round(uv * 10.0).astype(np.int64)
+    key = (tenths[:, 0] * 1_000_003 + tenths[:, 1]) * 64 + (octave & 63)
+    return uv, r * cols + q, resp, key
+
+
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise Hamming distances of two (N, 32) uint8 descriptor arrays -> (N,) int."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape[-1] % 8 == 0 and a.dtype == np.uint8 and b.dtype == np.uint8:
+        # eight bytes at a time
+        a = np.ascontiguousarray(a).view(np.uint64)
+        b = np.ascontiguousarray(b).view(np.uint64)
     return np.bitwise_count(np.bitwise_xor(a, b)).sum(axis=-1).astype(np.int64)
 
 
@@ -235,8 +256,10 @@ def _unique_by_distance(pairs: np.ndarray, dist: np.ndarray) -> np.ndarray:
 
 
 def guided_match(pred_uv: np.ndarray, desc_a: np.ndarray, feats: Features, radius: float,
-                 max_hamming: int = 80, ratio: float = 0.9, valid: np.ndarray | None = None) -> np.ndarray:
-    """Projection-guided matching: each predicted pixel takes the best keypoint within ``radius``.
+                 max_hamming: int = 80, ratio: float = 0.9, valid: np.ndarray | None = None,
+                 max_candidates: int = 32) -> np.ndarray:
+    """Projection-guided matching: each predicted pixel takes the best keypoint within ``radius``
+    (of its ``max_candidates`` nearest keypoints there).
 
     Args:
         pred_uv: (Na, 2) predicted pixels of the items to match (landmarks projected with a pose
@@ -256,17 +279,14 @@ def guided_match(pred_uv: np.ndarray, desc_a: np.ndarray, feats: Features, radiu
     idx_a = np.nonzero(ok)[0]
     if len(idx_a) == 0:
         return np.zeros((0, 2), np.int64)
-    tree = cKDTree(feats.uv)
-    cand = tree.query_ball_point(pred_uv[idx_a], r=radius)
-    qa, qb = [], []
-    for i, lst in zip(idx_a, cand):
-        if lst:
-            qa.extend([i] * len(lst))
-            qb.extend(lst)
-    if not qa:
+    k = min(len(feats), max_candidates)
+    _, nb = cKDTree(feats.uv).query(pred_uv[idx_a], k=k, distance_upper_bound=radius)
+    nb = nb.reshape(len(idx_a), k)
+    hit = nb < len(feats)          # missing neighbours come back as len(feats)
+    if not hit.any():
         return np.zeros((0, 2), np.int64)
-    qa = np.array(qa, np.int64)
-    qb = np.array(qb, np.int64)
+    qa = np.broadcast_to(idx_a[:, None], nb.shape)[hit].astype(np.int64)
+    qb = nb[hit].astype(np.int64)
     d = hamming(desc_a[qa], feats.descriptors[qb])
     # best and second best per item a
     order = np.lexsort((d, qa))

@@ -238,8 +238,9 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
     img = np.ascontiguousarray(uv, np.float64).reshape(-1, 1, 2)
     if not (np.all(np.isfinite(obj)) and np.all(np.isfinite(img))):
         return none
+    # AP3P hypotheses (half the time of EPnP's here); the LM refinements below polish the pose
     kw = dict(iterationsCount=int(iterations), reprojectionError=float(threshold_px), confidence=0.999,
-              flags=cv2.SOLVEPNP_EPNP)
+              flags=cv2.SOLVEPNP_AP3P)
     try:
         if T_w_guess is not None and finite_pose(T_w_guess):
             T_c_w = se3.invert(np.asarray(T_w_guess, np.float64))
@@ -277,4 +278,46 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
                     T_w_c, mask = T2, m2
         except cv2.error:
             pass
+    return T_w_c, mask
+
+
+def pnp_refine(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, T_w_guess: np.ndarray,
+               threshold_px: float = 2.5, min_inliers: int = 6,
+               schedule: tuple[float, ...] = (3.0, 2.0, 1.5, 1.0)) -> tuple[np.ndarray | None, np.ndarray]:
+    """Refine a nearly right pose on new matches without RANSAC: the matches within
+    ``schedule[k] * threshold_px`` of their projection are the inliers of round k, on which the
+    pose is Levenberg-Marquardt refined (cv2.solvePnPRefineLM); the shrinking gate lets a pose a
+    few pixels off reach the matches it first misses.  For the second pass of tracking, where
+    the first pass's RANSAC pose already explains most matches.
+
+    Returns:
+        (T_w_c or None, inlier mask (N,) bool at ``threshold_px``): None when fewer than
+        ``min_inliers`` agree.
+    """
+    n = len(points_w)
+    none = (None, np.zeros(n, bool))
+    if n < max(6, min_inliers) or not finite_pose(T_w_guess):
+        return none
+    obj = np.ascontiguousarray(points_w, np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(uv, np.float64).reshape(-1, 1, 2)
+    T_w_c = np.asarray(T_w_guess, np.float64)
+    for gate in schedule:
+        mask = reprojection_errors(points_w, uv, T_w_c, K) < gate * threshold_px
+        if mask.sum() < 6:
+            return none
+        T_c_w = se3.invert(T_w_c)
+        rvec, _ = cv2.Rodrigues(T_c_w[:3, :3])
+        tvec = T_c_w[:3, 3].reshape(3, 1).copy()
+        try:
+            rvec, tvec = cv2.solvePnPRefineLM(obj[mask], img[mask], K, None, rvec, tvec)
+        except cv2.error:
+            return none
+        R, _ = cv2.Rodrigues(rvec)
+        T_new = se3.invert(_rt_to_T(R, tvec))
+        if not finite_pose(T_new):
+            return none
+        T_w_c = T_new
+    mask = reprojection_errors(points_w, uv, T_w_c, K) < threshold_px
+    if mask.sum() < min_inliers:
+        return none
     return T_w_c, mask

@@ -38,7 +38,7 @@ from ..geometry.camera import Intrinsics, backproject_points
 from .depth import DepthFn, call_depth, sample_depth
 from .features import (FrontendConfig, FrontFrame, OrbDetector, _unique_by_distance, guided_match, hamming,
                        match_descriptors, prepare_frame)
-from .geometry import finite_pose, pnp_ransac, project_world, triangulate
+from .geometry import finite_pose, pnp_ransac, pnp_refine, project_world, triangulate
 from .initializer import InitResult
 
 
@@ -330,8 +330,8 @@ class Tracker:
         g = guided_match(pred, self.map.descriptors, ff.features, radius, fc.guided_max_hamming, fc.guided_ratio,
                          visible)
         if len(g) >= c.min_inliers:
-            T2, inl2 = pnp_ransac(self.map.points[g[:, 0]], ff.features.uv[g[:, 1]], K, c.pnp_threshold_px,
-                                  c.pnp_iterations, T_w_guess=best_T)
+            T2, inl2 = pnp_refine(self.map.points[g[:, 0]], ff.features.uv[g[:, 1]], K, best_T,
+                                  c.pnp_threshold_px, c.min_inliers)
             if T2 is not None and inl2.sum() >= len(best):
                 best_T, best = T2, g[inl2]
         n_matches = max(len(pairs), len(g))

@@ -117,6 +117,23 @@ class NetworkPredictor:
             T = se3_torch.vec_to_mat(adjacent.double())
             return T.cpu().numpy()
 
+    def prepare_images(self, images: np.ndarray) -> torch.Tensor:
+        """images (N, H, W, 3) -> the networks' input tensor (N, 3, height, width), for
+        :meth:`predict_poses_prepared`: a run resizes each frame once, not once per window."""
+        with torch.inference_mode():
+            return self._to_tensor(images, "images")
+
+    def predict_poses_prepared(self, window) -> np.ndarray:
+        """window: n tensors (3, height, width) from :meth:`prepare_images` (or one (n, 3,
+        height, width) tensor) -> adjacent poses (n-1, 4, 4) float64."""
+        x = torch.stack(list(window)) if not isinstance(window, torch.Tensor) else window
+        if tuple(x.shape) != (self.n_frames, 3, self.height, self.width):
+            raise ValueError(f"window must be ({self.n_frames}, 3, {self.height}, {self.width}), "
+                             f"got shape {tuple(x.shape)}")
+        with torch.inference_mode():
+            adjacent, _ = self.pose_net(x[None])
+            return se3_torch.vec_to_mat(adjacent.double())[0].cpu().numpy()
+
     def predict_poses(self, window: np.ndarray) -> np.ndarray:
         """window (n, H, W, 3) -> adjacent poses T_i->i+1 (n-1, 4, 4) float64."""
         return self.predict_poses_batch(np.asarray(window)[None])[0]
