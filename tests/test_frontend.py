@@ -316,6 +316,14 @@ def test_tracking_depth_aided_metric(synth):
     pc = se3.transform_points(se3.invert(r.T_w_c), r.points_w)
     uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
     assert np.max(np.linalg.norm(uv - r.uv, axis=1)) < 2.6
+    # tracked landmarks carry the descriptor of their latest match (the last frame's keypoints)
+    ff = prepare_frame(frames[r.frame_index], FE, OrbDetector(FE))
+    rows = tr.map.rows(r.landmark_ids)
+    assert np.sum(rows >= 0) >= 30
+    for row, p in zip(rows, r.uv):
+        if row >= 0:  # the keypoint(s) at that pixel (several octaves may share it)
+            at = np.flatnonzero(np.linalg.norm(ff.features.uv - p, axis=1) < 1e-9)
+            assert any(np.array_equal(tr.map.descriptors[row], ff.features.descriptors[k]) for k in at)
 
 
 def _umeyama_sim3(src, dst):

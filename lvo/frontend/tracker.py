@@ -1,10 +1,13 @@
 """Tracking against a local map of landmarks after initialization.
 
 Each frame: ORB features, projection-guided matching of the map's landmarks (pose guess: the
-caller's ``T_w_guess``, else a constant-velocity prediction), PnP RANSAC (OpenCV returns
-camera_T_world; inverted here to T_w_c), a second guided search with the PnP pose and a final
-refinement on the inliers.  The inlier observations (landmark id, pixel) are what the pipeline
-turns into reprojection factors.
+caller's ``T_w_guess``, else a constant-velocity prediction; when the caller's guess explains
+too few matches the constant-velocity one is tried, then global descriptor matching), PnP
+RANSAC (OpenCV returns camera_T_world; inverted here to T_w_c), a second guided search with the
+PnP pose and a RANSAC-free refinement on its matches.  The inlier observations (landmark id,
+pixel) are what the pipeline turns into reprojection factors.  A tracked landmark takes the
+descriptor of its latest match (``refresh_descriptors``): driving towards a point changes its
+scale in the image faster than keyframes are made at speed.
 
 Keyframes: a frame becomes a keyframe when it tracks fewer than ``keyframe_min_tracked_ratio``
 of the inliers of the last keyframe, fewer than ``keyframe_min_inliers`` inliers, moved more than
@@ -63,6 +66,7 @@ class TrackerConfig:
     max_landmarks: int = 4000
     cull_after_frames: int = 30
     cull_min_found_ratio: float = 0.25
+    refresh_descriptors: bool = True  # a tracked landmark takes the descriptor of its latest inlier match
 
 
 @dataclass
@@ -317,7 +321,19 @@ class Tracker:
         if len(pairs) >= c.min_inliers:
             T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], K, c.pnp_threshold_px,
                                 c.pnp_iterations, T_w_guess=guess)
-        if T is None or inl.sum() < c.min_inliers:  # the guess was poor: global descriptor matching
+        if (T is None or inl.sum() < c.min_inliers) and T_w_guess is not None:
+            # the given guess was poor: the constant-velocity prediction
+            cv = self._guess(None)
+            if finite_pose(cv):
+                pred, z = project_world(self.map.points, cv, K)
+                pairs_cv = guided_match(pred, self.map.descriptors, ff.features, 3.0 * radius, fc.guided_max_hamming,
+                                        fc.guided_ratio, _in_image(pred, w, h) & (z > 0))
+                if len(pairs_cv) >= c.min_inliers:
+                    T_cv, inl_cv = pnp_ransac(self.map.points[pairs_cv[:, 0]], ff.features.uv[pairs_cv[:, 1]], K,
+                                              c.pnp_threshold_px, c.pnp_iterations, T_w_guess=cv)
+                    if T_cv is not None and (T is None or inl_cv.sum() > inl.sum()):
+                        T, inl, pairs = T_cv, inl_cv, pairs_cv
+        if T is None or inl.sum() < c.min_inliers:  # no guess explains the matches: global descriptor matching
             pairs = match_descriptors(self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming,
                                       fc.cross_check)
             T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], K, c.pnp_threshold_px,
@@ -341,6 +357,8 @@ class Tracker:
         self.map.n_visible[visible] += 1
         self.map.n_found[best[:, 0]] += 1
         self.map.last_seen[best[:, 0]] = self.n_frames
+        if c.refresh_descriptors:  # the latest appearance: a landmark seen ever closer changes scale
+            self.map.descriptors[best[:, 0]] = ff.features.descriptors[best[:, 1]]
         self._T_prev, self._T_last = self._T_last, best_T
         self.consecutive_failures = 0
         ids = self.map.ids[best[:, 0]].copy()
