@@ -23,7 +23,7 @@ init:
   min_matches: 100         # the paper's threshold M
 tracker:
   keyframe_baseline_ratio: 0.25
-  keyframe_min_inliers: 60
+  keyframe_min_inliers: 80
   keyframe_max_interval: 8
   max_landmarks: 2000
 graph:

@@ -135,7 +135,7 @@ class Components:
 
 # Run-time defaults of the front end where they differ from the library's (keyframes every few
 # metres rather than every frame: the graph's cost grows with the keyframes).
-TRACKER_DEFAULTS = {"keyframe_baseline_ratio": 0.25, "keyframe_min_inliers": 60, "keyframe_max_interval": 8,
+TRACKER_DEFAULTS = {"keyframe_baseline_ratio": 0.25, "keyframe_min_inliers": 80, "keyframe_max_interval": 8,
                     "max_landmarks": 2000}
 FRONTEND_DEFAULTS = {"n_features": 1000}
 GRAPH_DEFAULTS = {"depth_sigma_b": 0.003}

@@ -7,7 +7,10 @@ is each one's own.  Prints one JSON object::
     {"lvo": {"fps", "peak_mb", "ate_rmse", ...}, "baseline": {"fps", "peak_mb", "ate_rmse", ...},
      "fps_ratio": lvo_fps / baseline_fps, ...}
 
-ATE is Sim(3)-aligned (evo).  Default data: a synthetic 128x416 sequence rendered here.
+ATE is Sim(3)-aligned (evo); for paths over 100 m the KITTI devkit's t_err/r_err (Sim(3)-aligned)
+of the optimized and the raw network trajectory are added.  Default data: a synthetic 128x416
+sequence rendered here.  A KITTI-length run: ``lvo-synth /tmp/long --sequences 00 --frames 4541
+--seed 7`` then ``--root /tmp/long --sequence 00``.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ import time
 def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q):
     from lvo import vo
     from lvo.eval import ate
+    from lvo.eval.kitti_metric import kitti_metric
 
     cfg = vo.load_run_config()
     seq = vo.open_sequence(root, sequence, cfg)
@@ -31,9 +35,14 @@ def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q):
            "keyframes": res.stats["keyframes"], "frames_lost": res.stats["frames_lost"],
            "mode": res.stats["mode"]}
     if res.ground_truth is not None:
-        out["ate_rmse"] = ate(res.ground_truth, res.optimized, align="sim3")["rmse"]
-        if res.raw is not None:
-            out["raw_ate_rmse"] = ate(res.ground_truth, res.raw, align="sim3")["rmse"]
+        for key, traj in (("", res.optimized), ("raw_", res.raw)):
+            if traj is None:
+                continue
+            out[f"{key}ate_rmse"] = ate(res.ground_truth, traj, align="sim3")["rmse"]
+            if res.ground_truth.path_lengths()[-1] > 100.0:  # the devkit's shortest segment
+                m = kitti_metric(res.ground_truth, traj, align="sim3")
+                out[f"{key}t_err_percent"] = m["t_err_percent"]
+                out[f"{key}r_err_deg_per_100m"] = m["r_err_deg_per_100m"]
     q.put(out)
 
 
