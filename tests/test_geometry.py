@@ -1,7 +1,6 @@
 """Geometry against gtsam (an independent implementation) and identities."""
 import gtsam
 import numpy as np
-import pytest
 import torch
 from gtsam import Pose3, Rot3
 

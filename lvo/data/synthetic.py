@@ -286,7 +286,6 @@ class StreetRenderer:
         R = np.asarray(T_w_c[:3, :3], np.float64)
         C = np.asarray(T_w_c[:3, 3], np.float64)
         D = self.rays @ R.T.astype(np.float32)  # world-oriented ray directions (H, W, 3)
-        H, W = self.H, self.W
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             dy = D[..., 1]
             tg = np.where(dy > 1e-6, (GROUND_Y - C[1]) / dy, np.inf).astype(np.float32)

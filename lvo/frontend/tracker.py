@@ -311,28 +311,16 @@ class Tracker:
         if len(ff.features) < c.min_inliers:
             return self._fail(ff, guess, f"too few features ({len(ff.features)})")
         K = ff.intrinsics.K
-        w, h = ff.intrinsics.width, ff.intrinsics.height
+        w = ff.intrinsics.width
         radius = fc.guided_radius * w if fc.guided_radius < 1 else fc.guided_radius
-        pred, z = project_world(self.map.points, guess, K)
-        visible = _in_image(pred, w, h) & (z > 0)
-        pairs = guided_match(pred, self.map.descriptors, ff.features, 3.0 * radius, fc.guided_max_hamming,
-                             fc.guided_ratio, visible)
-        T, inl = (None, None)
-        if len(pairs) >= c.min_inliers:
-            T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], K, c.pnp_threshold_px,
-                                c.pnp_iterations, T_w_guess=guess)
+        pairs, T, inl = self._localize(ff, guess, 3.0 * radius)
         if (T is None or inl.sum() < c.min_inliers) and T_w_guess is not None:
             # the given guess was poor: the constant-velocity prediction
             cv = self._guess(None)
             if finite_pose(cv):
-                pred, z = project_world(self.map.points, cv, K)
-                pairs_cv = guided_match(pred, self.map.descriptors, ff.features, 3.0 * radius, fc.guided_max_hamming,
-                                        fc.guided_ratio, _in_image(pred, w, h) & (z > 0))
-                if len(pairs_cv) >= c.min_inliers:
-                    T_cv, inl_cv = pnp_ransac(self.map.points[pairs_cv[:, 0]], ff.features.uv[pairs_cv[:, 1]], K,
-                                              c.pnp_threshold_px, c.pnp_iterations, T_w_guess=cv)
-                    if T_cv is not None and (T is None or inl_cv.sum() > inl.sum()):
-                        T, inl, pairs = T_cv, inl_cv, pairs_cv
+                pairs_cv, T_cv, inl_cv = self._localize(ff, cv, 3.0 * radius)
+                if T_cv is not None and (T is None or inl_cv.sum() > inl.sum()):
+                    pairs, T, inl = pairs_cv, T_cv, inl_cv
         if T is None or inl.sum() < c.min_inliers:  # no guess explains the matches: global descriptor matching
             pairs = match_descriptors(self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming,
                                       fc.cross_check)
@@ -341,10 +329,7 @@ class Tracker:
         if T is None:
             return self._fail(ff, guess, "PnP failed", len(pairs))
         best_T, best = T, pairs[inl]
-        pred, z = project_world(self.map.points, best_T, K)
-        visible = _in_image(pred, w, h) & (z > 0)
-        g = guided_match(pred, self.map.descriptors, ff.features, radius, fc.guided_max_hamming, fc.guided_ratio,
-                         visible)
+        g, visible = self._guided(ff, best_T, radius)
         if len(g) >= c.min_inliers:
             T2, inl2 = pnp_refine(self.map.points[g[:, 0]], ff.features.uv[g[:, 1]], K, best_T,
                                   c.pnp_threshold_px, c.min_inliers)
@@ -372,6 +357,27 @@ class Tracker:
             res.new_landmarks = self._make_keyframe(ff, best_T, best)
         self._cull()
         return res
+
+    def _guided(self, ff: FrontFrame, T_w_c: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Map landmarks projected with ``T_w_c`` and matched within ``radius``: (pairs (K, 2)
+        of (map row, feature), the mask of landmarks predicted in view)."""
+        fc = self.frontend
+        intr = ff.intrinsics
+        pred, z = project_world(self.map.points, T_w_c, intr.K)
+        visible = _in_image(pred, intr.width, intr.height) & (z > 0)
+        pairs = guided_match(pred, self.map.descriptors, ff.features, radius, fc.guided_max_hamming, fc.guided_ratio,
+                             visible)
+        return pairs, visible
+
+    def _localize(self, ff: FrontFrame, T_w_guess: np.ndarray, radius: float):
+        """Guided matching around a pose guess, then PnP RANSAC: (pairs, T_w_c or None, inlier mask or None)."""
+        c = self.config
+        pairs, _ = self._guided(ff, T_w_guess, radius)
+        if len(pairs) < c.min_inliers:
+            return pairs, None, None
+        T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], ff.intrinsics.K,
+                            c.pnp_threshold_px, c.pnp_iterations, T_w_guess=T_w_guess)
+        return pairs, T, inl
 
     def _keyframe_reason(self, T_w_c: np.ndarray, n_inl: int, rows: np.ndarray) -> str:
         c = self.config
