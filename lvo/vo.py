@@ -113,6 +113,11 @@ class RunConfig:
     bridge_rot_sigma: float = 0.2     # rad, constant-velocity bridge over lost frames (no network)
     bridge_trans_sigma: float = 2.0
     reinit_after_failures: int = 3    # consecutive tracking failures before re-initializing
+    parallax_without_depth_deg: float = 0.3  # the tracker's triangulation parallax threshold when no depth
+                                      # seeds landmarks (geometry first / only): triangulation is then the
+                                      # only source of new landmarks, and the graph's reprojection factors
+                                      # absorb low-parallax points (kitti_mini: 0 frames lost instead of 38
+                                      # at 1.0 deg).  With depth, tracker.triangulate_min_parallax_deg applies.
     batch_lm: bool = False            # a batch Levenberg-Marquardt pass at the end (--batch-lm)
     segment_frames: int = 150         # the graph is closed every N frames and a new one continues from
                                       # its last poses (held by priors): memory and iSAM2 time stay
@@ -359,6 +364,10 @@ class Pipeline:
         self.comps = comps
         self.predictor = predictor
         self.full = full                      # networks in their domain: depth-aided, depth priors
+        if not full:
+            comps = dataclasses.replace(comps, tracker=dataclasses.replace(
+                comps.tracker, triangulate_min_parallax_deg=float(config.parallax_without_depth_deg)))
+            self.comps = comps
         # out of domain (geometry first) the network's poses give no factors at all
         self.use_net = predictor is not None and config.use_network_poses and full
         self.depth_fn = _DepthCache(predictor) if full else None

@@ -83,6 +83,19 @@ def test_out_of_domain_network_does_not_hurt(seq, geometry_run):
     assert _ate(res, res.optimized) <= 1.05 * _ate(geometry_run, geometry_run.optimized)
 
 
+def test_geometry_only_tracks_real_kitti(kitti_mini):
+    """The real KITTI sample at full resolution, ORB features alone: low-parallax triangulation
+    (``parallax_without_depth_deg``) keeps the map populated, so tracking holds through the 51
+    frames (with the tracker's 1 degree it lost 38 of them) and the graph stays within 2 % of
+    the path."""
+    seq = KittiOdometrySequence(kitti_mini, "seq1", load_depth=False)
+    res = vo.run_sequence(seq, None, vo.RunConfig(), progress=False)
+    _check_trajectory(res, len(seq))
+    assert res.stats["mode"] == "geometry_only"
+    assert res.stats["initializations"] == 1 and res.stats["frames_lost"] <= 3
+    assert _ate(res, res.optimized) < 0.02 * res.ground_truth.path_lengths()[-1]
+
+
 class _Faulty:
     """A sequence with black and saturated frames and a network that sometimes outputs NaN."""
 
@@ -152,5 +165,5 @@ def test_shipped_run_config_is_the_default():
     assert vo.components(shipped) == vo.components(builtin)
     for f in ("batch_lm", "use_network_poses", "use_depth_priors", "geometry_rot_sigma", "geometry_trans_sigma",
               "geometry_trans_sigma_fused", "feedback_landmarks", "keyframe_pose_from_graph", "network_scale_frames", "nominal_depth", "segment_frames", "max_new_landmarks",
-              "max_projections", "landmark_prior_ratio", "reinit_after_failures", "weighting"):
+              "max_projections", "landmark_prior_ratio", "reinit_after_failures", "parallax_without_depth_deg", "weighting"):
         assert getattr(shipped, f) == getattr(builtin, f), f
