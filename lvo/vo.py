@@ -125,6 +125,10 @@ class RunConfig:
     max_new_landmarks: int = 60       # landmarks entering the graph per keyframe
     max_projections: int = 150        # reprojection factors per keyframe
     landmark_prior_ratio: float = 1.0  # weak point prior: sigma = ratio x depth in the first keyframe
+    landmark_prior_ratio_without_depth: float = 100.0  # the same without depth priors (geometry first /
+                                      # only): there the point priors would tie the graph to the tracker's
+                                      # drifting scale, so they only regularize (synthetic 10, 400 frames:
+                                      # geometry-only ATE 40.9 m instead of 85.4 m)
     nominal_depth: float = 15.0       # m: the median landmark depth of a street scene.  Monocular maps
                                       # have no metric unit: translation sigmas (given in metres) are
                                       # scaled by median initial landmark depth / nominal_depth
@@ -599,7 +603,8 @@ class Pipeline:
         A landmark enters the graph once two keyframes have seen it (its first sighting is
         remembered until then): its world point, both projections, the learned depth prior at
         its first keyframe (the network's depth at that pixel) and a weak prior
-        on the point (sigma ``landmark_prior_ratio`` x its depth) that keeps nearly degenerate
+        on the point (sigma ``landmark_prior_ratio`` x its depth, ``landmark_prior_ratio_without_depth``
+        without depth priors) that keeps nearly degenerate
         points from making the system indeterminate.  Later keyframes add their projections.
         At most ``max_new_landmarks`` enter and ``max_projections`` projections are added per
         keyframe, best-spread first, so iSAM2's work per keyframe stays bounded.
@@ -681,7 +686,9 @@ class Pipeline:
                 g.add_depth_prior(node, lid, d, self.depth_sigma(d))
         T = self.pose_of(observations[0][0])
         z = (se3.invert(T)[:3, :3] @ np.asarray(p_w) + se3.invert(T)[:3, 3])[2]
-        sigma = max(self.cfg.landmark_prior_ratio * abs(z), 1e-3)
+        with_depth = self.full and self.cfg.use_depth_priors
+        ratio = self.cfg.landmark_prior_ratio if with_depth else self.cfg.landmark_prior_ratio_without_depth
+        sigma = max(ratio * abs(z), 1e-3)
         g.add_custom_factor(gtsam.PriorFactorPoint3(L(lid), np.asarray(p_w, np.float64),
                                                     gtsam.noiseModel.Isotropic.Sigma(3, sigma)), source="landmark_prior")
         return True

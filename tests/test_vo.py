@@ -165,5 +165,5 @@ def test_shipped_run_config_is_the_default():
     assert vo.components(shipped) == vo.components(builtin)
     for f in ("batch_lm", "use_network_poses", "use_depth_priors", "geometry_rot_sigma", "geometry_trans_sigma",
               "geometry_trans_sigma_fused", "feedback_landmarks", "keyframe_pose_from_graph", "network_scale_frames", "nominal_depth", "segment_frames", "max_new_landmarks",
-              "max_projections", "landmark_prior_ratio", "reinit_after_failures", "parallax_without_depth_deg", "weighting"):
+              "max_projections", "landmark_prior_ratio", "landmark_prior_ratio_without_depth", "reinit_after_failures", "parallax_without_depth_deg", "weighting"):
         assert getattr(shipped, f) == getattr(builtin, f), f
