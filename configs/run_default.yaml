@@ -16,9 +16,11 @@ segment_frames: 150        # close the graph every N frames, continue from its l
 max_new_landmarks: 60      # landmarks entering the graph per keyframe
 max_projections: 150       # reprojection factors per keyframe
 landmark_prior_ratio: 1.0  # weak prior on each landmark: sigma = ratio x its depth
-landmark_prior_ratio_without_depth: 100.0  # the same without depth priors (geometry first/only): a regularizer only
+landmark_prior_ratio_without_depth: 100.0  # the same without depth priors (geometry first/only, or
+                                           # use_depth_priors false): a regularizer only
 reinit_after_failures: 3   # tracking failures in a row before Algorithm 1 re-initializes
-parallax_without_depth_deg: 0.3  # triangulation parallax threshold without depth seeding (geometry first/only)
+parallax_without_depth_deg: 0.3  # triangulation parallax threshold without depth seeding (geometry first/only;
+                                 # replaces tracker.triangulate_min_parallax_deg there)
 frontend:
   n_features: 1000
 init:

@@ -42,6 +42,11 @@ at the start (the networks' rotations against the essential-matrix rotations of 
 frame pairs) switches to geometry-first mode (ORB-only initialization, triangulated
 landmarks, no depth priors, no network factors: the raw network trajectory is still
 reported) when the network is far off.
+
+**Without depth** (geometry first or geometry only) new landmarks come from triangulation alone,
+accepted down to ``parallax_without_depth_deg`` of parallax, and the landmarks' point priors only
+regularize (``landmark_prior_ratio_without_depth``): anchored at the tracker's triangulations they
+would otherwise hold the graph to the tracker's drifting scale.
 """
 from __future__ import annotations
 
@@ -114,10 +119,11 @@ class RunConfig:
     bridge_trans_sigma: float = 2.0
     reinit_after_failures: int = 3    # consecutive tracking failures before re-initializing
     parallax_without_depth_deg: float = 0.3  # the tracker's triangulation parallax threshold when no depth
-                                      # seeds landmarks (geometry first / only): triangulation is then the
-                                      # only source of new landmarks, and the graph's reprojection factors
-                                      # absorb low-parallax points (kitti_mini: 0 frames lost instead of 38
-                                      # at 1.0 deg).  With depth, tracker.triangulate_min_parallax_deg applies.
+                                      # seeds landmarks (geometry first / only), in place of
+                                      # tracker.triangulate_min_parallax_deg, which applies with depth:
+                                      # triangulation is then the only source of new landmarks, and the
+                                      # graph's reprojection factors absorb low-parallax points
+                                      # (kitti_mini: 0 frames lost instead of 38 at 1.0 deg)
     batch_lm: bool = False            # a batch Levenberg-Marquardt pass at the end (--batch-lm)
     segment_frames: int = 150         # the graph is closed every N frames and a new one continues from
                                       # its last poses (held by priors): memory and iSAM2 time stay
@@ -126,7 +132,8 @@ class RunConfig:
     max_projections: int = 150        # reprojection factors per keyframe
     landmark_prior_ratio: float = 1.0  # weak point prior: sigma = ratio x depth in the first keyframe
     landmark_prior_ratio_without_depth: float = 100.0  # the same without depth priors (geometry first /
-                                      # only): there the point priors would tie the graph to the tracker's
+                                      # only, or use_depth_priors false): there the point priors would tie
+                                      # the graph to the tracker's
                                       # drifting scale, so they only regularize (synthetic 10, 400 frames:
                                       # geometry-only ATE 40.9 m instead of 85.4 m)
     nominal_depth: float = 15.0       # m: the median landmark depth of a street scene.  Monocular maps
@@ -151,12 +158,16 @@ GRAPH_DEFAULTS = {"depth_sigma_b": 0.003}
 
 
 def components(config: RunConfig, source: str = "config") -> Components:
-    return Components(
+    comps = Components(
         from_dict(FrontendConfig, {**FRONTEND_DEFAULTS, **config.frontend}, source, "frontend."),
         from_dict(InitConfig, config.init, source, "init."),
         from_dict(TrackerConfig, {**TRACKER_DEFAULTS, **config.tracker}, source, "tracker."),
         GraphConfig.from_dict({**GRAPH_DEFAULTS, **config.graph}, source),
     )
+    if comps.frontend.guided_max_candidates < 1:
+        raise InputError(f"frontend.guided_max_candidates must be at least 1, got "
+                         f"{comps.frontend.guided_max_candidates}", source)
+    return comps
 
 
 def load_run_config(path: str | Path | None = None) -> RunConfig:
@@ -168,7 +179,8 @@ def load_run_config(path: str | Path | None = None) -> RunConfig:
 
 # --------------------------------------------------------------------------- inputs
 def open_sequence(root: str | Path, name: str, config: RunConfig | None = None) -> KittiOdometrySequence:
-    """A KITTI-layout sequence at its native resolution (the front end picks its own size)."""
+    """A KITTI-layout sequence at its native resolution (the front end picks its own size),
+    without its ground-truth depth maps (a run never reads them)."""
     camera = None if config is None else config.camera
     return KittiOdometrySequence(root, name, camera=camera, load_depth=False)
 
@@ -469,10 +481,13 @@ class Pipeline:
         if self.predictor is None:
             return None
         t0 = time.perf_counter()
-        self.buffer.append(self.predictor.prepare_images(frame.image[None])[0])
+        # each frame is resized for the network once (predictors without that step get the window)
+        prepared = hasattr(self.predictor, "prepare_images") and hasattr(self.predictor, "predict_poses_prepared")
+        self.buffer.append(self.predictor.prepare_images(frame.image[None])[0] if prepared else frame.image)
         if len(self.buffer) < self.n_win:
             return None
-        adj = self.predictor.predict_poses_prepared(list(self.buffer))
+        adj = (self.predictor.predict_poses_prepared(list(self.buffer)) if prepared
+               else self.predictor.predict_poses(np.stack(self.buffer)))
         self.net_seconds += time.perf_counter() - t0
         if not np.all(np.isfinite(adj)):
             self.net_failures += 1

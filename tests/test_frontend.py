@@ -326,6 +326,29 @@ def test_tracking_depth_aided_metric(synth):
             assert any(np.array_equal(tr.map.descriptors[row], ff.features.descriptors[k]) for k in at)
 
 
+def test_tracking_falls_back_to_constant_velocity(synth, monkeypatch):
+    """A caller's guess 5 m off: the constant-velocity prediction is tried next, and tracking
+    holds without the global descriptor matching (disabled here)."""
+    import lvo.frontend.tracker as tracker_mod
+
+    seq, frames = synth
+    init = Initializer("depth_aided", GTDepth(frames), frontend=FE)
+    res = next(r for r in (init.push(f) for f in frames) if r is not None)
+    tr = Tracker.from_init(res, depth_fn=GTDepth(frames), frontend=FE)
+    start = res.cur_index + 1
+    for f in frames[start:start + 3]:
+        assert tr.track(f).ok
+    def no_global(*args, **kwargs):
+        raise AssertionError("global matching was used")
+    monkeypatch.setattr(tracker_mod, "match_descriptors", no_global)
+    for f in frames[start + 3:start + 7]:
+        wrong = tr._T_last @ se3.vec_to_mat(np.array([5.0, 0.0, -5.0, 0.0, 0.2, 0.0]))
+        r = tr.track(f, wrong)
+        assert r.ok and r.n_inliers >= 30
+        T_gt = se3.relative(seq.poses[res.ref_index], seq.poses[f.index])
+        assert _rot_err_deg(r.T_w_c, T_gt) < 0.5
+
+
 def _umeyama_sim3(src, dst):
     mu_s, mu_d = src.mean(0), dst.mean(0)
     xs, xd = src - mu_s, dst - mu_d

@@ -155,6 +155,9 @@ def test_run_config_refuses_unknown_keys(tmp_path):
     p.write_text("frontend:\n  n_features: lots\n")
     with pytest.raises(InputError, match="run.yaml: frontend.n_features: expected an integer"):
         vo.load_run_config(p)
+    p.write_text("frontend:\n  guided_max_candidates: 0\n")
+    with pytest.raises(InputError, match="guided_max_candidates must be at least 1"):
+        vo.load_run_config(p)
 
 
 def test_shipped_run_config_is_the_default():

@@ -53,7 +53,7 @@ def _baseline(root, sequence, max_frames, q):
     from lvo.eval import ate
     from lvo.vo import peak_memory_mb
 
-    seq = KittiOdometrySequence(root, sequence)
+    seq = KittiOdometrySequence(root, sequence, load_depth=False)
     n = len(seq) if max_frames is None else min(len(seq), max_frames)
     t0 = time.perf_counter()
     traj, stats = opencv_mono_vo(seq[i] for i in range(n))

@@ -37,7 +37,8 @@ class FrontendConfig:
         guided_ratio / guided_max_hamming / guided_radius: projection-guided search
             (ORB-SLAM's SearchByProjection): a landmark projected with a pose hypothesis is
             matched to the best keypoint within ``guided_radius`` pixels (a fraction of the
-            image width when < 1).
+            image width when < 1) among its ``guided_max_candidates`` nearest keypoints there
+            (the cap bounds the work of the tracker's wide first pass at 3x the radius).
     """
 
     size: tuple[int, int] | None = None
@@ -54,6 +55,7 @@ class FrontendConfig:
     guided_ratio: float = 0.9
     guided_max_hamming: int = 80
     guided_radius: float = 0.02
+    guided_max_candidates: int = 32
 
 
 @dataclass
@@ -266,11 +268,14 @@ def guided_match(pred_uv: np.ndarray, desc_a: np.ndarray, feats: Features, radiu
             hypothesis); rows with non-finite values or ``valid == False`` are skipped.
         desc_a: (Na, 32) their descriptors.
         feats: the keypoints to search.
-        radius: search radius in pixels.
+        radius: search radius in pixels (keypoints closer than it).
+        max_candidates: at most this many nearest keypoints within the radius are compared.
     Returns:
         (K, 2) int64 pairs ``(i_a, i_feature)``, one-to-one (a keypoint claimed twice keeps the
         closer descriptor).
     """
+    if max_candidates < 1:
+        raise ValueError(f"max_candidates must be at least 1, got {max_candidates}")
     if len(feats) == 0 or len(pred_uv) == 0:
         return np.zeros((0, 2), np.int64)
     ok = np.all(np.isfinite(pred_uv), axis=1)

@@ -221,12 +221,14 @@ def reprojection_errors(points_w: np.ndarray, uv: np.ndarray, T_w_c: np.ndarray,
 def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px: float = 2.5,
                iterations: int = 300, T_w_guess: np.ndarray | None = None,
                min_inliers: int = 6) -> tuple[np.ndarray | None, np.ndarray]:
-    """Camera pose from 3-D-2-D matches: cv2.solvePnPRansac, then Levenberg-Marquardt
-    refinement on the inliers (cv2.solvePnPRefineLM) and a final inlier test.
+    """Camera pose from 3-D-2-D matches: cv2.solvePnPRansac with AP3P hypotheses, then
+    Levenberg-Marquardt refinement on the inliers (cv2.solvePnPRefineLM) and a final inlier test.
 
     Args:
         points_w: (N, 3) world points; uv: (N, 2) their pixels in the camera.
-        T_w_guess: optional initial pose T_w_c (used as the extrinsic guess).
+        T_w_guess: optional pose T_w_c, passed to OpenCV as the extrinsic guess; OpenCV uses it
+            only with SOLVEPNP_ITERATIVE, so with AP3P it does not change the result (the guess
+            matters upstream, where it steers the guided matching).
     Returns:
         (T_w_c 4x4 or None, inlier mask (N,) bool).  OpenCV's camera_T_world is inverted here.
     """

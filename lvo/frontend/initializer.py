@@ -358,7 +358,7 @@ class Initializer:
         for r in (2.0 * radius, radius):  # guided search with the PnP pose, then refine
             pred, _ = project_world(pts, best_T, K)
             g = guided_match(pred, ref.features.descriptors[vidx], cur.features, r, fc.guided_max_hamming,
-                             fc.guided_ratio)
+                             fc.guided_ratio, max_candidates=fc.guided_max_candidates)
             if len(g) < 6:
                 break
             T2, inl2 = pnp_ransac(pts[g[:, 0]], cur.features.uv[g[:, 1]], K, c.pnp_threshold_px,

@@ -314,7 +314,7 @@ class Tracker:
         w = ff.intrinsics.width
         radius = fc.guided_radius * w if fc.guided_radius < 1 else fc.guided_radius
         pairs, T, inl = self._localize(ff, guess, 3.0 * radius)
-        if (T is None or inl.sum() < c.min_inliers) and T_w_guess is not None:
+        if (T is None or inl.sum() < c.min_inliers) and T_w_guess is not None and finite_pose(T_w_guess):
             # the given guess was poor: the constant-velocity prediction
             cv = self._guess(None)
             if finite_pose(cv):
@@ -366,7 +366,7 @@ class Tracker:
         pred, z = project_world(self.map.points, T_w_c, intr.K)
         visible = _in_image(pred, intr.width, intr.height) & (z > 0)
         pairs = guided_match(pred, self.map.descriptors, ff.features, radius, fc.guided_max_hamming, fc.guided_ratio,
-                             visible)
+                             visible, fc.guided_max_candidates)
         return pairs, visible
 
     def _localize(self, ff: FrontFrame, T_w_guess: np.ndarray, radius: float):

@@ -1,4 +1,5 @@
-"""Run-time inference: depth and window poses from a checkpoint, numpy in, numpy out.
+"""Run-time inference: depth and window poses from a checkpoint, numpy in, numpy out (the
+prepared-frame path excepted).
 
 :class:`NetworkPredictor` wraps the depth and pose networks of a checkpoint (a training
 checkpoint or a model checkpoint, see :mod:`lvo.nets.checkpoint`).  Inputs are RGB float32 images
@@ -11,6 +12,9 @@ through the photometric loss).
   back (bilinear) to the input size.
 * ``predict_poses(window (n, H, W, 3)) -> (n-1, 4, 4)`` float64 adjacent poses ``T_i->i+1``
   (frame i+1 expressed in frame i, lvo's convention), and ``predict_poses_batch``.
+* ``prepare_images(images (N, H, W, 3)) -> tensor (N, 3, height, width)`` and
+  ``predict_poses_prepared(n such frames) -> (n-1, 4, 4)``: the same poses from frames resized
+  once each, for a run that slides the window one frame at a time.
 
 The shipped demo model (``lvo/models/demo.pt``, trained on the synthetic world by
 ``tools/make_demo_model.py``) is the default checkpoint.
