@@ -12,7 +12,7 @@ feedback_landmarks: true   # optimized landmarks go back into the tracker's map
 keyframe_pose_from_graph: false  # true: the next PnP relative pose starts from the optimized keyframe
 network_scale_frames: 0    # >0: rescale network translations by |t_PnP|/|t_net| measured over N frames
 nominal_depth: 15.0        # m: median landmark depth of a street scene (map unit = median depth / this)
-segment_frames: 150        # close the graph every N frames, continue from its last poses (0: one graph)
+segment_frames: 100        # close the graph every N frames, continue from its last poses (0: one graph)
 max_new_landmarks: 60      # landmarks entering the graph per keyframe
 max_projections: 150       # reprojection factors per keyframe
 landmark_prior_ratio: 1.0  # weak prior on each landmark: sigma = ratio x its depth

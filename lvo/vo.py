@@ -125,7 +125,7 @@ class RunConfig:
                                       # graph's reprojection factors absorb low-parallax points
                                       # (kitti_mini: 0 frames lost instead of 38 at 1.0 deg)
     batch_lm: bool = False            # a batch Levenberg-Marquardt pass at the end (--batch-lm)
-    segment_frames: int = 150         # the graph is closed every N frames and a new one continues from
+    segment_frames: int = 100         # the graph is closed every N frames and a new one continues from
                                       # its last poses (held by priors): memory and iSAM2 time stay
                                       # bounded on long sequences (0: one graph for the whole run)
     max_new_landmarks: int = 60       # landmarks entering the graph per keyframe
