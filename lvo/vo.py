@@ -380,6 +380,10 @@ class Pipeline:
         self.comps = comps
         self.predictor = predictor
         self.full = full                      # networks in their domain: depth-aided, depth priors
+        self.depth_priors = full and config.use_depth_priors
+        # each frame is resized for the pose network once (predictors without that step get the window)
+        self.prepared_frames = (hasattr(predictor, "prepare_images") and
+                                hasattr(predictor, "predict_poses_prepared"))
         if not full:
             comps = dataclasses.replace(comps, tracker=dataclasses.replace(
                 comps.tracker, triangulate_min_parallax_deg=float(config.parallax_without_depth_deg)))
@@ -481,12 +485,11 @@ class Pipeline:
         if self.predictor is None:
             return None
         t0 = time.perf_counter()
-        # each frame is resized for the network once (predictors without that step get the window)
-        prepared = hasattr(self.predictor, "prepare_images") and hasattr(self.predictor, "predict_poses_prepared")
-        self.buffer.append(self.predictor.prepare_images(frame.image[None])[0] if prepared else frame.image)
+        self.buffer.append(self.predictor.prepare_images(frame.image[None])[0] if self.prepared_frames
+                           else frame.image)
         if len(self.buffer) < self.n_win:
             return None
-        adj = (self.predictor.predict_poses_prepared(list(self.buffer)) if prepared
+        adj = (self.predictor.predict_poses_prepared(list(self.buffer)) if self.prepared_frames
                else self.predictor.predict_poses(np.stack(self.buffer)))
         self.net_seconds += time.perf_counter() - t0
         if not np.all(np.isfinite(adj)):
@@ -630,7 +633,7 @@ class Pipeline:
         kind, nl, res = front
         self.keyframes.append(t)
         depth_map = None
-        if self.full and self.cfg.use_depth_priors and self.depth_fn is not None:
+        if self.depth_priors and self.depth_fn is not None:
             depth_map = sanitize_depth(self.depth_fn(frame.image))
         if res is not None:
             intr, T_w_c = res.intrinsics, res.T_w_c
@@ -695,14 +698,13 @@ class Pipeline:
         n_ok = sum(g.add_projection(node, lid, uv) is not None for node, uv in observations)
         if n_ok == 0:
             return False
-        if self.full and self.cfg.use_depth_priors:
+        if self.depth_priors:
             node, d = (observations[0][0], depth_first) if depth_at is None else depth_at
             if d is not None and d > 0:
                 g.add_depth_prior(node, lid, d, self.depth_sigma(d))
         T = self.pose_of(observations[0][0])
         z = (se3.invert(T)[:3, :3] @ np.asarray(p_w) + se3.invert(T)[:3, 3])[2]
-        with_depth = self.full and self.cfg.use_depth_priors
-        ratio = self.cfg.landmark_prior_ratio if with_depth else self.cfg.landmark_prior_ratio_without_depth
+        ratio = self.cfg.landmark_prior_ratio if self.depth_priors else self.cfg.landmark_prior_ratio_without_depth
         sigma = max(ratio * abs(z), 1e-3)
         g.add_custom_factor(gtsam.PriorFactorPoint3(L(lid), np.asarray(p_w, np.float64),
                                                     gtsam.noiseModel.Isotropic.Sigma(3, sigma)), source="landmark_prior")

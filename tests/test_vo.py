@@ -142,21 +142,18 @@ def test_faults_never_reach_gtsam(seq):
     assert _ate(res, res.optimized) < 0.05 * res.ground_truth.path_lengths()[-1]
 
 
-def test_run_config_refuses_unknown_keys(tmp_path):
+@pytest.mark.parametrize("text, message", [
+    ("tracker:\n  keyframe_every: 3\n", "keyframe_every"),
+    ("max_projections: many\n", "max_projections"),
+    ("frontend:\n  n_features: lots\n", "run.yaml: frontend.n_features: expected an integer"),
+    ("frontend:\n  guided_max_candidates: 0\n", "guided_max_candidates must be at least 1"),
+])
+def test_run_config_refuses_bad_keys(tmp_path, text, message):
     from lvo.errors import InputError
 
     p = tmp_path / "run.yaml"
-    p.write_text("tracker:\n  keyframe_every: 3\n")
-    with pytest.raises(InputError, match="keyframe_every"):
-        vo.load_run_config(p)
-    p.write_text("max_projections: many\n")
-    with pytest.raises(InputError, match="max_projections"):
-        vo.load_run_config(p)
-    p.write_text("frontend:\n  n_features: lots\n")
-    with pytest.raises(InputError, match="run.yaml: frontend.n_features: expected an integer"):
-        vo.load_run_config(p)
-    p.write_text("frontend:\n  guided_max_candidates: 0\n")
-    with pytest.raises(InputError, match="guided_max_candidates must be at least 1"):
+    p.write_text(text)
+    with pytest.raises(InputError, match=message):
         vo.load_run_config(p)
 
 

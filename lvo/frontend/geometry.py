@@ -22,6 +22,19 @@ def _rt_to_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
+def _opencv_rt(T_w_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A camera pose T_w_c -> OpenCV's (rvec, tvec) of camera_T_world."""
+    T_c_w = se3.invert(np.asarray(T_w_c, np.float64))
+    rvec, _ = cv2.Rodrigues(T_c_w[:3, :3])
+    return rvec, T_c_w[:3, 3].reshape(3, 1).copy()
+
+
+def _pose_from_opencv(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    """OpenCV's (rvec, tvec) of camera_T_world -> the camera pose T_w_c."""
+    R, _ = cv2.Rodrigues(rvec)
+    return se3.invert(_rt_to_T(R, tvec))
+
+
 def finite_pose(T: np.ndarray | None) -> bool:
     """True for a 4x4 rigid transform with finite entries and a rotation block."""
     if T is None:
@@ -245,10 +258,8 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
               flags=cv2.SOLVEPNP_AP3P)
     try:
         if T_w_guess is not None and finite_pose(T_w_guess):
-            T_c_w = se3.invert(np.asarray(T_w_guess, np.float64))
-            rvec0, _ = cv2.Rodrigues(T_c_w[:3, :3])
-            tvec0 = T_c_w[:3, 3].reshape(3, 1).copy()
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, rvec0.copy(), tvec0, True, **kw)
+            rvec0, tvec0 = _opencv_rt(T_w_guess)
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, rvec0, tvec0, True, **kw)
         else:
             ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, **kw)
     except cv2.error:
@@ -260,11 +271,9 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
     except cv2.error:
         pass
-    R, _ = cv2.Rodrigues(rvec)
-    T_c_w = _rt_to_T(R, tvec)
-    if not finite_pose(T_c_w):
+    T_w_c = _pose_from_opencv(rvec, tvec)
+    if not finite_pose(T_w_c):
         return none
-    T_w_c = se3.invert(T_c_w)
     err = reprojection_errors(points_w, uv, T_w_c, K)
     mask = err < threshold_px
     if mask.sum() < min_inliers:
@@ -272,8 +281,7 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
     if mask.sum() >= 6:  # second refinement on the final inlier set
         try:
             rvec, tvec = cv2.solvePnPRefineLM(obj[mask], img[mask], K, None, rvec, tvec)
-            R, _ = cv2.Rodrigues(rvec)
-            T2 = se3.invert(_rt_to_T(R, tvec))
+            T2 = _pose_from_opencv(rvec, tvec)
             if finite_pose(T2):
                 m2 = reprojection_errors(points_w, uv, T2, K) < threshold_px
                 if m2.sum() >= mask.sum():
@@ -307,18 +315,13 @@ def pnp_refine(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, T_w_guess: n
         mask = reprojection_errors(points_w, uv, T_w_c, K) < gate * threshold_px
         if mask.sum() < 6:
             return none
-        T_c_w = se3.invert(T_w_c)
-        rvec, _ = cv2.Rodrigues(T_c_w[:3, :3])
-        tvec = T_c_w[:3, 3].reshape(3, 1).copy()
         try:
-            rvec, tvec = cv2.solvePnPRefineLM(obj[mask], img[mask], K, None, rvec, tvec)
+            rvec, tvec = cv2.solvePnPRefineLM(obj[mask], img[mask], K, None, *_opencv_rt(T_w_c))
         except cv2.error:
             return none
-        R, _ = cv2.Rodrigues(rvec)
-        T_new = se3.invert(_rt_to_T(R, tvec))
-        if not finite_pose(T_new):
+        T_w_c = _pose_from_opencv(rvec, tvec)
+        if not finite_pose(T_w_c):
             return none
-        T_w_c = T_new
     mask = reprojection_errors(points_w, uv, T_w_c, K) < threshold_px
     if mask.sum() < min_inliers:
         return none
