@@ -49,6 +49,12 @@ class OraclePredictor:
             noise = se3.vec_to_mat(np.concatenate([self.rng.normal(0, self.tn, 3), self.rng.normal(0, self.rn, 3)]))
             out.append(T @ noise)
         return np.array(out)
+    def prepare_images(self, images):
+        return images
+
+    def predict_poses_prepared(self, window):
+        return self.predict_poses(np.stack(window))
+
     def predict_poses_batch(self, windows):
         return np.array([self.predict_poses(w) for w in windows])
 

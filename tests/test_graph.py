@@ -1,4 +1,4 @@
-"""Tests of lvo.graph: window composition, the keyframe smoother, faults, the depth prior, scale."""
+"""Tests of lvo.graph: window composition, the keyframe smoother and its segments, faults, the depth prior, scale."""
 from __future__ import annotations
 
 import subprocess
@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import gtsam
 from gtsam import Pose3
-from gtsam.symbol_shorthand import L, S, X
+from gtsam.symbol_shorthand import L, X
 
+from lvo.config import from_dict, validate
 from lvo.errors import InputError
 from lvo.geometry import se3
 from lvo.graph import (
@@ -25,7 +26,6 @@ from lvo.graph import (
     optimize_window_graph,
     scale_ratio,
     scale_translation,
-    sigmas_from_spread,
     window_consistency,
     window_pairs,
 )
@@ -135,19 +135,6 @@ def test_window_consistency_measures_known_errors():
 
 
 # ----------------------------------------------------------------------------- noise models
-def test_sigmas_from_spread_recovers_known_spread():
-    rng = np.random.default_rng(4)
-    T = random_pose(rng)
-    true = np.array([0.01, 0.02, 0.005, 0.05, 0.1, 0.2])          # gtsam order [rot, trans]
-    est = np.array([(Pose3(T) * Pose3.Expmap(rng.normal(0, true))).matrix() for _ in range(2000)])
-    s = sigmas_from_spread(est, floor=(1e-4, 1e-4))
-    np.testing.assert_allclose(s, true, rtol=0.08)
-    np.testing.assert_allclose(sigmas_from_spread(est[:1], floor=(1e-3, 2e-2)), [1e-3] * 3 + [2e-2] * 3)
-    assert np.all(sigmas_from_spread(np.stack([T, T]), floor=(1e-3, 2e-2)) == [1e-3] * 3 + [2e-2] * 3)
-    np.testing.assert_allclose(between_sigmas(4, 0.01, 0.05), [0.02] * 3 + [0.1] * 3)
-    np.testing.assert_allclose(between_sigmas(4, 0.01, 0.05, "linear"), [0.04] * 3 + [0.2] * 3)
-
-
 def test_robust_kernels_by_name_and_config_errors():
     base = gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
     for name in ("cauchy", "Huber", "tukey", "GemanMcClure"):
@@ -158,13 +145,24 @@ def test_robust_kernels_by_name_and_config_errors():
     assert make_robust(base, "none") is base
     with pytest.raises(ValueError):
         make_robust(base, "bogus")
-    with pytest.raises(InputError):
-        GraphConfig.from_dict({"kernel": "bogus"})
-    with pytest.raises(InputError):
-        GraphConfig.from_dict({"no_such_setting": 1})
+
+    def load(d):
+        return from_dict(GraphConfig, d, "run.yaml", "graph.")
+
+    with pytest.raises(InputError, match="run.yaml: graph.kernel: 'bogus' is not one of"):
+        load({"kernel": "bogus"})
+    with pytest.raises(InputError, match="unknown key graph.no_such_setting"):
+        load({"no_such_setting": 1})
     with pytest.raises(InputError, match="graph.rot_sigma: expected a number"):
-        GraphConfig.from_dict({"rot_sigma": "big"})
-    assert GraphConfig.from_dict({"kernel": "huber", "rot_sigma": 0.02}).kernel == "huber"
+        load({"rot_sigma": "big"})
+    with pytest.raises(InputError, match="graph.rot_sigma must be > 0, got -1"):
+        load({"rot_sigma": -1})
+    with pytest.raises(InputError, match="graph.segment_frames must be >= 0, got -3"):
+        load({"segment_frames": -3})
+    with pytest.raises(InputError, match="graph.relinearize_skip must be >= 1"):
+        KeyframeGraph(GraphConfig(relinearize_skip=0))
+    assert load({"kernel": "huber", "rot_sigma": 0.02}).kernel == "huber"
+    validate(GraphConfig())
 
 
 # ----------------------------------------------------------------------------- keyframe graph
@@ -251,7 +249,7 @@ def test_invalid_input_is_rejected_before_gtsam_and_counted():
     drift = step.copy()
     drift[:3, :3] = se3.so3_exp([0.0, 0.1, 0.0]) + 1e-4                       # small drift: repaired
     h = g.add_between(0, 1, drift)
-    assert h is not None and g.orthonormalized == 1
+    assert h is not None and g.stats()["orthonormalized"] == 1
     T_clean, status = clean_pose(drift)
     assert status == "orthonormalized" and np.allclose(T_clean[:3, :3].T @ T_clean[:3, :3], np.eye(3), atol=1e-12)
     adj = np.array([step, nan_pose, step])
@@ -278,7 +276,7 @@ def test_invalid_input_is_rejected_before_gtsam_and_counted():
     assert np.all(np.isfinite(g.poses()))
 
 
-def test_failed_update_leaves_graph_usable():
+def test_failed_update_leaves_graph_usable(monkeypatch):
     gt = drive(20, seed=11)
     rng = np.random.default_rng(12)
     windows = window_measurements(gt, 3, rng, 0.002, 0.02)
@@ -290,10 +288,14 @@ def test_failed_update_leaves_graph_usable():
             k = ids[-1]
             g.add_node(k, gt[k])
             g.add_window(ids, adj)
-            if inject and k == 10:
+            if inject and k == 10:   # one more factor, whose error raises inside gtsam's update
+                h = g.add_between(9, 10, se3.relative(gt[9], gt[10]))
+
                 def explode(this, values, H):
                     raise RuntimeError("simulated gtsam failure")
-                g.add_custom_factor(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(6, 1.0), [X(9), X(10)], explode))
+
+                monkeypatch.setattr(g._factors[h], "build", lambda graph: gtsam.CustomFactor(
+                    gtsam.noiseModel.Isotropic.Sigma(6, 1.0), [X(9), X(10)], explode))
             g.update()
         return g
 
@@ -313,60 +315,20 @@ def test_failed_update_leaves_graph_usable():
     np.testing.assert_allclose(P[:10], clean.optimize_batch()[:10], atol=0.05)
 
 
-def test_sigma_scale_hook_reweights_committed_factors():
-    g = KeyframeGraph(GraphConfig(kernel="none"))
-    g.add_node(0, np.eye(4))
-    g.add_node(1, se3.make(np.eye(3), [0, 0, 1.0]))
-    ha = g.add_between(0, 1, se3.make(np.eye(3), [0, 0, 1.0]))
-    hb = g.add_between(0, 1, se3.make(np.eye(3), [0, 0, 2.0]))
-    z = lambda: g.pose(1)[2, 3]
-    g.update()
-    assert z() == pytest.approx(1.5, abs=1e-3)
-    assert g.set_sigma_scale(ha, 10.0) == 1                  # weaken a: 100x less information
-    g.update()
-    g.update()
-    assert z() == pytest.approx(1.0 + 100.0 / 101.0, abs=1e-3)
-    assert g.set_sigma_scale([ha, hb, None], 1.0) == 1
-    g.update()
-    assert z() == pytest.approx(1.5, abs=1e-3)
-    assert g.sigma_scale(ha) == 1.0 and g.handles_for_pair(0, 1) == [ha, hb]
-
-
-def test_spread_noise_mode_shares_sigmas_of_a_pair():
-    gt = drive(12, seed=13)
-    rng = np.random.default_rng(14)
-    windows = window_measurements(gt, 5, rng, 0.003, 0.03)
-    cfg = GraphConfig(between_noise="spread", spread_floor_rot=1e-3, spread_floor_trans=1e-2)
-    g = run_windows(gt, windows, cfg)
-    est = g.pair_estimates(5, 6)
-    assert est.shape == (4, 4, 4)
-    want = sigmas_from_spread(est, floor=(1e-3, 1e-2))
-    for h in g.handles_for_pair(5, 6):
-        np.testing.assert_allclose(g._factors[h].sigmas, want)
-    assert g.stats()["failed_updates"] == 0
-    assert position_rmse(g.optimize_batch(), gt) < 0.5
-
-
 # ----------------------------------------------------------------------------- depth prior
-def _numeric_jacobians(factor, pose, point, scale, eps=1e-6):
-    """Central differences of the factor's unwhitened error on (pose retract, point, scale)."""
+def _numeric_jacobians(factor, pose, point, eps=1e-6):
+    """Central differences of the factor's unwhitened error on (pose retract, point)."""
     keys = list(factor.keys())
 
-    def err(P, p, s):
+    def err(P, p):
         v = gtsam.Values()
         v.insert(keys[0], P)
         v.insertPoint3(keys[1], p)
-        if len(keys) == 3:
-            v.insert(keys[2], float(s))
         return factor.unwhitenedError(v)
 
-    cols = [np.array([(err(pose.retract(d), point, scale) - err(pose.retract(-d), point, scale)) / (2 * eps)
+    return [np.array([(err(pose.retract(d), point) - err(pose.retract(-d), point)) / (2 * eps)
                       for d in np.eye(6) * eps]).T,
-            np.array([(err(pose, point + d, scale) - err(pose, point - d, scale)) / (2 * eps)
-                      for d in np.eye(3) * eps]).T]
-    if len(keys) == 3:
-        cols.append(((err(pose, point, scale + eps) - err(pose, point, scale - eps)) / (2 * eps)).reshape(1, 1))
-    return cols
+            np.array([(err(pose, point + d) - err(pose, point - d)) / (2 * eps) for d in np.eye(3) * eps]).T]
 
 
 def test_depth_prior_jacobians_match_finite_differences():
@@ -377,22 +339,19 @@ def test_depth_prior_jacobians_match_finite_differences():
         values = gtsam.Values()
         values.insert(X(0), T)
         values.insertPoint3(L(0), p)
-        values.insert(S(0), float(rng.uniform(0.5, 2.0)))
-        for scale_key in (None, S(0)):
-            f = depth_prior_factor(X(0), L(0), 7.5, scale_key=scale_key)
-            H = [None] * len(f.keys())
-            r = depth_prior_error(7.5, f, values, H)
-            s = values.atDouble(S(0)) if scale_key is not None else 1.0
-            assert r.shape == (1,) and r[0] == pytest.approx(T.transformTo(p)[2] - s * 7.5)
-            num = _numeric_jacobians(f, T, p, values.atDouble(S(0)))
-            for Ha, Hn in zip(H, num):
-                assert Ha.shape == Hn.shape
-                np.testing.assert_allclose(Ha, Hn, atol=1e-6)
-            # and gtsam's linearization carries the same (whitened) Jacobians
-            lin = f.linearize(values)
-            A, b = lin.jacobian()
-            sigma = 0.05 + 0.01 * 7.5 ** 2
-            np.testing.assert_allclose(A, np.hstack(num) / sigma, atol=1e-5)
+        f = depth_prior_factor(X(0), L(0), 7.5)
+        H = [None] * len(f.keys())
+        r = depth_prior_error(7.5, f, values, H)
+        assert r.shape == (1,) and r[0] == pytest.approx(T.transformTo(p)[2] - 7.5)
+        num = _numeric_jacobians(f, T, p)
+        for Ha, Hn in zip(H, num):
+            assert Ha.shape == Hn.shape
+            np.testing.assert_allclose(Ha, Hn, atol=1e-6)
+        # and gtsam's linearization carries the same (whitened) Jacobians
+        lin = f.linearize(values)
+        A, b = lin.jacobian()
+        sigma = 0.05 + 0.01 * 7.5 ** 2
+        np.testing.assert_allclose(A, np.hstack(num) / sigma, atol=1e-5)
 
 
 def test_depth_prior_pulls_landmark_depth_in_lm():
@@ -523,34 +482,6 @@ def test_scale_ratio_recovers_known_scale_with_outliers():
     np.testing.assert_allclose(T[:3, :3], np.eye(3))
 
 
-def test_scale_variable_ties_network_depth_to_map_scale():
-    """Depth net predicting 1/2.5 of the true depth; metric between factors; S(0) comes out 2.5."""
-    gt, pts, obs, rng = _ba_scene(19)
-    cfg = GraphConfig(pixel_sigma=0.5, trans_sigma=0.002, rot_sigma=0.001, relinearize_skip=1)
-    g = KeyframeGraph(cfg, calibration=K)
-    g.add_scale_variable(1.0, prior_sigma=100.0)
-    seen = set()
-    for k in range(len(gt)):
-        g.add_node(k, gt[k] if k == 0 else g.pose(k - 1) @ se3.relative(gt[k - 1], gt[k]))
-        if k > 0:
-            g.add_between(k - 1, k, perturb(se3.relative(gt[k - 1], gt[k]), rng, 0.001, 0.002))
-        for (kk, j), (uv, depth) in obs.items():
-            if kk == k:
-                if j not in seen:
-                    g.add_landmark(j, se3.transform_points(gt[k], se3.transform_points(se3.invert(gt[k]), pts[j]) * 0.5))
-                    seen.add(j)
-                g.add_projection(k, j, uv)
-                g.add_depth_prior(k, j, depth / 2.5, sigma=0.05, scale=True)
-        g.update()
-    g.update(extra_iterations=3)                     # the scale starts far off: let iSAM2 relinearize
-    assert g.stats()["rejected_total"] == 0
-    assert g.scale() == pytest.approx(2.5, rel=0.01)
-    g.optimize_batch()
-    assert g.scale("batch") == pytest.approx(2.5, rel=0.01)
-    ids, X_l = g.landmarks("batch")
-    assert np.median(np.linalg.norm(X_l - pts[ids], axis=1)) < 0.05
-
-
 def test_add_window_translation_scale_scales_only_translations():
     rng = np.random.default_rng(20)
     adj = np.array([random_pose(rng, rot=0.1) for _ in range(2)])
@@ -559,5 +490,9 @@ def test_add_window_translation_scale_scales_only_translations():
         g.add_node(k, np.eye(4) if k == 0 else se3.chain(adj)[k])
     handles = g.add_window([0, 1, 2], adj, translation_scale=2.0)
     assert None not in handles and len(handles) == 3
-    T02 = g.pair_estimates(0, 2)[0]
-    np.testing.assert_allclose(T02, scale_translation(adj[0] @ adj[1], 2.0), atol=1e-12)
+    g.update()
+    factors = g.isam.getFactorsUnsafe()
+    T02 = [factors.at(i).measured().matrix() for i in range(factors.size())
+           if isinstance(factors.at(i), gtsam.BetweenFactorPose3) and list(factors.at(i).keys()) == [X(0), X(2)]]
+    assert len(T02) == 1
+    np.testing.assert_allclose(T02[0], scale_translation(adj[0] @ adj[1], 2.0), atol=1e-12)

@@ -23,15 +23,15 @@ import time
 
 
 def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q):
-    from lvo import vo
+    from lvo import pipeline
     from lvo.eval import ate
     from lvo.eval.kitti_metric import kitti_metric
 
-    cfg = vo.load_run_config()
-    seq = vo.open_sequence(root, sequence, cfg)
-    predictor = None if geometry_only else vo.load_predictor(checkpoint)
-    res = vo.run_sequence(seq, predictor, cfg, max_frames=max_frames, progress=False)
-    out = {"fps": res.stats["fps"], "peak_mb": vo.peak_memory_mb(), "frames": res.stats["frames"],
+    cfg = pipeline.load_run_config()
+    seq = pipeline.open_sequence(root, sequence, cfg)
+    predictor = None if geometry_only else pipeline.load_predictor(checkpoint)
+    res = pipeline.run_sequence(seq, predictor, cfg, max_frames=max_frames, progress=False)
+    out = {"fps": res.stats["fps"], "peak_mb": pipeline.peak_memory_mb(), "frames": res.stats["frames"],
            "keyframes": res.stats["keyframes"], "frames_lost": res.stats["frames_lost"],
            "mode": res.stats["mode"]}
     if res.ground_truth is not None:
@@ -51,7 +51,7 @@ def _baseline(root, sequence, max_frames, q):
     from lvo.data.kitti import KittiOdometrySequence
     from lvo.data.trajectory import Trajectory
     from lvo.eval import ate
-    from lvo.vo import peak_memory_mb
+    from lvo.pipeline import peak_memory_mb
 
     seq = KittiOdometrySequence(root, sequence, load_depth=False)
     n = len(seq) if max_frames is None else min(len(seq), max_frames)

@@ -23,12 +23,12 @@ def main(argv=None) -> int:
     ap.add_argument("--root", help="use sequences already rendered here")
     args = ap.parse_args(argv)
 
-    from lvo import vo
+    from lvo import pipeline
     from lvo.data.synthetic import parse_sequences, sequence_name, write_synthetic_dataset
     from lvo.eval import report
 
-    cfg = vo.load_run_config()
-    predictor = vo.load_predictor(args.checkpoint)
+    cfg = pipeline.load_run_config()
+    predictor = pipeline.load_predictor(args.checkpoint)
     seqs = [sequence_name(i) for i in parse_sequences(args.sequences)]
     out = {}
     with tempfile.TemporaryDirectory(prefix="lvo-bench-vo-") as tmp:
@@ -37,9 +37,9 @@ def main(argv=None) -> int:
             write_synthetic_dataset(tmp, parse_sequences(args.sequences), frames=args.frames, height=128, width=416,
                                     texture="normal", lighting="normal", seed=0, progress=False)
         for name in seqs:
-            seq = vo.open_sequence(root, name, cfg)
-            full = vo.run_sequence(seq, predictor, cfg, progress=False)
-            geo = vo.run_sequence(seq, None, cfg, progress=False)
+            seq = pipeline.open_sequence(root, name, cfg)
+            full = pipeline.run_sequence(seq, predictor, cfg, progress=False)
+            geo = pipeline.run_sequence(seq, None, cfg, progress=False)
             figs = report.evaluate(full.ground_truth, {"raw": full.raw, "optimized": full.optimized,
                                                        "geometry_only": geo.optimized}, kitti_align="sim3")
             out[name] = {

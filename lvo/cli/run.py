@@ -1,4 +1,4 @@
-"""``lvo-run``: the main job.  Thin over :mod:`lvo.vo` (the pipeline) and :mod:`lvo.outputs`."""
+"""``lvo-run``: the main job.  Thin over :mod:`lvo.pipeline` and :mod:`lvo.outputs`."""
 from __future__ import annotations
 
 import argparse
@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 
 from ..errors import InputError, cli_entry
+from .common import add_verbose, setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,7 +19,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", help="KITTI odometry root (holding sequences/ and poses/)")
     p.add_argument("--sequence", nargs="+", help="sequence name(s), e.g. 09 10 or seq1")
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped demo model)")
-    p.add_argument("--config", help="run config YAML (default: configs/run_default.yaml values)")
+    p.add_argument("--config", help="run config YAML (default: the built-in defaults, see --print-config)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the run config (the defaults, or --config's) as YAML and exit")
     p.add_argument("--out", help="output folder (default: runs/<sequence>-<time>)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames of each sequence")
     p.add_argument("--compare", nargs="+", default=[], metavar="FILE",
@@ -27,8 +30,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demo", action="store_true",
                    help="render a short synthetic sequence and run it with the shipped demo model")
     p.add_argument("--batch-lm", action="store_true",
-                   help="finish with a batch Levenberg-Marquardt pass over the whole graph")
+                   help="finish with a batch Levenberg-Marquardt pass over the last graph segment "
+                        "(the whole graph with graph.segment_frames: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_verbose(p)
     return p
 
 
@@ -52,39 +57,43 @@ def _compare_map(items: list[str], sequences: list[str]) -> dict[str, list[Path]
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .. import outputs, vo  # heavy imports after argument parsing
+    setup_logging(args.verbose)
+    from .. import outputs, pipeline  # heavy imports after argument parsing
+    import dataclasses
+
 
     if args.max_frames is not None and args.max_frames < 2:
         raise InputError("must be at least 2", "--max-frames")
-    config = vo.load_run_config(args.config)
+    config = pipeline.load_run_config(args.config)
+    if args.print_config:
+        sys.stdout.write(pipeline.config_yaml(config))
+        return 0
     if args.batch_lm:
-        config.batch_lm = True
+        config = dataclasses.replace(config, batch_lm=True)
     if args.demo:
         if args.root or args.sequence:
             raise InputError("--demo takes no --root/--sequence", "--demo")
         out = Path(args.out) if args.out else Path("runs") / f"demo-{_dt.datetime.now():%Y%m%d-%H%M%S}"
         with tempfile.TemporaryDirectory(prefix="lvo-demo-") as tmp:
-            root, sequences = vo.render_demo_sequence(Path(tmp), progress=not args.no_progress)
-            summary = _run(root, sequences, args, config, out, outputs, vo)
+            root, sequences = pipeline.render_demo_sequence(Path(tmp), progress=not args.no_progress)
+            summary = _run(root, sequences, args, config, out, outputs, pipeline)
     else:
         if not args.root or not args.sequence:
             raise InputError("give --root and --sequence (or --demo)", "lvo-run")
         out = Path(args.out) if args.out else \
             Path("runs") / f"{'-'.join(args.sequence)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
-        summary = _run(Path(args.root), args.sequence, args, config, out, outputs, vo)
+        summary = _run(Path(args.root), args.sequence, args, config, out, outputs, pipeline)
     print(summary)
     print(f"outputs in {out}")
     return 0
 
 
-def _run(root, sequences, args, config, out, outputs, vo) -> str:
+def _run(root, sequences, args, config, out, outputs, pipeline) -> str:
     compare = _compare_map(args.compare, list(sequences))
-    seqs = [vo.open_sequence(root, name, config) for name in sequences]  # validate all before running
-    predictor = None if args.geometry_only else vo.load_predictor(args.checkpoint)
-    results = []
-    for seq in seqs:
-        results.append(vo.run_sequence(seq, predictor, config, max_frames=args.max_frames,
-                                       progress=not args.no_progress))
+    seqs = [pipeline.open_sequence(root, name, config) for name in sequences]  # validate all before running
+    predictor = None if args.geometry_only else pipeline.load_predictor(args.checkpoint)
+    results = [pipeline.run_sequence(seq, predictor, config, max_frames=args.max_frames,
+                                     progress=not args.no_progress) for seq in seqs]
     return outputs.write_outputs(out, results, compare)
 
 

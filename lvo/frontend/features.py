@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..config import Annotated, Check, at_least, doc, positive
 from ..geometry.camera import Intrinsics
 
 
@@ -41,21 +42,21 @@ class FrontendConfig:
             (the cap bounds the work of the tracker's wide first pass at 3x the radius).
     """
 
-    size: tuple[int, int] | None = None
-    n_features: int = 1500
-    grid: tuple[int, int] = (4, 8)
-    fast_threshold: int = 20
-    min_fast_threshold: int = 7
-    n_levels: int = 4
-    scale_factor: float = 1.2
-    patch_size: int = 31
-    ratio: float = 0.8
-    max_hamming: int = 64
-    cross_check: bool = True
-    guided_ratio: float = 0.9
-    guided_max_hamming: int = 80
-    guided_radius: float = 0.02
-    guided_max_candidates: int = 32
+    size: Annotated[tuple[int, int] | None, at_least(16, "(height, width) of the front end; null: each frame's own")] = None
+    n_features: Annotated[int, at_least(50, "target keypoints per frame, spread over the grid")] = 1000
+    grid: Annotated[tuple[int, int], at_least(1, "(rows, cols) of detection buckets")] = (4, 8)
+    fast_threshold: Annotated[int, at_least(1, "FAST threshold")] = 20
+    min_fast_threshold: Annotated[int, at_least(1, "FAST threshold of the refill of short buckets")] = 7
+    n_levels: Annotated[int, at_least(1, "ORB pyramid levels")] = 4
+    scale_factor: Annotated[float, Check(gt=1, doc="ORB pyramid scale step")] = 1.2
+    patch_size: Annotated[int, at_least(2, "ORB patch (and the keypoint-free border), px")] = 31
+    ratio: Annotated[float, Check(gt=0, le=1, doc="Lowe ratio of global matching")] = 0.8
+    max_hamming: Annotated[int, Check(ge=0, le=256, doc="largest Hamming distance of global matching")] = 64
+    cross_check: Annotated[bool, doc("global matching keeps only mutual best matches")] = True
+    guided_ratio: Annotated[float, Check(gt=0, le=1, doc="Lowe ratio of projection-guided matching")] = 0.9
+    guided_max_hamming: Annotated[int, Check(ge=0, le=256, doc="largest Hamming distance, guided")] = 80
+    guided_radius: Annotated[float, positive("guided search radius: px, or a fraction of the width if < 1")] = 0.02
+    guided_max_candidates: Annotated[int, at_least(1, "nearest keypoints examined per projected landmark")] = 32
 
 
 @dataclass

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import Annotated, at_least, doc, fraction, positive
 from ..errors import InputError
 from ..geometry.camera import Intrinsics, backproject_points
 from .depth import DepthFn, call_depth, sample_depth
@@ -74,20 +75,21 @@ class InitConfig:
             reference is kept, the attempt fails for lack of parallax in ORB-only mode).
     """
 
-    min_matches: int = 100
-    min_ref_features: int | None = None
-    essential_threshold_px: float = 1.5
-    reproj_threshold_px: float = 2.0
-    pnp_threshold_px: float = 2.5
-    min_parallax_deg: float = 1.0
-    parallax_rank: int = 50
-    min_triangulated: int = 50
-    min_good_fraction: float = 0.9
-    triangulate_min_parallax_deg: float = 5.0
-    reset_reference: bool = True
-    depth_edge_tolerance: float | None = 0.1
-    pnp_iterations: int = 300
-    min_flow_px: float = 1.0
+    min_matches: Annotated[int, at_least(8, "the paper's M: verified matches an initialization needs")] = 100
+    min_ref_features: Annotated[int | None, at_least(8, "keypoints of a reference frame (null: M)")] = None
+    essential_threshold_px: Annotated[float, positive("essential-matrix RANSAC threshold, px")] = 1.5
+    reproj_threshold_px: Annotated[float, positive("largest reprojection error of a triangulated point, px")] = 2.0
+    pnp_threshold_px: Annotated[float, positive("PnP RANSAC inlier threshold, px")] = 2.5
+    min_parallax_deg: Annotated[float, at_least(0, "parallax the rank-th point must reach, deg")] = 1.0
+    parallax_rank: Annotated[int, at_least(1, "rank of the parallax test")] = 50
+    min_triangulated: Annotated[int, at_least(1, "triangulated points at least (ORB-SLAM's 50)")] = 50
+    min_good_fraction: Annotated[float, fraction("triangulated fraction of the matches at least")] = 0.9
+    triangulate_min_parallax_deg: Annotated[float, at_least(0, "depth-aided: triangulate instead of "
+                                                                  "depth-seeding from this parallax, deg")] = 5.0
+    reset_reference: Annotated[bool, doc("replace the reference after an attempt with too few matches")] = True
+    depth_edge_tolerance: Annotated[float | None, at_least(0, "depth sampling edge tolerance (null: off)")] = 0.1
+    pnp_iterations: Annotated[int, at_least(1, "PnP RANSAC iterations")] = 300
+    min_flow_px: Annotated[float, at_least(0, "median match displacement below this is no motion, px")] = 1.0
 
 
 @dataclass

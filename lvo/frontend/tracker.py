@@ -33,9 +33,11 @@ says when the pipeline should re-initialize (through the same :class:`Initialize
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
+from ..config import Annotated, at_least, doc, fraction, positive
 from ..geometry import se3
 from ..geometry.camera import Intrinsics, backproject_points
 from .depth import DepthFn, call_depth, sample_depth
@@ -49,24 +51,30 @@ from .initializer import InitResult
 class TrackerConfig:
     """Tracking thresholds (pixels at the front-end resolution); see the module docstring."""
 
-    min_inliers: int = 30
-    pnp_threshold_px: float = 2.5
-    pnp_iterations: int = 200
-    keyframe_min_tracked_ratio: float = 0.6
-    keyframe_min_inliers: int = 100
-    keyframe_baseline_ratio: float = 0.08
-    keyframe_rotation_deg: float = 10.0
-    keyframe_max_interval: int = 10
-    new_landmarks: str = "auto"  # "auto" (both if depth_fn else triangulate), "depth", "triangulate", "both"
-    triangulate_min_parallax_deg: float = 1.0
-    reproj_threshold_px: float = 2.0
-    epipolar_threshold_px: float = 2.0
-    depth_scale_min_samples: int = 10
-    depth_edge_tolerance: float | None = 0.1
-    max_landmarks: int = 4000
-    cull_after_frames: int = 30
-    cull_min_found_ratio: float = 0.25
-    refresh_descriptors: bool = True  # a tracked landmark takes the descriptor of its latest inlier match
+    min_inliers: Annotated[int, at_least(6, "PnP inliers of a tracked frame at least")] = 30
+    pnp_threshold_px: Annotated[float, positive("PnP inlier threshold, px")] = 2.5
+    pnp_iterations: Annotated[int, at_least(1, "PnP RANSAC iterations")] = 200
+    keyframe_min_tracked_ratio: Annotated[float, fraction("keyframe when fewer of the last keyframe's "
+                                                          "landmarks are tracked")] = 0.6
+    keyframe_min_inliers: Annotated[int, at_least(0, "keyframe below this many tracked inliers")] = 80
+    keyframe_baseline_ratio: Annotated[float, positive("keyframe when the baseline reaches this fraction of "
+                                                       "the median landmark depth")] = 0.25
+    keyframe_rotation_deg: Annotated[float, positive("keyframe after this much rotation, deg")] = 10.0
+    keyframe_max_interval: Annotated[int, at_least(1, "frames between keyframes at most")] = 8
+    new_landmarks: Annotated[Literal["auto", "depth", "triangulate", "both"],
+                             doc("new landmarks: auto (both with depth, else triangulate), depth, "
+                                 "triangulate, both")] = "auto"
+    triangulate_min_parallax_deg: Annotated[float, at_least(0, "parallax a triangulated landmark needs, deg "
+                                                               "(beside depth)")] = 1.0
+    reproj_threshold_px: Annotated[float, positive("largest reprojection error of a new landmark, px")] = 2.0
+    epipolar_threshold_px: Annotated[float, positive("epipolar gate of new-landmark matches, px")] = 2.0
+    depth_scale_min_samples: Annotated[int, at_least(1, "samples before the map-to-depth scale is used")] = 10
+    depth_edge_tolerance: Annotated[float | None, at_least(0, "depth sampling edge tolerance (null: off)")] = 0.1
+    max_landmarks: Annotated[int, at_least(1, "landmarks kept in the tracker's map")] = 2000
+    cull_after_frames: Annotated[int, at_least(1, "frames before an unproductive landmark is culled")] = 30
+    cull_min_found_ratio: Annotated[float, fraction("found/visible ratio a landmark keeps at least")] = 0.25
+    refresh_descriptors: Annotated[bool, doc("a tracked landmark takes the descriptor of its latest "
+                                             "inlier match")] = True
 
 
 @dataclass

@@ -4,11 +4,9 @@ The depth network predicts, for the pixel where keyframe ``kf`` observed landmar
 depth ``d`` (metres along the camera's z axis, x right / y down / z forward).  The factor on
 ``(X(kf), L(lm))`` has the 1-D residual::
 
-    r = z_kf(p) - s * d          z_kf(p) = (T_w_kf^-1 p_w)_z, the landmark's depth in the keyframe
+    r = z_kf(p) - d              z_kf(p) = (T_w_kf^-1 p_w)_z, the landmark's depth in the keyframe
 
-with ``s = 1``, or, when a per-sequence scale variable ``S(0)`` (a gtsam double) is given as a
-third key, ``s`` is that variable: ``s * d`` is then the network depth brought to the map's
-scale (see :mod:`lvo.graph.scale`).  The noise is a 1-D Gaussian with
+The noise is a 1-D Gaussian with
 
     sigma = a + b * d**2
 
@@ -34,10 +32,10 @@ def depth_sigma(depth: float, a: float = 0.05, b: float = 0.01) -> float:
 
 
 def depth_prior_error(depth: float, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
-    """CustomFactor error function: ``[z_cam - s * depth]``; fills ``H`` (1x6, 1x3[, 1x1]) whenever asked.
+    """CustomFactor error function: ``[z_cam - depth]``; fills ``H`` (1x6, 1x3) whenever asked.
 
-    Keys of ``this``: ``(pose, point)`` or ``(pose, point, scale)``.  The pose Jacobian is with
-    respect to gtsam's right-perturbation tangent ``[rot, trans]`` of ``T_w_kf``.
+    Keys of ``this``: ``(pose, point)``.  The pose Jacobian is with respect to gtsam's
+    right-perturbation tangent ``[rot, trans]`` of ``T_w_kf``.
     """
     keys = this.keys()
     T = values.atPose3(keys[0])
@@ -45,24 +43,20 @@ def depth_prior_error(depth: float, this: gtsam.CustomFactor, values: gtsam.Valu
     H_pose = np.zeros((3, 6), order="F")
     H_point = np.zeros((3, 3), order="F")
     p_cam = T.transformTo(p, H_pose, H_point)
-    scale = values.atDouble(keys[2]) if len(keys) == 3 else 1.0
     if H is not None:
         H[0] = np.ascontiguousarray(H_pose[2:3, :])
         H[1] = np.ascontiguousarray(H_point[2:3, :])
-        if len(keys) == 3:
-            H[2] = np.array([[-depth]], dtype=np.float64)
-    return np.array([p_cam[2] - scale * depth], dtype=np.float64)
+    return np.array([p_cam[2] - depth], dtype=np.float64)
 
 
 def depth_prior_factor(pose_key: int, point_key: int, depth: float, sigma: float | None = None, *,
                        a: float = 0.05, b: float = 0.01, kernel: str | None = None,
-                       kernel_param: float | None = None, scale_key: int | None = None) -> gtsam.CustomFactor:
-    """A depth-prior ``CustomFactor`` on ``(pose_key, point_key[, scale_key])``.
+                       kernel_param: float | None = None) -> gtsam.CustomFactor:
+    """A depth-prior ``CustomFactor`` on ``(pose_key, point_key)``.
 
     ``depth``: the network's depth (> 0, finite) at the pixel where the pose's camera sees the
     point.  ``sigma``: the residual's standard deviation in metres; default ``a + b * depth**2``.
     ``kernel``: optional robust kernel name (:func:`lvo.graph.noise.make_robust`).
-    ``scale_key``: optional key of a double variable ``s`` multiplying the network depth.
     """
     depth = float(depth)
     if not (np.isfinite(depth) and depth > 0):
@@ -71,5 +65,4 @@ def depth_prior_factor(pose_key: int, point_key: int, depth: float, sigma: float
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"depth sigma must be finite and > 0, got {sigma}")
     noise = make_robust(gtsam.noiseModel.Isotropic.Sigma(1, sigma), kernel, kernel_param)
-    keys = [pose_key, point_key] + ([] if scale_key is None else [scale_key])
-    return gtsam.CustomFactor(noise, keys, partial(depth_prior_error, depth))
+    return gtsam.CustomFactor(noise, [pose_key, point_key], partial(depth_prior_error, depth))

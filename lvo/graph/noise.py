@@ -1,5 +1,4 @@
-"""Noise models for the keyframe graph: sigmas from the config or from the spread of estimates,
-and robust kernels by name.
+"""Noise models for the keyframe graph: sigmas of composed poses and robust kernels by name.
 
 All 6-vectors of sigmas are in gtsam's tangent order ``[rot_x, rot_y, rot_z, t_x, t_y, t_z]``
 (radians, metres), rotation FIRST.  Robust kernels use gtsam's block reweighting: the weight
@@ -12,13 +11,11 @@ import math
 
 import numpy as np
 import gtsam
-from gtsam import Pose3
 
 __all__ = [
     "ROBUST_KERNELS",
     "DEFAULT_KERNEL_PARAMS",
     "between_sigmas",
-    "sigmas_from_spread",
     "make_robust",
     "diagonal_noise",
 ]
@@ -43,40 +40,6 @@ def between_sigmas(steps: int, rot_sigma: float, trans_sigma: float, growth: str
     if factor is None:
         raise ValueError(f"unknown sigma growth {growth!r} (sqrt, linear, none)")
     return np.array([rot_sigma] * 3 + [trans_sigma] * 3, dtype=np.float64) * factor
-
-
-def _pose_mean(poses: list[Pose3], iterations: int = 5) -> Pose3:
-    mean = poses[0]
-    for _ in range(iterations):
-        xi = np.mean([Pose3.Logmap(mean.between(P)) for P in poses], axis=0)
-        mean = mean.compose(Pose3.Expmap(xi))
-        if np.linalg.norm(xi) < 1e-12:
-            break
-    return mean
-
-
-def sigmas_from_spread(estimates, floor=(1e-3, 1e-2), fallback=None) -> np.ndarray:
-    """Sigmas (6,) ``[rot]*3 + [trans]*3`` from the spread of several estimates of ONE relative pose.
-
-    ``estimates``: ``(m, 4, 4)`` estimates of the same ``T_i->j`` (e.g. from the overlapping
-    windows that contain both frames).  The estimates are mapped to the tangent space at their
-    intrinsic (Karcher) mean, ``xi_k = Logmap(mean^-1 T_k)`` in gtsam order, and the sigmas are
-    the per-axis sample standard deviations (ddof = 1), raised to at least ``floor =
-    (rot_floor, trans_floor)``.  With a single estimate there is no spread: the result is
-    ``fallback`` (a (6,) array) when given, else the floor.
-    """
-    E = np.asarray(estimates, dtype=np.float64)
-    if E.ndim == 2:
-        E = E[None]
-    if E.ndim != 3 or E.shape[1:] != (4, 4) or len(E) == 0:
-        raise ValueError(f"estimates must have shape (m, 4, 4), got {E.shape}")
-    floor_vec = np.array([floor[0]] * 3 + [floor[1]] * 3, dtype=np.float64)
-    if len(E) == 1:
-        return floor_vec.copy() if fallback is None else np.maximum(np.asarray(fallback, float), floor_vec)
-    poses = [Pose3(T) for T in E]
-    mean = _pose_mean(poses)
-    xi = np.array([Pose3.Logmap(mean.between(P)) for P in poses])
-    return np.maximum(xi.std(axis=0, ddof=1), floor_vec)
 
 
 def diagonal_noise(sigmas) -> gtsam.noiseModel.Diagonal:

@@ -1,23 +1,17 @@
-"""One consistent scale for monocular networks.
+"""The scale between the pose network's translations and the map.
 
-Both networks are monocular, so each predicts up to an unknown scale, and the two scales need
-not agree (the self-supervised losses only tie them loosely).  The keyframe graph has ONE
-metric: the map's, i.e. the scale of the landmarks.  The pipeline ties everything to it:
+Both networks are monocular, so each predicts up to an unknown scale.  The map's unit is the
+depth network's (the depth-aided initializer seeds the landmarks with predicted depth and the
+depth priors keep them there); a pose network trained jointly with it through the photometric
+loss predicts translations in the same unit, and by default they enter the graph as predicted.
 
-1. **Depth sets the map scale.**  The initializer seeds landmarks from the depth network's
-   predictions, so the map starts in the depth network's scale, and the depth-prior factors
-   (:mod:`lvo.graph.factors`) keep it there (they fight the scale drift of monocular VO).
-   When the depth scale itself is unknown or is to be refined, add the per-sequence scale
-   variable ``S(0)`` (:meth:`lvo.graph.smoother.KeyframeGraph.add_scale_variable`): every depth
-   prior then reads ``z = s * d_net`` and ``s`` is estimated with the map (it is observable as
-   soon as poses or landmarks fix the metric, e.g. through scaled between factors or a prior).
-2. **Pose translations are brought to the map scale.**  The pose network's translations have
-   their own scale.  The geometry (PnP of tracked landmarks, in map scale) gives the same
-   relative motions; :func:`scale_ratio` is the robust median of ``|t_geometry| / |t_network|``
-   over recent keyframe pairs, and :class:`ScaleTracker` keeps it over a sliding window.  The
-   pipeline multiplies the network translations by it (:func:`scale_translation`, or the
-   ``translation_scale`` argument of ``KeyframeGraph.add_window``) before the between factors go
-   into the graph.  Rotations are scale-free and are never touched.
+For networks trained apart, the pipeline measures the ratio between the geometry's relative
+motions (PnP of tracked landmarks, in map units) and the network's: :func:`scale_ratio` is the
+robust median of ``|t_geometry| / |t_network|`` over pairs, :class:`ScaleTracker` keeps it over a
+sliding window.  With ``network_scale_frames: N`` (run config) the ratio over the first N
+tracked frames is frozen and multiplies every network translation (the ``translation_scale``
+argument of ``KeyframeGraph.add_window``); either way the measured ratio is reported.
+Rotations are scale-free and are never touched.
 
 Pairs whose motion is tiny (below ``min_norm`` in either estimate) carry no scale information
 and are skipped; outliers are removed with a median-absolute-deviation test.

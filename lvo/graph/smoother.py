@@ -1,39 +1,37 @@
 """The keyframe pose graph: network between factors, reprojection factors, depth priors; iSAM2 + LM.
 
-The graph is built in plain sight, gtsam style: keyframe ``id`` is the variable ``X(id)``
-(a ``Pose3``, ``T_w_id``: camera -> world), landmark ``id`` is ``L(id)`` (a ``Point3`` in the
-world), the optional per-sequence depth scale is ``S(0)`` (a double).  Measurements of
-relative poses are ``T_i->j = T_w_i^-1 T_w_j``, the measurement of ``BetweenFactorPose3(X(i),
-X(j))``.  Sigmas are 6-vectors in gtsam order ``[rot]*3 + [trans]*3`` (rad, m).
+The graph is built in plain sight, gtsam style: node ``id`` is the variable ``X(id)`` (a
+``Pose3``, ``T_w_id``: camera -> world), landmark ``id`` is ``L(id)`` (a ``Point3`` in the
+world).  Relative poses are ``T_i->j = T_w_i^-1 T_w_j``, the measurement of
+``BetweenFactorPose3(X(i), X(j))``.  Sigmas are 6-vectors in gtsam order ``[rot]*3 + [trans]*3``.
 
 What goes in
-    ``add_node`` (a keyframe and its initial ``T_w`` guess; the first node gets a prior, which
-    with the between factors fixes the 7-DoF monocular gauge), ``add_between`` (one relative
+    ``add_node`` (a node and its initial ``T_w`` guess; the first node gets a prior, which with
+    the between factors fixes the monocular gauge), ``add_prior``, ``add_between`` (one relative
     pose), ``add_window`` (one pose-network window: its n-1 adjacent AND all composed
     non-adjacent pairs, so overlapping windows constrain each relative pose several times),
-    ``add_landmark`` / ``add_projection`` (``GenericProjectionFactorCal3_S2``) / ``add_depth_prior``
-    (:mod:`lvo.graph.factors`), ``add_prior``, ``add_scale_variable``.
+    ``add_landmark``, ``add_projection`` (``GenericProjectionFactorCal3_S2``), ``add_depth_prior``
+    (:mod:`lvo.graph.factors`) and ``add_point_prior`` (a weak ``PriorFactorPoint3``).  Each
+    factor kind has its own small record type (:class:`PriorRecord`, ...), which builds the gtsam
+    factor when it enters iSAM2.
 
 Noise
-    Network between factors get ``GraphConfig`` sigmas growing with the number of composed steps
-    (``sigma_growth``) or, with ``between_noise="spread"``, the spread of all estimates of the
-    same pair (:func:`lvo.graph.noise.sigmas_from_spread`); a robust kernel by name (Cauchy by
-    default).  Every factor also carries a sigma multiplier the pipeline can change at any time
-    (:meth:`KeyframeGraph.set_sigma_scale`), e.g. to weight network priors by how well they agree
-    with the feature geometry; a committed factor is then swapped in iSAM2 (removed and re-added).
+    Network between factors get ``GraphConfig`` sigmas growing with the number of composed
+    steps (``sigma_growth``), times a multiplier fixed when the factor is added (the pipeline's
+    weighting by agreement), and a robust kernel by name (Cauchy by default).
 
 Faults
     Everything is validated in Python BEFORE gtsam sees it, because gtsam keeps the factors of an
     update that raised: measurements, initial values and sigmas must be finite; rotations are
     orthonormal (small drift is re-orthonormalized, garbage rejected); every key must have been
     added; a landmark must be in front of the cameras that observe it.  A rejected factor is
-    counted by reason (``stats()["rejected"]``) and its ``add_*`` returns None.  Variables enter
-    iSAM2 only once they are determined (a prior, a between factor to a determined pose, >= 3
-    projections to determined landmarks; a landmark needs 2 projections, or a projection and a
-    depth prior); until then they and their factors wait in a buffer (the monocular first update
-    must be fully determined).  If an update raises anyway (or yields a non-finite estimate),
-    iSAM2 is rebuilt from the validated factors kept in Python, the failed batch is dropped and
-    counted, and the graph stays usable.  No NaN ever reaches gtsam.
+    counted by reason (``stats()["rejected"]``, logged at debug level) and its ``add_*`` returns
+    None.  Variables enter iSAM2 only once they are determined (a prior, a between factor to a
+    determined pose, >= 3 projections to determined landmarks; a landmark needs 2 projections, or
+    a projection and a depth prior); until then they and their factors wait (the monocular first
+    update must be fully determined).  If an update raises anyway (or yields a non-finite
+    estimate), iSAM2 is rebuilt from the committed factors kept in Python, the failed batch is
+    dropped, counted and logged, and the graph stays usable.  No NaN ever reaches gtsam.
 
 Solvers
     ``update()``: one iSAM2 step (QR factorization: Cholesky fails with an indeterminate system
@@ -41,95 +39,65 @@ Solvers
     ``optimize_batch()``: Levenberg-Marquardt with ``MULTIFRONTAL_QR`` over all committed factors,
     started from the iSAM2 estimate; returns all node poses ``(N, 4, 4)`` in id order.
 """
+
 from __future__ import annotations
 
+import logging
 import math
+import re
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Literal
 
-import numpy as np
 import gtsam
+import numpy as np
 from gtsam import Pose3
-from gtsam.symbol_shorthand import L, S, X
+from gtsam.symbol_shorthand import L, X
 
-from lvo.errors import InputError
+from lvo.config import Annotated, Check, at_least, doc, positive, validate
 from lvo.geometry import se3
 from lvo.graph.factors import depth_prior_factor, depth_sigma
-from lvo.graph.noise import between_sigmas, make_robust, sigmas_from_spread
+from lvo.graph.noise import between_sigmas, make_robust
 from lvo.graph.window import window_pairs
 
-__all__ = ["GraphConfig", "KeyframeGraph", "clean_pose"]
+logger = logging.getLogger(__name__)
 
-SCALE_KEY = S(0)
+__all__ = ["GraphConfig", "KeyframeGraph", "clean_pose", "to_calibration"]
+
+Kernel = Literal["cauchy", "huber", "tukey", "gemanmcclure", "none"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class GraphConfig:
-    """Settings of the keyframe graph (all units SI; see the module docstring)."""
+    """Settings of the keyframe graph (SI units; translations in map units in a run)."""
 
-    rot_sigma: float = 0.01            # rad, one adjacent network prediction
-    trans_sigma: float = 0.05          # m, one adjacent network prediction
-    sigma_growth: str = "sqrt"         # composed over k steps: "sqrt" (x sqrt k), "linear" (x k), "none"
-    between_noise: str = "config"      # "config" or "spread" (spread of overlapping estimates of a pair)
-    spread_floor_rot: float = 2e-3     # rad, lower bound of spread sigmas
-    spread_floor_trans: float = 2e-2   # m
-    kernel: str = "cauchy"             # between factors: cauchy, huber, tukey, gemanmcclure, none
-    kernel_param: float | None = None  # None: lvo.graph.noise.DEFAULT_KERNEL_PARAMS
-    prior_rot_sigma: float = 1e-4      # rad, prior on the first node
-    prior_trans_sigma: float = 1e-4    # m
-    pixel_sigma: float = 1.0           # px, reprojection factors
-    projection_kernel: str = "huber"
-    projection_kernel_param: float | None = None
-    depth_sigma_a: float = 0.05        # m, depth prior sigma = a + b d^2
-    depth_sigma_b: float = 0.01        # 1/m
-    depth_kernel: str = "huber"
-    depth_kernel_param: float | None = None
-    scale_prior_sigma: float = 0.1     # prior sigma on the scale variable S(0) when one is added
-    relinearize_threshold: float = 0.1
-    relinearize_skip: int = 10
-    factorization: str = "QR"          # iSAM2: "QR" (robust on long chains) or "CHOLESKY"
-    batch_max_iterations: int = 100
-    batch_ordering: str = "COLAMD"     # LM ordering: COLAMD or METIS
-    orthonormal_tol: float = 1e-6      # |R^T R - I| (Frobenius) above this: re-orthonormalize
-    orthonormal_reject: float = 1e-2   # above this: reject as garbage
-    min_pose_projections: int = 3      # projections to determined landmarks that determine a pose
-    min_landmark_projections: int = 2  # projections that determine a landmark (without a depth prior)
-
-    @classmethod
-    def from_dict(cls, d: dict | None, path=None) -> "GraphConfig":
-        """Build from a config mapping (e.g. the ``graph:`` section of a YAML); unknown keys -> InputError."""
-        from lvo.config import from_dict  # unknown keys and wrong types, named with the file
-
-        cfg = from_dict(cls, dict(d or {}), "<config>" if path is None else str(path), "graph.")
-        cfg.validate(path)
-        return cfg
-
-    def validate(self, path=None) -> None:
-        for name in ("rot_sigma", "trans_sigma", "spread_floor_rot", "spread_floor_trans", "prior_rot_sigma",
-                     "prior_trans_sigma", "pixel_sigma", "depth_sigma_a", "scale_prior_sigma",
-                     "relinearize_threshold", "orthonormal_tol", "orthonormal_reject"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise InputError(f"graph setting {name} must be a positive number, got {v!r}", path)
-        if not (math.isfinite(self.depth_sigma_b) and self.depth_sigma_b >= 0):
-            raise InputError(f"graph setting depth_sigma_b must be >= 0, got {self.depth_sigma_b!r}", path)
-        if self.sigma_growth not in ("sqrt", "linear", "none"):
-            raise InputError(f"graph setting sigma_growth must be sqrt, linear or none, got {self.sigma_growth!r}", path)
-        if self.between_noise not in ("config", "spread"):
-            raise InputError(f"graph setting between_noise must be config or spread, got {self.between_noise!r}", path)
-        if str(self.factorization).upper() not in ("QR", "CHOLESKY"):
-            raise InputError(f"graph setting factorization must be QR or CHOLESKY, got {self.factorization!r}", path)
-        if str(self.batch_ordering).upper() not in ("COLAMD", "METIS"):
-            raise InputError(f"graph setting batch_ordering must be COLAMD or METIS, got {self.batch_ordering!r}", path)
-        for name in ("kernel", "projection_kernel", "depth_kernel"):
-            try:
-                make_robust(gtsam.noiseModel.Isotropic.Sigma(1, 1.0), getattr(self, name),
-                            getattr(self, name + "_param"))
-            except ValueError as exc:
-                raise InputError(f"graph setting {name}: {exc}", path) from None
-        for name in ("relinearize_skip", "batch_max_iterations", "min_pose_projections", "min_landmark_projections"):
-            if int(getattr(self, name)) < 1:
-                raise InputError(f"graph setting {name} must be >= 1", path)
+    rot_sigma: Annotated[float, positive("rad, one adjacent network prediction (x sqrt(k) over k steps)")] = 0.01
+    trans_sigma: Annotated[float, positive("m, one adjacent network prediction")] = 0.05
+    sigma_growth: Annotated[Literal["sqrt", "linear", "none"],
+                            doc("sigma of a pose composed over k steps: x sqrt(k), x k, or constant")] = "sqrt"
+    kernel: Annotated[Kernel, doc("robust kernel of the network between factors")] = "cauchy"
+    kernel_param: Annotated[float | None, positive("its parameter (null: lvo.graph.noise's default)")] = None
+    prior_rot_sigma: Annotated[float, positive("rad, prior on the first node")] = 1e-4
+    prior_trans_sigma: Annotated[float, positive("m, prior on the first node")] = 1e-4
+    pixel_sigma: Annotated[float, positive("px, reprojection factors")] = 1.0
+    projection_kernel: Annotated[Kernel, doc("robust kernel of the reprojection factors")] = "huber"
+    projection_kernel_param: Annotated[float | None, positive("its parameter (null: default)")] = None
+    depth_sigma_a: Annotated[float, positive("m, depth prior sigma = a + b d^2")] = 0.05
+    depth_sigma_b: Annotated[float, at_least(0, "1/m, depth prior sigma = a + b d^2")] = 0.003
+    depth_kernel: Annotated[Kernel, doc("robust kernel of the depth priors")] = "huber"
+    depth_kernel_param: Annotated[float | None, positive("its parameter (null: default)")] = None
+    relinearize_threshold: Annotated[float, positive("iSAM2 relinearization threshold")] = 0.1
+    relinearize_skip: Annotated[int, at_least(1, "iSAM2 relinearizes every N updates")] = 10
+    factorization: Annotated[Literal["QR", "CHOLESKY"], doc("iSAM2 factorization (Cholesky fails on long "
+                                                             "chains)")] = "QR"
+    batch_max_iterations: Annotated[int, at_least(1, "Levenberg-Marquardt iterations of --batch-lm")] = 100
+    batch_ordering: Annotated[Literal["COLAMD", "METIS"], doc("Levenberg-Marquardt ordering")] = "COLAMD"
+    orthonormal_tol: Annotated[float, positive("|R^T R - I| above this: re-orthonormalized")] = 1e-6
+    orthonormal_reject: Annotated[float, positive("|R^T R - I| above this: rejected")] = 1e-2
+    min_pose_projections: Annotated[int, at_least(1, "projections to known landmarks that determine a pose")] = 3
+    min_landmark_projections: Annotated[int, at_least(1, "projections that determine a landmark")] = 2
+    segment_frames: Annotated[int, Check(ge=0, doc="close the graph every N frames and continue from its last "
+                                                   "poses (0: one graph)")] = 100
 
 
 def clean_pose(T, tol: float = 1e-6, reject: float = 1e-2):
@@ -167,86 +135,152 @@ def clean_pose(T, tol: float = 1e-6, reject: float = 1e-2):
     return A, "ok"
 
 
+def to_calibration(c) -> gtsam.Cal3_S2:
+    """A ``gtsam.Cal3_S2`` from an ``Intrinsics`` (lvo.geometry.camera), a 3x3 K or a Cal3_S2."""
+    if isinstance(c, gtsam.Cal3_S2):
+        return c
+    if hasattr(c, "fx") and hasattr(c, "cy"):
+        return gtsam.Cal3_S2(float(c.fx), float(c.fy), 0.0, float(c.cx), float(c.cy))
+    K = np.asarray(c, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"calibration must be Intrinsics, a finite 3x3 K or Cal3_S2, got shape {K.shape}")
+    return gtsam.Cal3_S2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2])
+
+
 def _named_key(message: str) -> int | None:
     """The variable a gtsam IndeterminantLinearSystem message names ("Symbol: l1122"), if any."""
-    import re
-
     m = re.search(r"Symbol: ([A-Za-z])(\d+)", message)
     return None if m is None else gtsam.symbol(m.group(1), int(m.group(2)))
 
 
-@dataclass
-class _Factor:
+def _is_pose(key: int) -> bool:
+    return gtsam.Symbol(key).chr() == ord("x")
+
+
+# ---------------------------------------------------------------------------- factor records
+@dataclass(eq=False, kw_only=True)
+class _Record:
+    """A validated factor kept in Python: its keys and, once committed, its index in iSAM2."""
+
     handle: int
-    kind: str                      # prior | between | projection | depth | custom
-    keys: tuple
-    data: dict
-    sigmas: np.ndarray | None      # base sigmas (before the multiplier); None for custom
-    sigma_scale: float = 1.0
-    isam_index: int | None = None  # index in iSAM2's factor list when committed
-    ever_committed: bool = False
-    source: str = ""
-    extra: dict = field(default_factory=dict)
+    keys: tuple[int, ...]
+    isam_index: int | None = None
+    kind = ""
+
+    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
+        raise NotImplementedError
+
+
+@dataclass(eq=False, kw_only=True)
+class PriorRecord(_Record):
+    T: np.ndarray
+    sigmas: np.ndarray
+    kind = "prior"
+
+    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
+        return gtsam.PriorFactorPose3(self.keys[0], Pose3(self.T), gtsam.noiseModel.Diagonal.Sigmas(self.sigmas))
+
+
+@dataclass(eq=False, kw_only=True)
+class BetweenRecord(_Record):
+    T: np.ndarray
+    sigmas: np.ndarray
+    sigma_scale: float
+    kernel: str
+    kernel_param: float | None
+    source: str
+    kind = "between"
+
+    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
+        noise = make_robust(gtsam.noiseModel.Diagonal.Sigmas(self.sigmas * self.sigma_scale), self.kernel,
+                            self.kernel_param)
+        return gtsam.BetweenFactorPose3(self.keys[0], self.keys[1], Pose3(self.T), noise)
+
+
+@dataclass(eq=False, kw_only=True)
+class ProjectionRecord(_Record):
+    uv: np.ndarray
+    sigma: float
+    kernel: str
+    kernel_param: float | None
+    kind = "projection"
+
+    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
+        noise = make_robust(gtsam.noiseModel.Isotropic.Sigma(2, self.sigma), self.kernel, self.kernel_param)
+        return gtsam.GenericProjectionFactorCal3_S2(self.uv, noise, self.keys[0], self.keys[1], graph.calibration)
+
+
+@dataclass(eq=False, kw_only=True)
+class DepthRecord(_Record):
+    depth: float
+    sigma: float
+    kind = "depth"
+
+    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
+        cfg = graph.config
+        return depth_prior_factor(self.keys[0], self.keys[1], self.depth, self.sigma, kernel=cfg.depth_kernel,
+                                  kernel_param=cfg.depth_kernel_param)
+
+
+@dataclass(eq=False, kw_only=True)
+class PointPriorRecord(_Record):
+    point: np.ndarray
+    sigma: float
+    kind = "point_prior"
+
+    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
+        return gtsam.PriorFactorPoint3(self.keys[0], self.point, gtsam.noiseModel.Isotropic.Sigma(3, self.sigma))
+
+
+@dataclass
+class _Counts:
+    rejected: Counter = field(default_factory=Counter)
+    orthonormalized: int = 0
+    failed_updates: int = 0
+    rebuilds: int = 0
 
 
 class KeyframeGraph:
     """Keyframe pose graph with landmarks, solved incrementally by iSAM2 (see the module docstring).
 
-    ``config``: :class:`GraphConfig` (or a mapping for :meth:`GraphConfig.from_dict`).
-    ``calibration``: the camera for projection factors: an ``Intrinsics`` (lvo.geometry.camera),
-    a 3x3 K, or a ``gtsam.Cal3_S2``; needed only for :meth:`add_projection`.
+    ``config``: :class:`GraphConfig`.  ``calibration``: the camera of the projection factors (an
+    ``Intrinsics``, a 3x3 K or a ``gtsam.Cal3_S2``; also :meth:`set_calibration`).
     """
 
-    def __init__(self, config: GraphConfig | dict | None = None, calibration=None):
-        if config is None:
-            config = GraphConfig()
-        elif isinstance(config, dict):
-            config = GraphConfig.from_dict(config)
-        config.validate()
+    def __init__(self, config: GraphConfig | None = None, calibration=None):
+        config = GraphConfig() if config is None else config
+        validate(config, "graph config", "graph.")
         self.config = config
-        self.calibration = None if calibration is None else self._to_cal(calibration)
+        self.calibration = None if calibration is None else to_calibration(calibration)
         self._isam = self._new_isam()
-        self._initial: dict[int, object] = {}        # gtsam key -> Pose3 / (3,) / float
+        self._initial: dict[int, object] = {}        # gtsam key -> Pose3 / (3,) point
         self._committed: set[int] = set()            # keys inside iSAM2
         self._nodes: dict[int, int] = {}             # node id -> key (insertion order)
         self._landmarks: dict[int, int] = {}         # landmark id -> key
-        self._factors: dict[int, _Factor] = {}       # handle -> record (live factors)
-        self._pending: dict[int, _Factor] = {}       # handle -> record waiting for iSAM2
-        self._pairs: dict[tuple[int, int], list[int]] = {}   # (i, j) -> between handles
+        self._factors: dict[int, _Record] = {}       # handle -> record (live factors)
+        self._pending: dict[int, _Record] = {}       # handle -> record waiting for iSAM2
         self._var_factors: dict[int, set[int]] = {}  # key -> handles touching it
-        self._remove: list[int] = []                 # iSAM2 indices to remove at the next update
         self._next_handle = 0
-        self._newest: int | None = None              # key of the newest committed node
         self._newest_pose: np.ndarray | None = None
         self._batch: gtsam.Values | None = None
-        self.rejected: Counter = Counter()
-        self.orthonormalized = 0
-        self.failed_updates = 0
-        self.rebuilds = 0
+        self._counts = _Counts()
         self.errors: list[str] = []
-        self._kernels_ok: set = set()
 
-    # ------------------------------------------------------------------ set-up helpers
-    @staticmethod
-    def _to_cal(c) -> gtsam.Cal3_S2:
-        if isinstance(c, gtsam.Cal3_S2):
-            return c
-        if hasattr(c, "fx") and hasattr(c, "cy"):
-            return gtsam.Cal3_S2(float(c.fx), float(c.fy), 0.0, float(c.cx), float(c.cy))
-        K = np.asarray(c, dtype=np.float64)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-            raise ValueError(f"calibration must be Intrinsics, a finite 3x3 K or Cal3_S2, got shape {K.shape}")
-        return gtsam.Cal3_S2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2])
+    # ------------------------------------------------------------------ set-up
+    def set_calibration(self, calibration) -> None:
+        """The camera of the projection factors (see :func:`to_calibration`)."""
+        self.calibration = to_calibration(calibration)
 
     def _new_isam(self) -> gtsam.ISAM2:
         p = gtsam.ISAM2Params()
-        p.setFactorization(str(self.config.factorization).upper())
+        p.setFactorization(self.config.factorization)
         p.setRelinearizeThreshold(float(self.config.relinearize_threshold))
         p.relinearizeSkip = int(self.config.relinearize_skip)
         return gtsam.ISAM2(p)
 
-    def _reject(self, reason: str) -> None:
-        self.rejected[reason] += 1
+    def _reject(self, reason: str, count: int = 1) -> None:
+        self._counts.rejected[reason] += count
+        logger.debug("graph: factor rejected (%s)", reason)
 
     def _check_pose(self, T, reason_prefix: str):
         Tc, status = clean_pose(T, self.config.orthonormal_tol, self.config.orthonormal_reject)
@@ -254,7 +288,7 @@ class KeyframeGraph:
             self._reject(f"{reason_prefix}_{status}")
             return None
         if status == "orthonormalized":
-            self.orthonormalized += 1
+            self._counts.orthonormalized += 1
         return Tc
 
     def _check_sigmas(self, sigmas, n: int):
@@ -265,30 +299,19 @@ class KeyframeGraph:
             return None
         return s
 
-    def _kernel_ok(self, kernel, param) -> bool:
-        key = (kernel, param)
-        if key not in self._kernels_ok:
-            try:
-                make_robust(gtsam.noiseModel.Isotropic.Sigma(1, 1.0), kernel, param)
-            except (ValueError, TypeError):
-                return False
-            self._kernels_ok.add(key)
-        return True
-
-    def _add_record(self, kind: str, keys: tuple, data: dict, sigmas, source: str = "",
-                    sigma_scale: float = 1.0) -> int:
+    def _add(self, cls, keys: tuple[int, ...], **data) -> int:
         h = self._next_handle
         self._next_handle += 1
-        rec = _Factor(h, kind, tuple(keys), data, sigmas, float(sigma_scale), source=source)
+        rec = cls(handle=h, keys=keys, **data)
         self._factors[h] = rec
         self._pending[h] = rec
-        for k in rec.keys:
+        for k in keys:
             self._var_factors.setdefault(k, set()).add(h)
         return h
 
     # ------------------------------------------------------------------ variables
     def add_node(self, node_id: int, T_w, prior: bool | None = None) -> bool:
-        """Add keyframe ``node_id`` (variable X(node_id)) with its initial guess ``T_w`` (4x4 T_w_id).
+        """Add node ``node_id`` (variable X(node_id)) with its initial guess ``T_w`` (4x4 T_w_id).
 
         ``prior``: put a prior (config prior sigmas) at the initial guess; by default only the
         first node gets one (the gauge).  Returns False, counting the reason, when ``T_w`` is
@@ -326,22 +349,11 @@ class KeyframeGraph:
         self._initial[key] = p.copy()
         return True
 
-    def add_scale_variable(self, initial: float = 1.0, prior_sigma: float | None = None) -> bool:
-        """Add the per-sequence depth scale S(0) (a double), with a prior at ``initial``.
+    def has_node(self, node_id: int) -> bool:
+        return int(node_id) in self._nodes
 
-        Depth priors added with ``scale=True`` then read ``z = s * d_net``.  ``prior_sigma``
-        defaults to ``config.scale_prior_sigma``; a large sigma lets the geometry decide.
-        """
-        if SCALE_KEY in self._initial:
-            raise ValueError("the scale variable already exists")
-        s0 = float(initial)
-        ps = self.config.scale_prior_sigma if prior_sigma is None else float(prior_sigma)
-        if not (math.isfinite(s0) and s0 > 0 and math.isfinite(ps) and ps > 0):
-            self._reject("scale_non_finite")
-            return False
-        self._initial[SCALE_KEY] = s0
-        self._add_record("prior", (SCALE_KEY,), {"value": s0}, np.array([ps]), source="scale")
-        return True
+    def has_landmark(self, landmark_id: int) -> bool:
+        return int(landmark_id) in self._landmarks
 
     # ------------------------------------------------------------------ factors
     def add_prior(self, node_id: int, T_w, sigmas=None) -> int | None:
@@ -359,7 +371,7 @@ class KeyframeGraph:
         if s is None:
             self._reject("bad_sigmas")
             return None
-        return self._add_record("prior", (key,), {"T": Tc}, s, source="prior")
+        return self._add(PriorRecord, (key,), T=Tc, sigmas=s)
 
     def add_between(self, i: int, j: int, T_i_j, sigmas=None, *, steps: int = 1, sigma_scale: float = 1.0,
                     kernel: str | None = None, kernel_param: float | None = None,
@@ -367,10 +379,8 @@ class KeyframeGraph:
         """A ``BetweenFactorPose3(X(i), X(j), T_i->j)``; returns its handle, or None if rejected.
 
         ``T_i_j``: 4x4, frame j expressed in frame i.  ``sigmas``: (6,) ``[rot]*3 + [trans]*3``;
-        default from the config for a pose composed of ``steps`` adjacent ones (or, with
-        ``between_noise="spread"``, the spread of every estimate of the pair so far).
-        ``sigma_scale``: multiplier of the sigmas (the pipeline's weighting hook, changeable
-        later with :meth:`set_sigma_scale`).  ``kernel``: robust kernel name (default config).
+        default from the config for a pose composed of ``steps`` adjacent ones.  ``sigma_scale``:
+        a multiplier of the sigmas.  ``kernel``: robust kernel name (default config).
         """
         ki, kj = self._nodes.get(int(i)), self._nodes.get(int(j))
         if ki is None or kj is None or ki == kj:
@@ -383,66 +393,57 @@ class KeyframeGraph:
             self._reject("bad_sigmas")
             return None
         cfg = self.config
-        spread = sigmas is None and cfg.between_noise == "spread"
         if sigmas is None:
             sigmas = between_sigmas(int(steps), cfg.rot_sigma, cfg.trans_sigma, cfg.sigma_growth)
         s = self._check_sigmas(sigmas, 6)
         if s is None:
             self._reject("bad_sigmas")
             return None
-        data = {"T": Tc, "kernel": cfg.kernel if kernel is None else kernel,
-                "kernel_param": cfg.kernel_param if kernel is None else kernel_param, "steps": int(steps)}
-        if not self._kernel_ok(data["kernel"], data["kernel_param"]):
+        kern, param = (cfg.kernel, cfg.kernel_param) if kernel is None else (kernel, kernel_param)
+        try:
+            make_robust(gtsam.noiseModel.Isotropic.Sigma(1, 1.0), kern, param)
+        except (ValueError, TypeError):
             self._reject("bad_kernel")
             return None
-        h = self._add_record("between", (ki, kj), data, s, source=source, sigma_scale=sigma_scale)
-        self._factors[h].extra["spread"] = spread
-        self._factors[h].extra["config_sigmas"] = s.copy()
-        pair = (int(i), int(j))
-        self._factors[h].extra["pair"] = pair
-        self._pairs.setdefault(pair, []).append(h)
-        if spread:
-            self._refresh_spread(pair)
-        return h
+        return self._add(BetweenRecord, (ki, kj), T=Tc, sigmas=s, sigma_scale=float(sigma_scale), kernel=kern,
+                         kernel_param=param, source=source)
 
     def add_window(self, ids, adjacent, sigmas=None, *, sigma_scale: float = 1.0, translation_scale: float = 1.0,
                    pairs: str = "all", kernel: str | None = None, source: str = "network") -> list[int | None]:
-        """One pose-network window over keyframes ``ids`` (n ids, in window order).
+        """One pose-network window over nodes ``ids`` (n ids, in window order).
 
         ``adjacent``: ``(n-1, 4, 4)`` predictions ``T_ids[k]->ids[k+1]``.  Adds a between factor
         for every pair ``a < b`` of the window (``pairs="all"``: n-1 adjacent + the composed
         ``T_a->b = T_a->a+1 ... T_b-1->b``; ``"adjacent"``: only the n-1 predictions), with the
         config sigmas for ``b - a`` composed steps unless ``sigmas`` (6,) for one step is given
-        (then grown the same way).  ``translation_scale`` multiplies the network translations
-        (see :mod:`lvo.graph.scale`).  Returns the handles in the order a = 0.., b = a+1.., None
-        where rejected (a garbage adjacent prediction rejects every pair composed through it).
+        (then grown the same way).  ``translation_scale`` multiplies the network translations.
+        Returns the handles in the order a = 0.., b = a+1.., None where rejected (a garbage
+        adjacent prediction rejects every pair composed through it).
         """
+        if pairs not in ("all", "adjacent"):
+            raise ValueError(f"pairs must be 'all' or 'adjacent', got {pairs!r}")
         ids = [int(k) for k in ids]
         n = len(ids)
         A = np.asarray(adjacent, dtype=np.float64) if np.ndim(adjacent) else None
         order = [(a, b) for a in range(n - 1) for b in range(a + 1, n) if pairs == "all" or b == a + 1]
-        if pairs not in ("all", "adjacent"):
-            raise ValueError(f"pairs must be 'all' or 'adjacent', got {pairs!r}")
         if n < 2 or A is None or A.shape != (n - 1, 4, 4):
-            self.rejected["window_bad_shape"] += len(order)
+            self._reject("window_bad_shape", len(order))
             return [None] * len(order)
         if not (math.isfinite(translation_scale) and translation_scale > 0):
-            self.rejected["window_bad_scale"] += len(order)
+            self._reject("window_bad_scale", len(order))
             return [None] * len(order)
         clean = []
         for T in A:
             Tc, status = clean_pose(T, self.config.orthonormal_tol, self.config.orthonormal_reject)
             if status == "orthonormalized":
-                self.orthonormalized += 1
+                self._counts.orthonormalized += 1
             clean.append(Tc)
         bad = [k for k, T in enumerate(clean) if T is None]
-        good = [np.eye(4) if T is None else T for T in clean]
-        composed = window_pairs(np.stack(good))
+        composed = window_pairs(np.stack([np.eye(4) if T is None else T for T in clean]))
         base = None if sigmas is None else self._check_sigmas(sigmas, 6)
         if sigmas is not None and base is None:
-            self.rejected["bad_sigmas"] += len(order)
+            self._reject("bad_sigmas", len(order))
             return [None] * len(order)
-        cfg = self.config
         out: list[int | None] = []
         for a, b in order:
             if any(a <= k < b for k in bad):
@@ -452,7 +453,7 @@ class KeyframeGraph:
             T = composed[(a, b)]
             if translation_scale != 1.0:
                 T[:3, 3] *= translation_scale
-            s = None if base is None else base * between_sigmas(b - a, 1.0, 1.0, cfg.sigma_growth)
+            s = None if base is None else base * between_sigmas(b - a, 1.0, 1.0, self.config.sigma_growth)
             # composed from validated rotations: re-checking each product is not needed
             out.append(self.add_between(ids[a], ids[b], T, s, steps=b - a, sigma_scale=sigma_scale,
                                         kernel=kernel, source=source, _clean=True))
@@ -461,9 +462,9 @@ class KeyframeGraph:
     def add_projection(self, node_id: int, landmark_id: int, uv, pixel_sigma: float | None = None, *,
                        kernel: str | None = None) -> int | None:
         """A ``GenericProjectionFactorCal3_S2`` of landmark ``landmark_id`` seen at pixel ``uv`` (u, v)
-        by keyframe ``node_id``; pixel sigma and kernel default to the config."""
+        by node ``node_id``; pixel sigma and kernel default to the config."""
         if self.calibration is None:
-            raise ValueError("add_projection needs a calibration (KeyframeGraph(calibration=...))")
+            raise ValueError("add_projection needs a calibration (set_calibration)")
         kx, kl = self._nodes.get(int(node_id)), self._landmarks.get(int(landmark_id))
         if kx is None or kl is None:
             self._reject("unknown_key")
@@ -483,17 +484,14 @@ class KeyframeGraph:
             self._reject("behind_camera")
             return None
         kern = self.config.projection_kernel if kernel is None else kernel
-        data = {"uv": z, "kernel": kern,
-                "kernel_param": self.config.projection_kernel_param if kernel is None else None}
-        return self._add_record("projection", (kx, kl), data, np.array([sigma, sigma]), source="geometry")
+        param = self.config.projection_kernel_param if kernel is None else None
+        return self._add(ProjectionRecord, (kx, kl), uv=z, sigma=sigma, kernel=kern, kernel_param=param)
 
-    def add_depth_prior(self, node_id: int, landmark_id: int, depth: float, sigma: float | None = None, *,
-                        scale: bool = False, sigma_scale: float = 1.0) -> int | None:
-        """The learned depth prior on (X(node_id), L(landmark_id)): ``z_cam - s * depth``
-        (:mod:`lvo.graph.factors`), sigma default ``a + b depth^2`` from the config.
-        ``scale=True`` uses the scale variable S(0) (:meth:`add_scale_variable`) as ``s``."""
+    def add_depth_prior(self, node_id: int, landmark_id: int, depth: float, sigma: float | None = None) -> int | None:
+        """The learned depth prior on (X(node_id), L(landmark_id)): ``z_cam - depth``
+        (:mod:`lvo.graph.factors`), sigma default ``a + b depth^2`` from the config."""
         kx, kl = self._nodes.get(int(node_id)), self._landmarks.get(int(landmark_id))
-        if kx is None or kl is None or (scale and SCALE_KEY not in self._initial):
+        if kx is None or kl is None:
             self._reject("unknown_key")
             return None
         d = float(depth) if np.ndim(depth) == 0 else float("nan")
@@ -504,100 +502,25 @@ class KeyframeGraph:
         if not (math.isfinite(sig) and sig > 0):
             self._reject("bad_sigmas")
             return None
-        if not (math.isfinite(sigma_scale) and sigma_scale > 0):
-            self._reject("bad_sigmas")
-            return None
-        keys = (kx, kl, SCALE_KEY) if scale else (kx, kl)
-        return self._add_record("depth", keys, {"depth": d}, np.array([sig]), source="network",
-                                sigma_scale=sigma_scale)
+        return self._add(DepthRecord, (kx, kl), depth=d, sigma=sig)
 
-    def add_custom_factor(self, factor: gtsam.NonlinearFactor, source: str = "custom") -> int | None:
-        """Any other gtsam factor over variables already added (its noise is not re-weightable)."""
-        keys = tuple(int(k) for k in factor.keys())
-        if not keys or any(k not in self._initial for k in keys):
+    def add_point_prior(self, landmark_id: int, p_w, sigma: float) -> int | None:
+        """A weak isotropic prior (``sigma``) on landmark L(landmark_id) at ``p_w``: a regularizer that keeps
+        nearly degenerate points from making the system indeterminate (it does not determine the landmark)."""
+        kl = self._landmarks.get(int(landmark_id))
+        if kl is None:
             self._reject("unknown_key")
             return None
-        h = self._add_record("custom", keys, {"factor": factor}, None, source=source)
-        return h
+        p = np.asarray(p_w, dtype=np.float64).ravel()
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            self._reject("point_prior_non_finite")
+            return None
+        if not (math.isfinite(sigma) and sigma > 0):
+            self._reject("bad_sigmas")
+            return None
+        return self._add(PointPriorRecord, (kl,), point=p, sigma=float(sigma))
 
-    # ------------------------------------------------------------------ weights
-    def set_sigma_scale(self, handles, multiplier: float) -> int:
-        """Set the sigma multiplier of factors (a handle or a list; None entries are skipped).
-
-        ``multiplier > 1`` weakens a factor (its information drops by ``multiplier**2``).  A
-        factor already in iSAM2 is swapped at the next :meth:`update`.  Returns how many changed.
-        """
-        m = float(multiplier)
-        if not (math.isfinite(m) and m > 0):
-            raise ValueError(f"sigma multiplier must be finite and > 0, got {multiplier!r}")
-        if handles is None or np.ndim(handles) == 0:
-            handles = [handles]
-        n = 0
-        for h in handles:
-            rec = None if h is None else self._factors.get(int(h))
-            if rec is None or rec.kind == "custom":
-                continue
-            if rec.sigma_scale != m:
-                rec.sigma_scale = m
-                self._requeue(rec)
-                n += 1
-        return n
-
-    def sigma_scale(self, handle: int) -> float:
-        return self._factors[int(handle)].sigma_scale
-
-    def handles_for_pair(self, i: int, j: int) -> list[int]:
-        """Handles of the between factors on (X(i), X(j))."""
-        return list(self._pairs.get((int(i), int(j)), []))
-
-    def pair_estimates(self, i: int, j: int) -> np.ndarray:
-        """All measurements (m, 4, 4) of ``T_i->j`` added so far."""
-        hs = self.handles_for_pair(i, j)
-        return np.array([self._factors[h].data["T"] for h in hs]).reshape(-1, 4, 4)
-
-    def _requeue(self, rec: _Factor) -> None:
-        if rec.isam_index is not None:
-            self._remove.append(rec.isam_index)
-            rec.isam_index = None
-            rec.ever_committed = True
-        self._pending[rec.handle] = rec
-
-    def _refresh_spread(self, pair) -> None:
-        hs = [h for h in self._pairs[pair] if self._factors[h].extra.get("spread")]
-        if not hs:
-            return
-        est = np.array([self._factors[h].data["T"] for h in hs])
-        fallback = self._factors[hs[0]].extra["config_sigmas"]
-        s = sigmas_from_spread(est, (self.config.spread_floor_rot, self.config.spread_floor_trans), fallback)
-        for h in hs:
-            rec = self._factors[h]
-            if not np.allclose(rec.sigmas, s):
-                rec.sigmas = s.copy()
-                if rec.isam_index is not None:
-                    self._requeue(rec)
-
-    # ------------------------------------------------------------------ gtsam factors
-    def _build(self, rec: _Factor) -> gtsam.NonlinearFactor:
-        if rec.kind == "custom":
-            return rec.data["factor"]
-        s = rec.sigmas * rec.sigma_scale
-        if rec.kind == "prior":
-            if rec.keys[0] == SCALE_KEY:
-                return gtsam.PriorFactorDouble(SCALE_KEY, rec.data["value"], gtsam.noiseModel.Isotropic.Sigma(1, s[0]))
-            return gtsam.PriorFactorPose3(rec.keys[0], Pose3(rec.data["T"]), gtsam.noiseModel.Diagonal.Sigmas(s))
-        if rec.kind == "between":
-            noise = make_robust(gtsam.noiseModel.Diagonal.Sigmas(s), rec.data["kernel"], rec.data["kernel_param"])
-            return gtsam.BetweenFactorPose3(rec.keys[0], rec.keys[1], Pose3(rec.data["T"]), noise)
-        if rec.kind == "projection":
-            noise = make_robust(gtsam.noiseModel.Isotropic.Sigma(2, s[0]), rec.data["kernel"], rec.data["kernel_param"])
-            return gtsam.GenericProjectionFactorCal3_S2(rec.data["uv"], noise, rec.keys[0], rec.keys[1], self.calibration)
-        if rec.kind == "depth":
-            cfg = self.config
-            return depth_prior_factor(rec.keys[0], rec.keys[1], rec.data["depth"], s[0], kernel=cfg.depth_kernel,
-                                      kernel_param=cfg.depth_kernel_param,
-                                      scale_key=rec.keys[2] if len(rec.keys) == 3 else None)
-        raise AssertionError(rec.kind)
-
+    # ------------------------------------------------------------------ determinacy
     def _current_pose(self, key: int) -> Pose3:
         if key in self._committed:
             P = self._isam.calculateEstimatePose3(key)
@@ -612,11 +535,20 @@ class KeyframeGraph:
                 return p
         return self._initial[key]
 
-    # ------------------------------------------------------------------ determinacy
-    def _is_pose(self, key: int) -> bool:
-        return gtsam.Symbol(key).chr() == ord("x")
+    def _determined(self, v: int, recs: list[_Record], det) -> bool:
+        """Whether variable ``v`` is determined by its pending factors ``recs`` and the variables ``det``."""
+        cfg = self.config
+        if _is_pose(v):
+            if any(r.kind == "prior" for r in recs):
+                return True
+            if any(r.kind == "between" and (r.keys[1] if r.keys[0] == v else r.keys[0]) in det for r in recs):
+                return True
+            return sum(r.kind == "projection" and r.keys[1] in det for r in recs) >= cfg.min_pose_projections
+        proj = {r.keys[0] for r in recs if r.kind == "projection" and r.keys[0] in det}
+        dep = {r.keys[0] for r in recs if r.kind == "depth" and r.keys[0] in det}
+        return len(proj) >= cfg.min_landmark_projections or bool(proj & dep)
 
-    def _ready(self) -> tuple[list[_Factor], list[int]]:
+    def _ready(self) -> tuple[list[_Record], list[int]]:
         """Pending factors whose variables are all determined, and the new variables they bring."""
         committed = self._committed
         new: set[int] = set()
@@ -628,29 +560,12 @@ class KeyframeGraph:
                 return k in committed or k in new
 
         det = _Det()
-        cfg = self.config
         changed = True
         while changed and cand:
             changed = False
             for v in list(cand):
                 recs = [self._pending[h] for h in self._var_factors.get(v, ()) if h in self._pending]
-                ok = False
-                if v == SCALE_KEY:
-                    ok = any(r.kind == "prior" for r in recs) or any(
-                        r.kind == "depth" and r.keys[0] in det and r.keys[1] in det for r in recs)
-                elif self._is_pose(v):
-                    if any(r.kind == "prior" for r in recs):
-                        ok = True
-                    elif any(r.kind == "between" and (r.keys[1] if r.keys[0] == v else r.keys[0]) in det for r in recs):
-                        ok = True
-                    else:
-                        ok = sum(r.kind == "projection" and r.keys[1] in det for r in recs) >= cfg.min_pose_projections
-                else:   # landmark
-                    proj = {r.keys[0] for r in recs if r.kind == "projection" and r.keys[0] in det}
-                    dep = {r.keys[0] for r in recs if r.kind == "depth" and r.keys[0] in det
-                           and (len(r.keys) == 2 or r.keys[2] in det)}
-                    ok = len(proj) >= cfg.min_landmark_projections or bool(proj & dep)
-                if ok:
+                if self._determined(v, recs, det):
                     new.add(v)
                     cand.discard(v)
                     changed = True
@@ -665,8 +580,6 @@ class KeyframeGraph:
             x = override[k] if override and k in override else self._initial[k]
             if isinstance(x, Pose3):
                 v.insert(k, x)
-            elif isinstance(x, float):
-                v.insert(k, x)
             else:
                 v.insertPoint3(k, x)
         return v
@@ -677,86 +590,73 @@ class KeyframeGraph:
                 return key
         return None
 
-    def update(self, extra_iterations: int = 0) -> np.ndarray | None:
+    def update(self) -> np.ndarray | None:
         """Push every determined pending factor into iSAM2 (one iSAM2 step) and return the newest
         committed node's pose T_w (4x4), or None while nothing is determined yet.
 
-        ``extra_iterations``: further iSAM2 steps without new data (each may relinearize; iSAM2
-        relinearizes every ``relinearize_skip`` steps), e.g. after a poorly initialized start.
-
         Never raises for a gtsam failure: the graph is rebuilt from the committed factors, the
-        failed batch is dropped (``stats()["rejected"]["update_failed"]``) and the message kept
-        in ``errors``.
+        failed batch is dropped (``stats()["rejected"]["update_failed"]``), the message kept in
+        ``errors`` and logged.
         """
         ready, new_vars = self._ready()
-        if not ready and not self._remove and not (extra_iterations and self._committed):
+        if not ready:
             return self._newest_pose
         graph = gtsam.NonlinearFactorGraph()
         for rec in ready:
-            graph.add(self._build(rec))
-        values = self._values_for(new_vars)
-        remove = list(self._remove)
+            graph.add(rec.build(self))
         try:
-            result = self._isam.update(graph, values, remove)
+            result = self._isam.update(graph, self._values_for(new_vars))
             indices = list(result.getNewFactorsIndices())
             self._committed.update(new_vars)
-            for _ in range(int(extra_iterations)):
-                self._isam.update()
             newest = self._newest_committed()
             pose = None if newest is None else self._isam.calculateEstimatePose3(newest).matrix()
             if pose is not None and not np.all(np.isfinite(pose)):
                 raise RuntimeError("iSAM2 returned a non-finite estimate")
         except Exception as exc:  # gtsam raises RuntimeError; a Python factor may raise anything
             self._committed.difference_update(new_vars)
-            self._recover(ready, new_vars, exc)
+            self._recover(ready, exc)
             return self._newest_pose
         for rec, idx in zip(ready, indices):
             rec.isam_index = int(idx)
-            rec.ever_committed = True
             self._pending.pop(rec.handle, None)
-        self._remove.clear()
-        self._newest, self._newest_pose = newest, pose
+        self._newest_pose = pose
         self._batch = None
         return pose
 
-    def _recover(self, ready: list[_Factor], new_vars: list[int], exc: Exception) -> None:
-        """Rebuild iSAM2 from the validated, previously committed factors; drop the failed batch."""
-        self.failed_updates += 1
+    def _recover(self, ready: list[_Record], exc: Exception) -> None:
+        """Rebuild iSAM2 from the previously committed factors; drop the failed batch."""
+        self._counts.failed_updates += 1
         self.errors.append(f"{type(exc).__name__}: {exc}")
-        try:   # the linearization point: the last accepted state (the failed step's delta is not trusted)
+        logger.warning("graph: iSAM2 update failed, %d new factors dropped and the graph rebuilt: %s",
+                       len(ready), str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+        try:  # the linearization point: the last accepted state (the failed step's delta is not trusted)
             est = self._isam.getLinearizationPoint()
         except Exception:
             est = None
-        # a factor that was good before (re-weighted) is kept; genuinely new factors of the batch are dropped
         for rec in ready:
-            if not rec.ever_committed:
-                self._drop(rec)
-                self._reject("update_failed")
+            self._drop(rec)
+            self._reject("update_failed")
         committed = set(self._committed)
-        keep = [r for r in self._factors.values() if r.ever_committed]
         start = {}
         for k in committed:
             x = self._read(est, k) if est is not None and est.exists(k) else None
             if x is not None:
                 start[k] = x
-        self._remove.clear()
-        self._pending = {h: r for h, r in self._pending.items() if not r.ever_committed}
-        self.rebuilds += 1
+        self._counts.rebuilds += 1
         for _attempt in range(8):
-            keep = [r for r in self._factors.values() if r.ever_committed]
+            keep = [r for r in self._factors.values() if r.isam_index is not None]
             self._isam = self._new_isam()
             self._committed = set()
             try:
                 if keep:
                     graph = gtsam.NonlinearFactorGraph()
                     for rec in keep:
-                        graph.add(self._build(rec))
+                        graph.add(rec.build(self))
                     result = self._isam.update(graph, self._values_for(sorted(committed), start))
                     for rec, idx in zip(keep, result.getNewFactorsIndices()):
                         rec.isam_index = int(idx)
                     self._committed = set(committed)
                 newest = self._newest_committed()
-                self._newest = newest
                 self._newest_pose = None if newest is None else self._isam.calculateEstimatePose3(newest).matrix()
                 break
             except Exception as again:  # the kept factors are ill-posed themselves: drop the variable named
@@ -765,7 +665,7 @@ class KeyframeGraph:
                 if key is None or key not in committed:
                     key = None
                 culprits = [r for r in keep if key is not None and key in r.keys and
-                            (r.kind in ("projection", "depth") or not self._is_pose(key))]
+                            (r.kind in ("projection", "depth") or not _is_pose(key))]
                 if not culprits:  # nothing identifiable: fall back to the pose chain alone
                     culprits = [r for r in keep if r.kind in ("projection", "depth")]
                     if not culprits:
@@ -773,30 +673,22 @@ class KeyframeGraph:
                 for rec in culprits:
                     self._drop(rec)
                     self._reject("dropped_ill_posed")
-                orphan = {k for k in committed if not self._is_pose(k) and not self._var_factors.get(k)}
+                orphan = {k for k in committed if not _is_pose(k) and not self._var_factors.get(k)}
                 committed -= orphan
         self._batch = None
 
     def _read(self, values: gtsam.Values, key: int):
-        x0 = self._initial[key]
-        if isinstance(x0, Pose3):
+        if isinstance(self._initial[key], Pose3):
             P = values.atPose3(key)
             return P if np.all(np.isfinite(P.matrix())) else None
-        if isinstance(x0, float):
-            s = values.atDouble(key)
-            return s if math.isfinite(s) else None
         p = np.asarray(values.atPoint3(key), dtype=np.float64)
         return p if np.all(np.isfinite(p)) else None
 
-    def _drop(self, rec: _Factor) -> None:
+    def _drop(self, rec: _Record) -> None:
         self._factors.pop(rec.handle, None)
         self._pending.pop(rec.handle, None)
         for k in rec.keys:
             self._var_factors.get(k, set()).discard(rec.handle)
-        if rec.kind == "between":
-            hs = self._pairs.get(rec.extra["pair"], [])
-            if rec.handle in hs:
-                hs.remove(rec.handle)
 
     def _safe_estimate(self) -> gtsam.Values:
         """iSAM2's full estimate; where back-substitution hits an ill-posed variable, each committed
@@ -808,15 +700,14 @@ class KeyframeGraph:
         out = gtsam.Values()
         for k in self._committed:
             x0 = self._initial[k]
+            pose = isinstance(x0, Pose3)
             try:
-                if isinstance(x0, Pose3):
+                if pose:
                     out.insert(k, self._isam.calculateEstimatePose3(k))
-                elif isinstance(x0, float):
-                    out.insert(k, self._isam.calculateEstimateDouble(k))
                 else:
                     out.insertPoint3(k, self._isam.calculateEstimatePoint3(k))
             except RuntimeError:
-                if isinstance(x0, Pose3) or isinstance(x0, float):
+                if pose:
                     out.insert(k, x0)
                 else:
                     out.insertPoint3(k, np.asarray(x0, dtype=np.float64))
@@ -827,29 +718,30 @@ class KeyframeGraph:
 
         Flushes pending determined factors first (:meth:`update`).  Returns ``(N, 4, 4)`` T_w of all
         nodes in increasing id order (a node that never became determined keeps its initial guess;
-        see ``stats()["uncommitted_nodes"]``).  The result is also kept for :meth:`landmarks` and
-        :meth:`scale` with ``source="batch"``.
+        see ``stats()["uncommitted_nodes"]``).  The result is also kept for ``landmarks("batch")``.
         """
         self.update()
         graph = gtsam.NonlinearFactorGraph()
         for rec in self._factors.values():
             if rec.isam_index is not None:
-                graph.add(self._build(rec))
+                graph.add(rec.build(self))
         if graph.size() == 0:
             return self._initial_poses()
         initial = self._safe_estimate()
         params = gtsam.LevenbergMarquardtParams()
         params.setLinearSolverType("MULTIFRONTAL_QR")
-        params.setOrderingType(str(self.config.batch_ordering).upper())
+        params.setOrderingType(self.config.batch_ordering)
         params.setMaxIterations(int(max_iterations or self.config.batch_max_iterations))
         try:
             result = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
         except RuntimeError as exc:
             self.errors.append(f"batch LM: {exc}")
-            self.failed_updates += 1
+            logger.warning("graph: batch LM failed, the iSAM2 estimate is kept: %s", exc)
+            self._counts.failed_updates += 1
             result = initial
         if not all(self._read(result, k) is not None for k in self._committed):
             self.errors.append("batch LM: non-finite result, kept the iSAM2 estimate")
+            logger.warning("graph: batch LM gave a non-finite result, the iSAM2 estimate is kept")
             result = initial
         self._batch = result
         return self._poses_from(result)
@@ -905,6 +797,10 @@ class KeyframeGraph:
             return self._initial_poses()
         return self._poses_from(self._safe_estimate())
 
+    def committed_poses(self) -> dict[int, np.ndarray]:
+        """``{node id: T_w}`` of the committed nodes (one full estimate)."""
+        return {i: T for i, T in zip(self.node_ids(), self.poses()) if self.is_committed(i)}
+
     def landmarks(self, source: str = "isam") -> tuple[np.ndarray, np.ndarray]:
         """``(ids (M,), points (M, 3))`` of all landmarks from iSAM2 (or ``source="batch"``)."""
         vals = self._batch if source == "batch" and self._batch is not None else (
@@ -913,16 +809,6 @@ class KeyframeGraph:
         pts = [vals.atPoint3(self._landmarks[i]) if vals.exists(self._landmarks[i]) else self._initial[self._landmarks[i]]
                for i in ids]
         return ids, np.array(pts, dtype=np.float64).reshape(-1, 3)
-
-    def scale(self, source: str = "isam") -> float | None:
-        """Current value of the scale variable S(0), or None if there is none."""
-        if SCALE_KEY not in self._initial:
-            return None
-        if source == "batch" and self._batch is not None and self._batch.exists(SCALE_KEY):
-            return float(self._batch.atDouble(SCALE_KEY))
-        if SCALE_KEY in self._committed:
-            return float(self._isam.calculateEstimate().atDouble(SCALE_KEY))
-        return float(self._initial[SCALE_KEY])
 
     @property
     def isam(self) -> gtsam.ISAM2:
@@ -933,6 +819,7 @@ class KeyframeGraph:
         """Counts: nodes, landmarks, committed/pending factors and variables, rejected factors by reason,
         re-orthonormalized inputs, failed updates, iSAM2 rebuilds."""
         pend_vars = {k for r in self._pending.values() for k in r.keys if k not in self._committed}
+        c = self._counts
         return {
             "nodes": len(self._nodes),
             "landmarks": len(self._landmarks),
@@ -940,9 +827,9 @@ class KeyframeGraph:
             "factors_pending": len(self._pending),
             "variables_pending": len(pend_vars),
             "uncommitted_nodes": [i for i, k in self._nodes.items() if k not in self._committed],
-            "rejected": dict(self.rejected),
-            "rejected_total": int(sum(self.rejected.values())),
-            "orthonormalized": self.orthonormalized,
-            "failed_updates": self.failed_updates,
-            "rebuilds": self.rebuilds,
+            "rejected": dict(c.rejected),
+            "rejected_total": int(sum(c.rejected.values())),
+            "orthonormalized": c.orthonormalized,
+            "failed_updates": c.failed_updates,
+            "rebuilds": c.rebuilds,
         }

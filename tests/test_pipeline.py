@@ -1,11 +1,14 @@
 """The run-time pipeline end to end on the synthetic world, with stand-in networks (tests/oracle.py)."""
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from lvo import vo
 from lvo.data.kitti import KittiOdometrySequence
+from lvo.errors import InputError
+from lvo.pipeline import Mode, Pipeline, Predictor, RunConfig, Sequence, default_yaml, load_run_config, run_sequence
+from lvo.pipeline.config import FusionConfig, TrackingConfig
 from lvo.eval import ate
 from oracle import OraclePredictor
 
@@ -33,13 +36,13 @@ def _check_trajectory(res, n):
 
 @pytest.fixture(scope="module")
 def geometry_run(seq):
-    return vo.run_sequence(seq, None, vo.RunConfig(), max_frames=N, progress=False)
+    return run_sequence(seq, None, RunConfig(), max_frames=N, progress=False)
 
 
 @pytest.fixture(scope="module")
 def full_run(seq):
     pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
-    return vo.run_sequence(seq, pred, vo.RunConfig(), max_frames=N, progress=False)
+    return run_sequence(seq, pred, RunConfig(), max_frames=N, progress=False)
 
 
 def test_full_pipeline_beats_raw_network_and_geometry(full_run, geometry_run):
@@ -63,7 +66,7 @@ def test_network_and_depth_scales_are_tied(seq):
     apart): with ``network_scale_frames`` the pipeline measures the pose network's translation
     against the depth-scaled geometry and rescales it."""
     pred = OraclePredictor(seq, depth_scale=0.5, bias=2.0, trans_noise=0.01, rot_noise=0.002, seed=2)
-    res = vo.run_sequence(seq, pred, vo.RunConfig(network_scale_frames=20), max_frames=40, progress=False)
+    res = run_sequence(seq, pred, RunConfig(fusion=FusionConfig(network_scale_frames=20)), max_frames=40, progress=False)
     assert res.stats["network_scale"] == pytest.approx(0.5, rel=0.05)
     assert res.stats["network_scale_measured"] == pytest.approx(0.5, rel=0.05)
     # the optimized trajectory is in the map's (depth) unit: half of metric
@@ -76,7 +79,7 @@ def test_out_of_domain_network_does_not_hurt(seq, geometry_run):
     than the geometry alone."""
     pred = OraclePredictor(seq, depth_scale=0.5, seed=3)
     pred.corrupt = True
-    res = vo.run_sequence(seq, pred, vo.RunConfig(), max_frames=N, progress=False)
+    res = run_sequence(seq, pred, RunConfig(), max_frames=N, progress=False)
     _check_trajectory(res, N)
     assert not res.stats["domain_check"]["in_domain"]
     assert res.stats["mode"] == "geometry_first"
@@ -89,7 +92,7 @@ def test_geometry_only_tracks_real_kitti(kitti_mini):
     frames (with the tracker's 1 degree it lost 38 of them) and the graph stays within 2 % of
     the path."""
     seq = KittiOdometrySequence(kitti_mini, "seq1", load_depth=False)
-    res = vo.run_sequence(seq, None, vo.RunConfig(), progress=False)
+    res = run_sequence(seq, None, RunConfig(), progress=False)
     _check_trajectory(res, len(seq))
     assert res.stats["mode"] == "geometry_only"
     assert res.stats["initializations"] == 1 and res.stats["frames_lost"] <= 3
@@ -101,7 +104,7 @@ class _Faulty:
 
     def __init__(self, seq, bad):
         self.seq, self.bad = seq, bad
-        self.name, self.times, self.ground_truth = seq.name, seq.times, seq.ground_truth
+        self.name, self.dir, self.times, self.ground_truth = seq.name, seq.dir, seq.times, seq.ground_truth
 
     def __len__(self):
         return len(self.seq)
@@ -132,7 +135,7 @@ def test_faults_never_reach_gtsam(seq):
     fs = _Faulty(seq, bad)
     pred = _NaNPredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=4)
     pred._index = {}
-    res = vo.run_sequence(fs, pred, vo.RunConfig(), max_frames=N, progress=False)
+    res = run_sequence(fs, pred, RunConfig(), max_frames=N, progress=False)
     _check_trajectory(res, N)
     st = res.stats
     assert st["frames_lost"] >= len(bad) - 1
@@ -143,27 +146,61 @@ def test_faults_never_reach_gtsam(seq):
 
 
 @pytest.mark.parametrize("text, message", [
-    ("tracker:\n  keyframe_every: 3\n", "keyframe_every"),
-    ("max_projections: many\n", "max_projections"),
+    ("tracker:\n  keyframe_every: 3\n", "run.yaml: unknown key tracker.keyframe_every"),
+    ("landmarks:\n  max_projections: many\n", "run.yaml: landmarks.max_projections: expected an integer"),
     ("frontend:\n  n_features: lots\n", "run.yaml: frontend.n_features: expected an integer"),
-    ("frontend:\n  guided_max_candidates: 0\n", "guided_max_candidates must be at least 1"),
+    ("frontend:\n  n_features: -5\n", "run.yaml: frontend.n_features must be >= 50, got -5"),
+    ("frontend:\n  guided_max_candidates: 0\n", "run.yaml: frontend.guided_max_candidates must be >= 1"),
+    ("graph:\n  segment_frames: -3\n", "run.yaml: graph.segment_frames must be >= 0, got -3"),
+    ("tracking:\n  nominal_depth: 0\n", "run.yaml: tracking.nominal_depth must be > 0, got 0"),
+    ("graph:\n  depth_sigma_a: .nan\n", "run.yaml: graph.depth_sigma_a must be a finite number"),
+    ("domain:\n  depth_inlier_fraction: 1.5\n", "run.yaml: domain.depth_inlier_fraction must be <= 1"),
+    ("graph:\n  factorization: LU\n", "run.yaml: graph.factorization: 'LU' is not one of"),
+    ("fusion: 3\n", "run.yaml: fusion: expected a mapping"),
 ])
 def test_run_config_refuses_bad_keys(tmp_path, text, message):
-    from lvo.errors import InputError
-
     p = tmp_path / "run.yaml"
     p.write_text(text)
     with pytest.raises(InputError, match=message):
-        vo.load_run_config(p)
+        load_run_config(p)
+
+
+def test_config_built_in_code_is_checked_too():
+    with pytest.raises(InputError, match="tracking.reinit_after_failures must be >= 1"):
+        Pipeline(None, RunConfig(tracking=TrackingConfig(reinit_after_failures=0)))
 
 
 def test_shipped_run_config_is_the_default():
-    from pathlib import Path
-
     path = Path(__file__).resolve().parents[1] / "configs" / "run_default.yaml"
-    shipped, builtin = vo.load_run_config(path), vo.load_run_config()
-    assert vo.components(shipped) == vo.components(builtin)
-    for f in ("batch_lm", "use_network_poses", "use_depth_priors", "geometry_rot_sigma", "geometry_trans_sigma",
-              "geometry_trans_sigma_fused", "feedback_landmarks", "keyframe_pose_from_graph", "network_scale_frames", "nominal_depth", "segment_frames", "max_new_landmarks",
-              "max_projections", "landmark_prior_ratio", "landmark_prior_ratio_without_depth", "reinit_after_failures", "parallax_without_depth_deg", "weighting"):
-        assert getattr(shipped, f) == getattr(builtin, f), f
+    assert load_run_config(path) == RunConfig() == load_run_config()
+    # and the file is exactly what the defaults generate (regenerate: lvo-run --print-config)
+    assert path.read_text() == default_yaml()
+
+
+def test_stream_gives_the_same_result_as_run_sequence(seq, full_run):
+    """push() frame by frame (the first frames held for the start-up check) gives run_sequence's
+    trajectories exactly, and reports every frame with the earlier poses the graph moved."""
+    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
+    pipe = Pipeline(pred, RunConfig(), name="09", report_updates=True)
+    estimates = [pipe.push(seq[t]) for t in range(N)]
+    res = pipe.finish(seq.ground_truth)
+    assert res.stats["mode"] == "full" and pipe.mode is Mode.FULL
+    np.testing.assert_array_equal(res.optimized.poses, full_run.optimized.poses)
+    np.testing.assert_array_equal(res.raw.poses, full_run.raw.poses)
+    held = [e for e in estimates if e.kind == "held"]
+    assert len(held) == pipe._check_frames - 1 and not any(e.estimated for e in held)
+    # the frame that ends the check brings the held frames' poses as updates
+    first = estimates[len(held)]
+    assert set(range(len(held))) <= set(first.updated)
+    later = [e for e in estimates[len(held) + 1:] if e.kind == "keyframe"]
+    assert later and all(e.updated and max(e.updated) < e.index for e in later)
+    for e in estimates:
+        assert e.T_w.shape == (4, 4) and np.all(np.isfinite(e.T_w))
+
+
+def test_protocols_hold_for_the_real_types(seq):
+    from lvo.nets.inference import NetworkPredictor
+
+    assert isinstance(NetworkPredictor.from_checkpoint(None), Predictor)
+    assert isinstance(OraclePredictor(seq), Predictor)
+    assert isinstance(seq, Sequence)

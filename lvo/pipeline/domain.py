@@ -1,0 +1,117 @@
+"""The start-up check: are the networks in their domain on this sequence?
+
+Before any map exists, the networks are compared with two-view geometry on the first frames:
+
+* Poses: the pose network's rotation and translation direction (both scale-free) against the
+  essential-matrix pose of each of the first ``pairs`` frame pairs.
+* Depth: the features of a frame, back-projected with the predicted depth, localize the frame
+  ``depth_gap`` later by PnP RANSAC (:func:`lvo.frontend.geometry.pnp_ransac`); the median
+  fraction of consistent matches measures how distorted the predicted depth is, whatever its
+  scale.
+
+Out of domain (any median past its threshold), the run goes geometry first (:class:`Mode`).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from ..frontend.depth import sample_depth, sanitize_depth
+from ..frontend.features import FrontendConfig, FrontFrame, OrbDetector, match_descriptors, prepare_frame
+from ..frontend.geometry import essential_ransac, pnp_ransac, recover_pose
+from ..geometry import se3
+from ..geometry.camera import backproject_points
+from .config import DomainConfig
+from .types import Predictor, Sequence
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["network_in_domain"]
+
+
+def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na < 1e-9 or nb < 1e-9:
+        return float("nan")
+    return float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0))))
+
+
+def _essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_matches: int):
+    """Matched pixels of a and b with the essential-matrix RANSAC's E and inlier mask, or None."""
+    pairs = match_descriptors(a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming,
+                              fc.cross_check)
+    if len(pairs) < min_matches:
+        return None
+    uva, uvb = a.features.uv[pairs[:, 0]], b.features.uv[pairs[:, 1]]
+    E, mask = essential_ransac(uva, uvb, a.intrinsics.K)
+    if E is None:
+        return None
+    return E, mask, uva, uvb
+
+
+def network_in_domain(seq: Sequence, predictor: Predictor, frontend: FrontendConfig, cfg: DomainConfig,
+                      start: int = 0) -> dict:
+    """Compare the networks with two-view geometry on the first frames of ``seq``.
+
+    Returns ``{"in_domain", "rot_deg", "dir_deg", "depth_inlier_fraction", "pairs"}``.
+    """
+    n = predictor.n_frames
+    gap = cfg.depth_gap
+    k = min(cfg.pairs, len(seq) - n + 1 - start)
+    out = {"in_domain": True, "rot_deg": None, "dir_deg": None, "depth_inlier_fraction": None, "pairs": 0}
+    if cfg.pairs <= 0 or k <= 0:
+        return out
+    det = OrbDetector(frontend)
+    count = min(len(seq) - start, max(k + n - 1, cfg.depth_pairs * gap + 1))
+    frames = [seq[start + i] for i in range(count)]
+    ffs = [prepare_frame(f, frontend, det) for f in frames]
+    windows = np.stack([np.stack([frames[i + j].image for j in range(n)]) for i in range(k)])
+    preds = predictor.predict_poses_batch(windows)
+
+    rot, dirs = [], []
+    for i in range(k):
+        res = _essential_inliers(ffs[i], ffs[i + 1], frontend, cfg.min_matches)
+        if res is None:
+            continue
+        E, mask, uva, uvb = res
+        T_geo = recover_pose(E, uva, uvb, ffs[i].intrinsics.K, mask)
+        if T_geo is None or not np.all(np.isfinite(T_geo)):
+            continue
+        T_net = preds[i, 0]
+        rot.append(float(np.degrees(se3.rotation_angle(se3.invert(T_net) @ T_geo))))
+        dirs.append(_angle_between(T_net[:3, 3], T_geo[:3, 3]))
+    if rot:
+        out["rot_deg"] = float(np.median(rot))
+        d = np.asarray(dirs, float)
+        out["dir_deg"] = float(np.nanmedian(d)) if np.any(np.isfinite(d)) else None
+        out["pairs"] = len(rot)
+    # depth: back-project frame i's features with the predicted depth and localize frame i+gap
+    # against them; distorted depth leaves few consistent matches, whatever its scale
+    fractions = []
+    for i in range(0, len(ffs) - gap, max(1, gap)):
+        fa = ffs[i]
+        res = _essential_inliers(fa, ffs[i + gap], frontend, cfg.min_matches)
+        if res is None or res[1].sum() < cfg.min_matches:
+            continue
+        _, mask, uva, uvb = res
+        uva, uvb = uva[mask], uvb[mask]
+        depth = sanitize_depth(predictor.predict_depth(frames[i].image[None])[0])
+        z, ok = sample_depth(depth, uva, fa.intrinsics.width, fa.intrinsics.height)
+        if ok.sum() < cfg.min_depth_points:
+            continue
+        pts = backproject_points(uva[ok], z[ok], fa.intrinsics.K)
+        T, inliers = pnp_ransac(pts, uvb[ok], fa.intrinsics.K, threshold_px=cfg.pnp_threshold_px,
+                                iterations=cfg.pnp_iterations)
+        fractions.append(0.0 if T is None else float(inliers.sum()) / float(ok.sum()))
+    if fractions:
+        out["depth_inlier_fraction"] = float(np.median(fractions))
+    bad_rot = out["rot_deg"] is not None and out["rot_deg"] > cfg.rot_deg
+    bad_dir = out["dir_deg"] is not None and out["dir_deg"] > cfg.dir_deg
+    frac = out["depth_inlier_fraction"]
+    bad_depth = frac is not None and frac < cfg.depth_inlier_fraction
+    out["in_domain"] = not (bad_rot or bad_dir or bad_depth)
+    logger.info("domain check: rotation %s deg, direction %s deg, depth inliers %s over %d pairs: %s",
+                out["rot_deg"], out["dir_deg"], frac, out["pairs"], "in domain" if out["in_domain"] else "out of domain")
+    return out

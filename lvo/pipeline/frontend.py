@@ -1,0 +1,96 @@
+"""The front end's stage: initialize (the paper's Algorithm 1) or track, one frame at a time.
+
+Until a map exists, and after ``reinit_after_failures`` tracking failures in a row, frames go to
+the initializer (depth-aided with the depth network in its domain, ORB-only otherwise); a new map
+is anchored at the current estimate of its reference frame, and an ORB-only re-initialization
+(unit baseline) is rescaled to the recent speed.  Otherwise the tracker localizes the frame by
+PnP against the map, guided by the pose network's motion when the networks are in their domain.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+
+import numpy as np
+
+from ..frontend.depth import DepthFn
+from ..frontend.features import FrontendConfig
+from ..frontend.initializer import InitConfig, Initializer, InitResult
+from ..frontend.tracker import Tracker, TrackerConfig
+from .config import TrackingConfig
+from .types import FrameKind, FrontendResult
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["Tracking"]
+
+
+def _rescale_init(init: InitResult, length: float) -> InitResult:
+    """An ORB-only (unit-baseline) initialization rescaled so its baseline is ``length``."""
+    T = init.T_ref_cur.copy()
+    n = np.linalg.norm(T[:3, 3])
+    s = float(length) / n if n > 1e-12 and np.isfinite(length) and length > 0 else 1.0
+    T[:3, 3] *= s
+    return dataclasses.replace(init, T_ref_cur=T, points=init.points * s)
+
+
+class Tracking:
+    """Initializer and tracker; remembers the front end's pose of every tracked frame."""
+
+    def __init__(self, cfg: TrackingConfig, frontend: FrontendConfig, init: InitConfig, tracker: TrackerConfig,
+                 depth_fn: DepthFn | None, full: bool):
+        self.cfg, self.full = cfg, full
+        self.initializer = Initializer("depth_aided" if full else "orb_only", depth_fn, init, frontend)
+        self.tracker = Tracker(depth_fn, tracker, frontend, self.initializer.detector)
+        self.initialized = False
+        self.tracked: dict[int, np.ndarray] = {}   # frame -> front-end (PnP) pose, map frame
+        self.init_frames: list[int] = []            # frames each initialization consumed
+        self.lost: list[int] = []                   # frames lost after the first initialization
+
+    def step(self, t: int, frame, motion: np.ndarray | None,
+             pose_of: Callable[[int], np.ndarray]) -> FrontendResult | None:
+        """Frame ``t`` through the front end: a :class:`FrontendResult`, or None when it gave no pose.
+
+        ``motion``: the network's ``T_t-1->t`` in map units (a tracking guess), or None.
+        ``pose_of``: the current estimate of an earlier frame (anchors a new map at its reference)."""
+        tr = self.tracker
+        if not self.initialized or tr.consecutive_failures >= self.cfg.reinit_after_failures:
+            return self._initialize(t, frame, pose_of)
+        guess = None
+        if motion is not None and tr.pose is not None and self.full:
+            guess = tr.pose @ motion
+        res = tr.track(frame, guess)
+        if not res.ok:
+            self.lost.append(t)
+            logger.debug("frame %d: tracking lost (%s)", t, res.reason)
+            return None
+        self.tracked[t] = res.T_w_c
+        return FrontendResult.from_track(res)
+
+    def _initialize(self, t: int, frame, pose_of: Callable[[int], np.ndarray]) -> FrontendResult | None:
+        init = self.initializer.push(frame)
+        if init is None:
+            if self.initialized:
+                self.lost.append(t)
+            return None
+        T_w_ref = pose_of(init.ref_index)
+        if init.scale == "unit_baseline" and self.initialized:
+            init = _rescale_init(init, self._recent_speed() * max(1, init.cur_index - init.ref_index))
+        first = not self.initialized
+        created = self.tracker.reinitialize(init, T_w_ref)
+        self.initialized = True
+        self.init_frames.append(int(init.frames_used))
+        self.tracked[init.ref_index] = T_w_ref
+        self.tracked[t] = T_w_ref @ init.T_ref_cur
+        logger.info("frame %d: map initialized from frames %d-%d (%d landmarks, %s)", t, init.ref_index,
+                    init.cur_index, len(created), init.scale)
+        return FrontendResult(FrameKind.INIT, self.tracked[t], init.intrinsics, created, created.ids, created.uv,
+                              created.points_w, ref_index=init.ref_index, T_ref_cur=init.T_ref_cur,
+                              n_two_view=len(init), init_depths=init.points[:, 2] if first else None)
+
+    def _recent_speed(self) -> float:
+        ks = sorted(self.tracked)[-6:]
+        d = [np.linalg.norm(self.tracked[b][:3, 3] - self.tracked[a][:3, 3]) / (b - a) for a, b in zip(ks, ks[1:])]
+        return float(np.median(d)) if d else 1.0

@@ -1,0 +1,78 @@
+"""The networks' stage: the pose network over a sliding window, the depth network on demand.
+
+The pose network sees the last n frames and predicts the n-1 adjacent poses ``T_i->i+1``; each
+frame is resized for it once (:meth:`Predictor.prepare_images`).  The *raw* trajectory chains,
+for every pair (i, i+1), the prediction of the first window that holds it.  The depth network
+runs only when the front end or the landmarks ask (:class:`DepthCache`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+
+import numpy as np
+
+from ..geometry import se3
+from .types import Predictor
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["DepthCache", "PoseWindows"]
+
+
+class DepthCache:
+    """The depth network as the front end's ``depth_fn``, remembering its last outputs by image."""
+
+    def __init__(self, predictor: Predictor, keep: int = 4):
+        self.predictor = predictor
+        self.cache: deque = deque(maxlen=keep)
+        self.calls = 0
+        self.seconds = 0.0
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        for key, depth in self.cache:
+            if key is image:
+                return depth
+        t0 = time.perf_counter()
+        depth = self.predictor.predict_depth(np.asarray(image, np.float32)[None])[0]
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        self.cache.append((image, depth))
+        return depth
+
+
+class PoseWindows:
+    """Feeds the pose network frame by frame; remembers the raw chain."""
+
+    def __init__(self, predictor: Predictor):
+        self.predictor = predictor
+        self.n = predictor.n_frames
+        self.buffer: deque = deque(maxlen=self.n)
+        self.raw_adj: dict[int, np.ndarray] = {}
+        self.failures = 0
+        self.seconds = 0.0
+
+    def push(self, t: int, image: np.ndarray) -> np.ndarray | None:
+        """Add frame ``t``; the window's adjacent poses ``(n-1, 4, 4)`` once it is full and finite."""
+        t0 = time.perf_counter()
+        self.buffer.append(self.predictor.prepare_images(image[None])[0])
+        if len(self.buffer) < self.n:
+            return None
+        adj = self.predictor.predict_poses_prepared(list(self.buffer))
+        self.seconds += time.perf_counter() - t0
+        if not np.all(np.isfinite(adj)):
+            self.failures += 1
+            logger.debug("pose network: non-finite window ending at frame %d", t)
+            return None
+        first = t - self.n + 1
+        for k in range(self.n - 1):
+            self.raw_adj.setdefault(first + k, adj[k])
+        return adj
+
+    def raw_chain(self, n: int) -> np.ndarray | None:
+        """The raw trajectory ``(n, 4, 4)`` (identity where no window gave a pair), or None."""
+        if not self.raw_adj:
+            return None
+        return se3.chain(np.array([self.raw_adj.get(i, np.eye(4)) for i in range(n - 1)]))

@@ -1,0 +1,370 @@
+"""The run-time pipeline: frames -> networks -> front end -> graph -> trajectories.
+
+:class:`Pipeline` takes one frame at a time (:meth:`Pipeline.push`) and hands back its pose;
+:meth:`Pipeline.finish` closes the graph and returns the trajectories.  Each frame goes through
+the stages in order (:meth:`Pipeline._step`):
+
+1. **networks** (:mod:`lvo.pipeline.networks`): the pose network's window of the last n frames;
+2. **front end** (:mod:`lvo.pipeline.frontend`): initialize (Algorithm 1) or track;
+3. **graph** (:meth:`Pipeline._graph_step`): node X(t), the network window's adjacent and composed
+   between factors, the PnP relative pose of consecutive tracked frames, and on keyframes the
+   reprojection factors and depth priors (:mod:`lvo.pipeline.landmarks`); one iSAM2 step; the
+   graph is closed every ``graph.segment_frames`` frames (:mod:`lvo.graph.segments`);
+4. **trajectories** (:meth:`Pipeline.finish`): the optimized poses (frames no factor reached are
+   interpolated and counted), the raw network chain, run statistics.
+
+Before the first frame is processed, the networks are checked against two-view geometry on the
+first frames (:mod:`lvo.pipeline.domain`); those frames are held until the check has decided the
+:class:`~lvo.pipeline.types.Mode` and then processed in order, so a stream and
+:func:`run_sequence` give the same result.
+
+**One scale.** The map's unit is the depth network's: the depth-aided initializer seeds the first
+landmarks with the predicted depth and the depth priors measure ``z = d_net`` in that unit, so
+every keyframe pulls the map back to it and the tracker's scale drift is corrected (optimized
+landmarks go back into the tracker's map).  The pose network, trained jointly with the depth
+network, predicts translations in the same unit (:mod:`lvo.graph.scale` for networks trained
+apart).  Network priors are weighted by their agreement with the geometry
+(:mod:`lvo.pipeline.weighting`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import validate
+from ..data.frames import Frame
+from ..data.kitti import KittiOdometrySequence
+from ..data.trajectory import Trajectory
+from ..errors import InputError
+from ..frontend.depth import sanitize_depth
+from ..geometry import se3
+from ..graph.segments import SegmentedGraph
+from .config import RunConfig, load_run_config
+from .domain import network_in_domain
+from .frontend import Tracking
+from .landmarks import LandmarkAdmission
+from .networks import DepthCache, PoseWindows
+from .types import FrameKind, FrontendResult, Mode, PoseEstimate, Predictor, RunResult, Sequence
+from .weighting import Weighting
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["Pipeline", "run_sequence", "open_sequence", "load_predictor", "render_demo_sequence",
+           "peak_memory_mb", "DEMO_SEQUENCE", "DEMO_FRAMES"]
+
+
+def peak_memory_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class Pipeline:
+    """One run over one stream of frames.
+
+    ``predictor``: the networks (None: geometry only).  ``mode``: None decides it with the start-up
+    domain check (the first frames are held until it has); give it to skip the check.
+    ``report_updates``: fill :attr:`PoseEstimate.updated` (one full graph estimate per frame).
+    """
+
+    def __init__(self, predictor: Predictor | None, config: RunConfig | None = None, *, name: str = "seq",
+                 mode: Mode | None = None, report_updates: bool = False):
+        self.config = config if config is not None else load_run_config()
+        validate(self.config, "run config")
+        self.predictor = predictor
+        self.name = name
+        self.report_updates = report_updates
+        self.domain: dict = {"in_domain": predictor is not None, "rot_deg": None, "dir_deg": None, "pairs": 0}
+        if predictor is None:
+            mode = Mode.GEOMETRY_ONLY
+        self.mode: Mode | None = mode
+        dc = self.config.domain
+        n = predictor.n_frames if predictor is not None else 0
+        # frames the start-up check reads (none when it is off)
+        self._check_frames = 1 if dc.pairs <= 0 else max(dc.pairs + n - 1, dc.depth_pairs * dc.depth_gap + 1)
+        self._held: list[Frame] = []
+        self.times: list[float] = []
+        self._t0: float | None = None
+        self._seconds_online = 0.0
+        self._reported: dict[int, np.ndarray] = {}
+        self._last_estimate: PoseEstimate | None = None
+        if mode is not None:
+            self._build(mode)
+
+    # ------------------------------------------------------------------ set-up
+    def _build(self, mode: Mode) -> None:
+        """The stages for ``mode``."""
+        cfg = self.config
+        self.mode = mode
+        full = mode is Mode.FULL
+        self.full = full
+        self.depth_priors = full and cfg.fusion.use_depth_priors
+        self.use_net = full and cfg.fusion.use_network_poses
+        tracker_cfg = cfg.tracker
+        if not full:   # without depth seeding, triangulation is the only source of landmarks
+            tracker_cfg = dataclasses.replace(
+                tracker_cfg, triangulate_min_parallax_deg=float(cfg.tracking.parallax_without_depth_deg))
+        self.depth_fn = DepthCache(self.predictor) if full and self.predictor is not None else None
+        self.windows = PoseWindows(self.predictor) if self.predictor is not None else None
+        self.n_win = self.predictor.n_frames if self.predictor is not None else 0
+        self.tracking = Tracking(cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, full)
+        self.weighting = Weighting(cfg.weighting, cfg.graph, cfg.fusion, full, self.use_net)
+        self.graph = SegmentedGraph(cfg.graph, self.n_win)
+        self.landmarks = LandmarkAdmission(cfg.landmarks, self.weighting, self.depth_priors, self.pose_of)
+        self.keyframes: list[int] = []
+        self.last_pose = np.eye(4)
+        logger.info("%s: mode %s", self.name, mode.value)
+
+    def _decide_mode(self) -> None:
+        """The start-up domain check on the held frames, then the held frames in order."""
+        assert self.predictor is not None
+        held, self._held = self._held, []
+        self.domain = network_in_domain(held, self.predictor, self.config.frontend, self.config.domain)
+        self._build(Mode.FULL if self.domain["in_domain"] else Mode.GEOMETRY_FIRST)
+        for frame in held:
+            self._step(frame)
+
+    # ------------------------------------------------------------------ streaming
+    def push(self, frame: Frame) -> PoseEstimate:
+        """Process the next frame; its pose (a guess while the start-up check holds the first frames)."""
+        t = len(self.times)
+        if frame.index != t:   # the stages index frames by their position in the stream
+            frame = dataclasses.replace(frame, index=t)
+        if self._t0 is None:
+            self._t0 = time.perf_counter()
+        self.times.append(float(frame.timestamp))
+        if self.mode is None:
+            self._held.append(frame)
+            if len(self._held) < self._check_frames:
+                self._seconds_online = time.perf_counter() - self._t0
+                return PoseEstimate(t, frame.timestamp, np.eye(4), False, "held")
+            self._decide_mode()
+            assert self._last_estimate is not None
+            estimate = self._last_estimate
+        else:
+            estimate = self._step(frame)
+        if self.report_updates:
+            estimate.updated = self._updates(t)
+        self._seconds_online = time.perf_counter() - self._t0
+        return estimate
+
+    def _step(self, frame: Frame) -> PoseEstimate:
+        t = frame.index
+        adj = self.windows.push(t, frame.image) if self.windows is not None else None
+        motion = self.weighting.scaled(adj[-1]) if adj is not None else None
+        front = self.tracking.step(t, frame, motion, self.pose_of)
+        if front is not None and front.init_depths is not None:
+            self.weighting.set_unit(front.init_depths, self.config.tracking.nominal_depth)
+        self._graph_step(t, frame, adj, motion, front)
+        kept = self.graph.maybe_close(t)
+        if kept is not None:
+            self.landmarks.keep_first_seen_at(kept)
+        kind = "lost" if front is None else front.kind.value
+        self._last_estimate = PoseEstimate(t, frame.timestamp, self.last_pose, front is not None, kind)
+        return self._last_estimate
+
+    def _updates(self, t: int) -> dict[int, np.ndarray]:
+        """Earlier frames of the live segment whose estimate moved since last reported."""
+        out = {}
+        for i, T in self.graph.current.committed_poses().items():
+            if i < t and not np.array_equal(self._reported.get(i), T):
+                out[i] = T
+            self._reported[i] = T
+        return out
+
+    # ------------------------------------------------------------------ the graph
+    def pose_of(self, t: int) -> np.ndarray:
+        """The current estimate of frame ``t``: the graph's, else the front end's, else the last pose."""
+        T = self.graph.pose_of(t)
+        return T if T is not None else self.tracking.tracked.get(t, self.last_pose)
+
+    def _graph_step(self, t: int, frame: Frame, adj: np.ndarray | None, motion: np.ndarray | None,
+                    front: FrontendResult | None) -> None:
+        g = self.graph.current
+        w, fu = self.weighting, self.config.fusion
+        tracked = self.tracking.tracked
+        # node t with its initial guess
+        if t in tracked:
+            guess = tracked[t]
+        elif motion is not None and g.has_node(t - 1) and self.full:
+            guess = g.pose(t - 1) @ motion
+        else:
+            guess = self.last_pose
+        if not g.add_node(t, guess, prior=(t == 0)):
+            g.add_node(t, self.last_pose, prior=(t == 0))
+        init = front is not None and front.kind is FrameKind.INIT
+        T_geo = se3.relative(tracked[t - 1], tracked[t]) if t in tracked and (t - 1) in tracked and not init else None
+        # how well the network agrees with the geometry, and the scale between them
+        if adj is not None and T_geo is not None:
+            w.observe_pair(adj[-1], T_geo)
+        # the network window: adjacent and composed between factors
+        if adj is not None and self.use_net:
+            gc = self.config.graph
+            g.add_window(list(range(t - self.n_win + 1, t + 1)), adj, sigmas=w.sigmas(gc.rot_sigma, gc.trans_sigma),
+                         sigma_scale=w.net_multiplier(), translation_scale=w.net_scale())
+        # geometry between consecutive tracked frames
+        if T_geo is not None:
+            trans = fu.geometry_trans_sigma_fused if self.use_net else fu.geometry_trans_sigma
+            g.add_between(t - 1, t, T_geo, sigmas=w.sigmas(fu.geometry_rot_sigma, trans), source="geometry")
+        elif not self.use_net and t > 0 and g.has_node(t - 1) and t not in tracked:
+            # no network: bridge an untracked frame with constant velocity, loosely
+            g.add_between(t - 1, t, self._velocity(t), sigmas=w.sigmas(fu.bridge_rot_sigma, fu.bridge_trans_sigma),
+                          source="bridge")
+        if front is not None and init:
+            # the initialization's relative pose: with the first prior it fixes the map's gauge and scale
+            if g.calibration is None:
+                g.set_calibration(front.intrinsics.K)
+            ref = front.ref_index
+            if ref is not None and g.has_node(ref) and ref != t:
+                g.add_between(ref, t, front.T_ref_cur, sigmas=w.sigmas(fu.geometry_rot_sigma, fu.geometry_trans_sigma),
+                              source="geometry")
+        if front is not None and front.is_keyframe:
+            self.keyframes.append(t)
+            depth_map = sanitize_depth(self.depth_fn(frame.image)) if self.depth_priors and self.depth_fn else None
+            self.landmarks.add_keyframe(g, t, front, depth_map)
+            prev = front.new_landmarks.prev_frame
+            if init and g.has_node(prev) and prev not in self.keyframes:
+                self.keyframes.append(prev)
+        # one iSAM2 step per frame: iSAM2 takes one Gauss-Newton step per update, so fewer updates
+        # also means less convergence
+        g.update()
+        if not g.is_committed(t):
+            self.last_pose = guess
+            return
+        self.last_pose = g.pose(t)
+        if front is not None and front.is_keyframe:
+            # local mapping: the tracker continues from the optimized pose and landmarks
+            self.tracking.tracker.set_pose(self.last_pose)
+            if fu.keyframe_pose_from_graph:
+                tracked[t] = self.last_pose
+            if fu.feedback_landmarks:
+                ids, pts = g.landmark_estimates(front.landmark_ids)
+                if len(ids):
+                    self.tracking.tracker.update_landmarks(ids, pts)
+
+    def _velocity(self, t: int) -> np.ndarray:
+        g = self.graph.current
+        if g.has_node(t - 2) and g.has_node(t - 1):
+            return se3.relative(g.pose(t - 2), g.pose(t - 1))
+        return np.eye(4)
+
+    # ------------------------------------------------------------------ the end
+    def finish(self, ground_truth: Trajectory | None = None) -> RunResult:
+        """Close the run: the optimized and raw trajectories (one pose per pushed frame, the first the
+        identity) and the run statistics.  ``ground_truth`` is attached (cut to the frames pushed)."""
+        n = len(self.times)
+        if n < 2:
+            raise InputError(f"a sequence needs at least 2 frames, {n} were given", self.name)
+        if self.mode is None:
+            self._decide_mode()
+        t_end_online = time.perf_counter()
+        final = self.graph.final_poses(batch_lm=self.config.batch_lm)
+        times = np.asarray(self.times, dtype=np.float64)
+        known = np.array(sorted(final), dtype=np.int64)
+        if len(known) == 0:
+            est = np.tile(np.eye(4), (n, 1, 1))
+        else:
+            est = se3.interpolate(times[known], np.array([final[i] for i in known]), times)
+        est = se3.invert(est[0]) @ est   # first pose is the identity (KITTI convention)
+        assert self._t0 is not None
+        seconds = time.perf_counter() - self._t0
+        seconds_online = t_end_online - self._t0
+        optimized = Trajectory(est, times, name=f"{self.name}_optimized")
+        raw_poses = self.windows.raw_chain(n) if self.windows is not None else None
+        raw = None if raw_poses is None else Trajectory(raw_poses, times, name=f"{self.name}_raw")
+        gt = ground_truth
+        if gt is not None and len(gt) != n:
+            gt = Trajectory(gt.poses[:n], gt.timestamps[:n] if gt.timestamps is not None else times, name=gt.name)
+        return RunResult(self.name, raw, optimized, gt, self._stats(n, len(known), seconds, seconds_online))
+
+    def _stats(self, n: int, n_known: int, seconds: float, seconds_online: float) -> dict:
+        assert self.mode is not None
+        gs = self.graph.stats()
+        tr = self.tracking
+        return {
+            "mode": self.mode.value,
+            "frames": n,
+            "seconds": seconds,
+            "fps": n / seconds if seconds > 0 else None,
+            "fps_online": n / seconds_online if seconds_online > 0 else None,
+            "keyframes": len(set(self.keyframes)),
+            "frames_lost": len(tr.lost),
+            "lost_frames": tr.lost[:200],
+            "frames_interpolated": int(n - n_known),
+            "init_frames": tr.init_frames,
+            "initializations": len(tr.init_frames),
+            "network_failures": self.windows.failures if self.windows is not None else 0,
+            "network_scale": self.weighting.net_scale(),
+            "network_scale_measured": self.weighting.measured_scale(),
+            "network_sigma_multiplier": self.weighting.net_multiplier() if self.predictor is not None else None,
+            "domain_check": self.domain,
+            "depth_calls": self.depth_fn.calls if self.depth_fn is not None else 0,
+            "landmarks": gs["landmarks"],
+            "rejected_factors": gs["rejected_total"],
+            "graph_segments": gs["segments"],
+            "failed_updates": gs["failed_updates"],
+            "peak_mb": peak_memory_mb(),
+        }
+
+
+def run_sequence(seq: Sequence, predictor: Predictor | None, config: RunConfig | None = None,
+                 max_frames: int | None = None, progress: bool = True) -> RunResult:
+    """Run the pipeline over a sequence (``len``, ``[i] -> Frame``, ``name``, ``times``,
+    ``ground_truth``).  ``predictor`` None: the geometry-only pipeline (ORB initialization,
+    PnP, reprojection factors; no network factors, no depth priors)."""
+    n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
+    if n < 2:
+        raise InputError("a sequence needs at least 2 frames", seq.dir)
+    if predictor is not None and n < predictor.n_frames:
+        raise InputError(f"the pose network needs {predictor.n_frames} frames, the sequence has {n}", seq.dir)
+    pipe = Pipeline(predictor, config, name=str(seq.name))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc=f"lvo-run {seq.name}", unit="frame", dynamic_ncols=True)
+    for t in range(n):
+        pipe.push(seq[t])
+        if bar is not None:
+            bar.update(1)
+            if t % 10 == 0 and pipe.mode is not None:
+                bar.set_postfix(kf=len(set(pipe.keyframes)), lost=len(pipe.tracking.lost))
+    if bar is not None:
+        bar.close()
+    return pipe.finish(seq.ground_truth)
+
+
+# --------------------------------------------------------------------------- inputs
+def open_sequence(root: str | Path, name: str, config: RunConfig | None = None) -> KittiOdometrySequence:
+    """A KITTI-layout sequence at its native resolution (the front end picks its own size),
+    without its ground-truth depth maps (a run never reads them)."""
+    camera = None if config is None else config.camera
+    return KittiOdometrySequence(root, name, camera=camera, load_depth=False)
+
+
+def load_predictor(checkpoint: str | Path | None = None, threads: int = 1) -> Predictor:
+    """The networks (the shipped demo model when ``checkpoint`` is None).
+
+    One intra-op thread by default: the networks see one small image (or window) at a time, where
+    a second thread gains little, and OpenMP threads spin badly when another process shares the
+    cores (see docs/experiments.md)."""
+    from ..nets.inference import NetworkPredictor
+
+    return NetworkPredictor.from_checkpoint(checkpoint, threads=threads)
+
+
+DEMO_SEQUENCE = 9
+DEMO_FRAMES = 200
+
+
+def render_demo_sequence(out: Path, frames: int = DEMO_FRAMES, progress: bool = True) -> tuple[Path, list[str]]:
+    """Render synthetic sequence 09 (held out from the demo model's training) for ``lvo-run --demo``."""
+    from ..data.synthetic import sequence_name, write_synthetic_dataset
+
+    write_synthetic_dataset(out, [DEMO_SEQUENCE], frames=frames, height=128, width=416,
+                            texture="normal", lighting="normal", seed=0, progress=progress)
+    return out, [sequence_name(DEMO_SEQUENCE)]
