@@ -17,7 +17,7 @@ from lvo.fileio import atomic_write_png
 from lvo.geometry import se3
 
 DATA = Path(__file__).parents[2] / "shared" / "data" / "trajectories"
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"reference trajectories not found in {DATA}")
+needs_data = pytest.mark.usefixtures("trajectories_dir")  # skips without ../shared, fails under LVO_REQUIRE_DATA=1
 PNG = b"\x89PNG\r\n\x1a\n"
 
 

@@ -11,14 +11,18 @@ import pytest
 from lvo.data.frames import Frame
 from lvo.data.kitti import KittiOdometrySequence
 from lvo.data.synthetic import SyntheticSequence
-from lvo.frontend import (Features, FrontendConfig, Initializer, OrbDetector, Tracker, guided_match,
+from lvo.frontend import (Features, FrontendConfig, TrackerConfig, Initializer, OrbDetector, Tracker, guided_match,
                           match_descriptors, pnp_ransac, pnp_refine, prepare_frame, sample_depth)
 from lvo.geometry import se3
 from lvo.geometry.camera import backproject_points
 
 H, W = 192, 640
 N_FRAMES = 22
-FE = FrontendConfig(size=(H, W))
+# The front end's unit tests are sized for 1,500 features and frequent keyframes; lvo-run's defaults
+# (1,000 features, keyframes every few metres) are tested end to end in test_pipeline.py.
+FE = FrontendConfig(size=(H, W), n_features=1500)
+TR = TrackerConfig(keyframe_min_inliers=100, keyframe_baseline_ratio=0.08, keyframe_max_interval=10,
+                   max_landmarks=4000)
 
 
 class GTDepth:
@@ -138,7 +142,7 @@ def test_guided_match_finds_the_true_keypoint_among_dense_distractors():
 
 def test_matches_satisfy_kitti_epipolar_geometry(kitti_seq):
     gt = kitti_seq.ground_truth.poses
-    fe = FrontendConfig()
+    fe = FrontendConfig(n_features=1500)
     det = OrbDetector(fe)
     a, b = (prepare_frame(kitti_seq[i], fe, det) for i in (0, 1))
     pairs = match_descriptors(a.features.descriptors, b.features.descriptors)
@@ -205,7 +209,7 @@ def test_depth_aided_landmarks_match_gt(synth):
 
 def test_orb_only_initializer_on_kitti(kitti_seq):
     gt = kitti_seq.ground_truth.poses
-    init = Initializer("orb_only")
+    init = Initializer("orb_only", frontend=FrontendConfig(n_features=1500))
     res = None
     for i in range(20, 30):
         res = init.push(kitti_seq[i])
@@ -260,7 +264,7 @@ def test_faults_black_saturated_nan_depth(synth):
     assert res.frames_used == res.cur_index + 1  # the two unusable frames count
     assert np.all(np.isfinite(res.points)) and np.all(np.isfinite(res.T_ref_cur))
     # tracking: a black frame is a flagged failure, the next frame tracks again
-    tr = Tracker.from_init(res, depth_fn=nan_depth, frontend=FE)
+    tr = Tracker.from_init(res, depth_fn=nan_depth, config=TR, frontend=FE)
     nxt = res.cur_index + 1
     r1 = tr.track(frames[nxt])
     bad = tr.track(_black(frames[nxt + 1]))
@@ -287,7 +291,7 @@ def _track(frames, mode, depth):
         res = init.push(f)
         if res is not None:
             break
-    tr = Tracker.from_init(res, depth_fn=depth, frontend=FE)
+    tr = Tracker.from_init(res, depth_fn=depth, config=TR, frontend=FE)
     poses = {res.ref_index: np.eye(4), res.cur_index: res.T_ref_cur}
     results = []
     for f in frames[res.cur_index + 1:]:
@@ -334,7 +338,7 @@ def test_tracking_falls_back_to_constant_velocity(synth, monkeypatch):
     seq, frames = synth
     init = Initializer("depth_aided", GTDepth(frames), frontend=FE)
     res = next(r for r in (init.push(f) for f in frames) if r is not None)
-    tr = Tracker.from_init(res, depth_fn=GTDepth(frames), frontend=FE)
+    tr = Tracker.from_init(res, depth_fn=GTDepth(frames), config=TR, frontend=FE)
     start = res.cur_index + 1
     for f in frames[start:start + 3]:
         assert tr.track(f).ok

@@ -130,7 +130,7 @@ def kitti_scene(args, init_cfg, depth_fn_net) -> dict:
     frames = [seq[i] for i in range(len(seq))]
     starts = list(range(0, len(seq) - args.budget + 1, max(1, (len(seq) - args.budget) // max(1, args.starts - 1))))
     starts = starts[:args.starts]
-    fe = FrontendConfig(size=None)
+    fe = FrontendConfig(size=None, n_features=args.features)
     out = summarize("orb_only", run_starts(frames.__getitem__, len(seq), starts, args.budget, "orb_only", None,
                                            init_cfg, fe), args.budget)
     if depth_fn_net is not None:
@@ -157,6 +157,8 @@ def bench(argv=None) -> dict:
     ap.add_argument("--start-step", type=int, default=10)
     ap.add_argument("--budget", type=int, default=15, help="frames a start may use before it counts as failed")
     ap.add_argument("--M", type=int, default=100, help="threshold on the matched features")
+    ap.add_argument("--features", type=int, default=1500,
+                    help="ORB features per frame (the README's table; lvo-run's front end uses 1000)")
     ap.add_argument("--depth-scale", type=float, default=1.0)
     ap.add_argument("--depth-noise", type=float, default=0.0)
     ap.add_argument("--scenes", default="normal,weak_texture,strong_lighting,kitti_mini")
@@ -167,10 +169,10 @@ def bench(argv=None) -> dict:
     for s in scenes:
         if s not in SCENES and s != "kitti_mini":
             raise InputError(f"unknown scene {s!r} (normal, weak_texture, strong_lighting, kitti_mini)", "--scenes")
-    if min(args.height, args.width, args.starts, args.budget, args.M) <= 0:
-        raise InputError("sizes, --starts, --budget and --M must be positive", "arguments")
+    if min(args.height, args.width, args.starts, args.budget, args.M, args.features) <= 0:
+        raise InputError("sizes, --starts, --budget, --M and --features must be positive", "arguments")
     init_cfg = InitConfig(min_matches=args.M)
-    fe_cfg = FrontendConfig(size=(args.height, args.width))
+    fe_cfg = FrontendConfig(size=(args.height, args.width), n_features=args.features)
     depth_net = network_depth(args.checkpoint) if args.checkpoint else None
     out = {}
     n_synth = sum(s in SCENES for s in scenes) * ((args.starts - 1) * args.start_step + args.budget)

@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """End-to-end speed, memory and accuracy of ``lvo-run`` against a plain OpenCV monocular VO.
 
-Both run in this process on the same frames, in separate child processes so that peak memory
-is each one's own.  Prints one JSON object::
+Both run on the same frames, each in a child process of its own so that peak memory is each
+one's own.  Prints one JSON object::
 
     {"lvo": {"fps", "peak_mb", "ate_rmse", ...}, "baseline": {"fps", "peak_mb", "ate_rmse", ...},
      "fps_ratio": lvo_fps / baseline_fps, ...}
