@@ -2,12 +2,35 @@
 
 All functions accept arrays of shape ``(..., 4, 4)`` (or ``(..., 6)`` for vectors) and
 broadcast over the leading dimensions.  See :mod:`lvo.geometry` for the conventions.
+
+The Lie-group maps come from the libraries; only plain matrix algebra is written here:
+
+* SO(3) exp/log (and so the pose vector's axis-angle part): ``scipy.spatial.transform.Rotation``
+  (``from_rotvec``/``as_matrix``, ``from_matrix``/``as_rotvec``), batched.
+* SE(3) exp/log and the interpolation between two poses: gtsam ``Pose3.Expmap``/``Logmap``
+  (gtsam's tangent is ``[w, v]``; ours ``[v, w]``, see :func:`twist_to_gtsam`).
+* The nearest rotation: gtsam ``Rot3.ClosestTo`` (SVD projection onto SO(3)).
+* :func:`rotation_angle` stays the trace formula in numpy: it runs per frame, and scipy's
+  ``Rotation.from_matrix(R).magnitude()`` is about 10x slower on one matrix (see
+  ``tools/bench_se3.py``).
+
+``make``, ``invert``, ``compose``, ``relative``, ``transform_points``, ``chain`` and ``skew`` are
+numpy matrix algebra.
 """
 from __future__ import annotations
 
-import numpy as np
+import logging
 
-_EPS = 1e-10
+import numpy as np
+from gtsam import Pose3, Rot3
+from scipy.spatial.transform import Rotation
+
+logger = logging.getLogger(__name__)
+
+
+def _check_trailing(a: np.ndarray, shape: tuple[int, ...], name: str) -> None:
+    if a.shape[-len(shape):] != shape:
+        raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}), got {a.shape}")
 
 
 def skew(w: np.ndarray) -> np.ndarray:
@@ -25,44 +48,32 @@ def skew(w: np.ndarray) -> np.ndarray:
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: axis-angle (..., 3) -> rotation (..., 3, 3)."""
+    """Rodrigues: axis-angle (..., 3) -> rotation (..., 3, 3) (scipy ``Rotation.from_rotvec``)."""
     w = np.asarray(w, dtype=np.float64)
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    W = skew(w)
-    W2 = W @ W
-    small = theta < 1e-6
-    t = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(t) / t)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(t)) / t**2)
-    return np.eye(3) + a * W + b * W2
+    _check_trailing(w, (3,), "axis-angle")
+    if w.ndim == 1:
+        return Rotation.from_rotvec(w).as_matrix()
+    # flattened to one batch dimension: Rotation holds N-d stacks only from scipy 1.17
+    return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(w.shape[:-1] + (3, 3))
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation (..., 3, 3) -> axis-angle (..., 3), valid over the whole range [0, pi]."""
+    """Rotation (..., 3, 3) -> axis-angle (..., 3) of angle in [0, pi] (scipy ``Rotation.as_rotvec``).
+
+    A matrix that is not exactly orthonormal is first projected onto the nearest rotation
+    (scipy's SVD step); a non-finite matrix gives NaN; one with determinant <= 0 (a reflection,
+    no rotation at all) raises ``ValueError``.
+    """
     R = np.asarray(R, dtype=np.float64)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
-    vee = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    sin = np.sin(theta)
-    small = theta < 1e-6
-    scale = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
-    w = scale[..., None] * vee
-    # Near pi the antisymmetric part vanishes: recover the axis from the symmetric part.
-    near_pi = theta > np.pi - 1e-3
-    if np.any(near_pi):
-        Rs = R[near_pi]
-        th = theta[near_pi]
-        B = (Rs + np.swapaxes(Rs, -1, -2)) / 2.0 - np.cos(th)[:, None, None] * np.eye(3)
-        B = B / (1.0 - np.cos(th))[:, None, None]
-        diag = np.clip(np.diagonal(B, axis1=-2, axis2=-1), 0.0, None)
-        k = np.argmax(diag, axis=-1)
-        axis = B[np.arange(len(k)), k] / np.sqrt(np.maximum(diag[np.arange(len(k)), k], _EPS))[:, None]
-        v = vee[near_pi]
-        sign = np.where(np.sum(axis * v, -1) < 0, -1.0, 1.0)
-        axis = axis * sign[:, None]
-        axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
-        w[near_pi] = axis * th[:, None]
-    return w
+    _check_trailing(R, (3, 3), "rotation")
+    if R.ndim == 2 and np.isfinite(R).all():
+        return Rotation.from_matrix(R).as_rotvec()
+    flat = R.reshape(-1, 3, 3)
+    finite = np.isfinite(flat).all(axis=(1, 2))
+    out = np.full((len(flat), 3), np.nan)
+    if finite.any():
+        out[finite] = Rotation.from_matrix(flat[finite]).as_rotvec()
+    return out.reshape(R.shape[:-2] + (3,))
 
 
 def make(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -107,38 +118,46 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 def vec_to_mat(vec: np.ndarray) -> np.ndarray:
     """Pose vector ``[tx ty tz rx ry rz]`` (..., 6) -> (..., 4, 4); rotation by Rodrigues."""
     vec = np.asarray(vec, dtype=np.float64)
+    _check_trailing(vec, (6,), "pose vector")
     return make(so3_exp(vec[..., 3:]), vec[..., :3])
 
 
 def mat_to_vec(T: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) -> pose vector ``[tx ty tz rx ry rz]``."""
+    """(..., 4, 4) -> pose vector ``[tx ty tz rx ry rz]`` (rotation as in :func:`so3_log`)."""
     T = np.asarray(T, dtype=np.float64)
+    _check_trailing(T, (4, 4), "pose")
     return np.concatenate([T[..., :3, 3], so3_log(T[..., :3, :3])], -1)
 
 
-def _left_jacobian(w: np.ndarray) -> np.ndarray:
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    W = skew(w)
-    small = theta < 1e-6
-    t = np.where(small, 1.0, theta)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(t)) / t**2)
-    c = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (t - np.sin(t)) / t**3)
-    return np.eye(3) + b * W + c * (W @ W)
-
-
 def exp(xi: np.ndarray) -> np.ndarray:
-    """SE(3) exponential of the twist ``[v, w]`` (..., 6) -> (..., 4, 4)."""
+    """SE(3) exponential of the twist ``[v, w]`` (..., 6) -> (..., 4, 4) (gtsam ``Pose3.Expmap``).
+
+    A batch is a Python loop over gtsam (a few microseconds per pose): much faster than numpy
+    on one pose, a few times slower on thousands (``tools/bench_se3.py``); lvo calls it per pose.
+    """
     xi = np.asarray(xi, dtype=np.float64)
-    v, w = xi[..., :3], xi[..., 3:]
-    return make(so3_exp(w), (_left_jacobian(w) @ v[..., None])[..., 0])
+    _check_trailing(xi, (6,), "twist")
+    flat = twist_to_gtsam(xi).reshape(-1, 6)
+    out = np.empty((len(flat), 4, 4))
+    for k, x in enumerate(flat):
+        out[k] = Pose3.Expmap(x).matrix()
+    return out.reshape(xi.shape[:-1] + (4, 4))
 
 
 def log(T: np.ndarray) -> np.ndarray:
-    """SE(3) logarithm (..., 4, 4) -> twist ``[v, w]`` (..., 6)."""
+    """SE(3) logarithm (..., 4, 4) -> twist ``[v, w]`` (..., 6) (gtsam ``Pose3.Logmap``).
+
+    Within about 1e-2 rad of a half turn gtsam's ``v`` is correct to about 3e-8 relative to |v|
+    (1e-15 elsewhere); scipy's ``RigidTransform.as_exp_coords`` is exact there but
+    about 15x slower on one pose.
+    """
     T = np.asarray(T, dtype=np.float64)
-    w = so3_log(T[..., :3, :3])
-    v = np.linalg.solve(_left_jacobian(w), T[..., :3, 3:4])[..., 0]
-    return np.concatenate([v, w], -1)
+    _check_trailing(T, (4, 4), "pose")
+    flat = T.reshape(-1, 4, 4)
+    out = np.empty((len(flat), 6))
+    for k, M in enumerate(flat):
+        out[k] = Pose3.Logmap(Pose3(M))
+    return twist_from_gtsam(out).reshape(T.shape[:-2] + (6,))
 
 
 def twist_to_gtsam(xi: np.ndarray) -> np.ndarray:
@@ -154,7 +173,13 @@ def twist_from_gtsam(xi_gtsam: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(T_or_R: np.ndarray) -> np.ndarray:
-    """Rotation angle in radians of (..., 4, 4) or (..., 3, 3)."""
+    """Rotation angle in radians of (..., 4, 4) or (..., 3, 3), from ``cos = (trace R - 1) / 2``.
+
+    Kept in numpy: the tracker and the pipeline call it once or twice per frame on one matrix,
+    where scipy's ``Rotation.from_matrix(R).magnitude()`` is about 10x slower
+    (``tools/bench_se3.py``).  The arccos is ill-conditioned at the ends of its range: within
+    about 1e-7 rad of 0 or pi the result is correct to about 3e-8 rad only.
+    """
     R = np.asarray(T_or_R)[..., :3, :3]
     return np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
 
@@ -170,19 +195,30 @@ def chain(relatives: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
 
 
 def orthonormalize(R: np.ndarray) -> np.ndarray:
-    """Nearest rotation (SVD) to (..., 3, 3)."""
-    U, _, Vt = np.linalg.svd(R)
-    d = np.sign(np.linalg.det(U @ Vt))
-    D = np.ones(U.shape[:-1])
-    D[..., -1] = d
-    return (U * D[..., None, :]) @ Vt
+    """Nearest rotation (Frobenius norm, SVD) to (..., 3, 3): gtsam ``Rot3.ClosestTo``.
+
+    A matrix of negative determinant maps to the nearest proper rotation (the SVD's smallest
+    direction flipped); a non-finite matrix gives NaN.  (scipy's ``Rotation.from_matrix`` does
+    the same projection for positive determinants but refuses the others.)
+    """
+    R = np.asarray(R, dtype=np.float64)
+    _check_trailing(R, (3, 3), "matrix")
+    flat = R.reshape(-1, 3, 3)
+    out = np.full(flat.shape, np.nan)
+    for k, M in enumerate(flat):
+        if np.isfinite(M).all():
+            out[k] = Rot3.ClosestTo(M).matrix()
+    return out.reshape(R.shape)
 
 
 def interpolate(known_t: np.ndarray, known_T: np.ndarray, query_t: np.ndarray) -> np.ndarray:
     """Poses at ``query_t`` from poses ``known_T`` (K, 4, 4) at sorted times ``known_t`` (K,).
 
-    Between two known poses the relative motion is interpolated on SE(3) (``A @ exp(a log(A^-1 B))``,
-    constant twist); outside the known range the nearest known pose is held.
+    Between two known poses A, B the relative motion is interpolated on SE(3), a constant twist
+    (screw motion): ``A @ exp(a log(A^-1 B))``, with gtsam's ``Pose3`` maps.  Its rotation part is
+    the spherical linear interpolation of the two rotations (scipy's ``Slerp``); its translation
+    follows the screw, not the straight line between the two positions.  Outside the known
+    range the nearest known pose is held; a query at a known time returns that pose.
     """
     known_t = np.asarray(known_t, dtype=np.float64)
     known_T = np.asarray(known_T, dtype=np.float64)
@@ -191,6 +227,7 @@ def interpolate(known_t: np.ndarray, known_T: np.ndarray, query_t: np.ndarray) -
         raise ValueError("no known poses to interpolate from")
     out = np.empty((len(query_t), 4, 4))
     idx = np.searchsorted(known_t, query_t, side="right") - 1
+    segments: dict[int, tuple[Pose3, np.ndarray]] = {}  # i -> (Pose3(A), Logmap(A^-1 B))
     for q, (t, i) in enumerate(zip(query_t, idx)):
         if i < 0:
             out[q] = known_T[0]
@@ -199,7 +236,10 @@ def interpolate(known_t: np.ndarray, known_T: np.ndarray, query_t: np.ndarray) -
         elif t == known_t[i]:
             out[q] = known_T[i]
         else:
+            if i not in segments:
+                A = Pose3(known_T[i])
+                segments[i] = (A, Pose3.Logmap(A.between(Pose3(known_T[i + 1]))))
+            A, xi = segments[i]
             a = (t - known_t[i]) / (known_t[i + 1] - known_t[i])
-            rel = relative(known_T[i], known_T[i + 1])
-            out[q] = known_T[i] @ exp(a * log(rel))
+            out[q] = A.compose(Pose3.Expmap(a * xi)).matrix()
     return out
