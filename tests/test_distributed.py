@@ -6,6 +6,7 @@ import os
 import socket
 from dataclasses import replace
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 
@@ -38,6 +39,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_process_data_parallel_matches_one_process(tmp_path):
     root = tmp_path / "data"
     write_synthetic_dataset(root, [0], frames=8, height=32, width=96, seed=7, progress=False)

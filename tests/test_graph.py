@@ -203,6 +203,7 @@ def test_cauchy_keeps_a_bad_window_from_bending_the_chain():
     assert errs["cauchy"][1] < err_clean + 0.05, (errs, err_clean)
 
 
+@pytest.mark.slow
 def test_kitti00_length_chain_runs_through_isam2():
     n = 4541
     gt = drive(n, seed=9)

@@ -45,6 +45,7 @@ def full_run(seq):
     return run_sequence(seq, pred, RunConfig(), max_frames=N, progress=False)
 
 
+@pytest.mark.slow
 def test_full_pipeline_beats_raw_network_and_geometry(full_run, geometry_run):
     _check_trajectory(full_run, N)
     _check_trajectory(geometry_run, N)
@@ -61,6 +62,7 @@ def test_full_pipeline_beats_raw_network_and_geometry(full_run, geometry_run):
     assert opt < 0.01 * full_run.ground_truth.path_lengths()[-1]
 
 
+@pytest.mark.slow
 def test_network_and_depth_scales_are_tied(seq):
     """Depth at half the metric scale and pose translations at twice that (networks trained
     apart): with ``network_scale_frames`` the pipeline measures the pose network's translation
@@ -74,6 +76,7 @@ def test_network_and_depth_scales_are_tied(seq):
     assert res.optimized.path_lengths()[-1] == pytest.approx(0.5 * gt_len, rel=0.05)
 
 
+@pytest.mark.slow
 def test_out_of_domain_network_does_not_hurt(seq, geometry_run):
     """A confidently wrong pose network: the geometry must dominate and the result be no worse
     than the geometry alone."""
@@ -86,6 +89,7 @@ def test_out_of_domain_network_does_not_hurt(seq, geometry_run):
     assert _ate(res, res.optimized) <= 1.05 * _ate(geometry_run, geometry_run.optimized)
 
 
+@pytest.mark.slow
 def test_geometry_only_tracks_real_kitti(kitti_mini):
     """The real KITTI sample at full resolution, ORB features alone: low-parallax triangulation
     (``parallax_without_depth_deg``) keeps the map populated, so tracking holds through the 51
@@ -130,6 +134,7 @@ class _NaNPredictor(OraclePredictor):
         return d
 
 
+@pytest.mark.slow
 def test_faults_never_reach_gtsam(seq):
     bad = set(range(20, 26)) | {40}
     fs = _Faulty(seq, bad)
@@ -177,6 +182,7 @@ def test_shipped_run_config_is_the_default():
     assert path.read_text() == default_yaml()
 
 
+@pytest.mark.slow
 def test_stream_gives_the_same_result_as_run_sequence(seq, full_run):
     """push() frame by frame (the first frames held for the start-up check) gives run_sequence's
     trajectories exactly, and reports every frame with the earlier poses the graph moved."""

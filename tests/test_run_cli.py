@@ -24,6 +24,7 @@ def tiny_checkpoint(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_run_writes_every_output(synth_root, tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "out"
     rc = main(["--root", str(synth_root), "--sequence", "09", "10", "--checkpoint", str(tiny_checkpoint),
