@@ -14,12 +14,15 @@ from .eval import report as rep
 
 
 def read_comparison(path: Path, like: Trajectory) -> Trajectory:
-    """A reference trajectory (KITTI format, one pose per frame) given with ``--compare``."""
+    """A trajectory given with ``--compare``: KITTI format, one pose per frame, or with a leading
+    frame index (13 numbers a line; frames may be missing and are then left out of its figures)."""
     traj = read_kitti(path)
-    if len(traj) != len(like):
+    if traj.frame_ids is None and len(traj) != len(like):
         raise InputError(f"{len(traj)} poses, but the run has {len(like)} frames (KITTI files need one pose "
-                         "per frame)", path)
-    traj.timestamps = like.timestamps.copy()
+                         "per frame, or a frame index on each line)", path)
+    if traj.frame_ids is not None and traj.frame_ids[-1] >= len(like):
+        raise InputError(f"frame index {traj.frame_ids[-1]}, but the run has {len(like)} frames", path)
+    traj.timestamps = like.timestamps[traj.frames].copy()
     traj.name = Path(path).stem
     return traj
 

@@ -1,7 +1,10 @@
 """``lvo-eval``: trajectory and depth evaluation.  Thin over :mod:`lvo.eval`.
 
-    lvo-eval traj --ref GT --est EST [EST ...] --format kitti|tum [--align none|se3|sim3]
-                  [--max-diff 0.01] [--json OUT] [--plot OUT.png] [--save-results DIR]
+    lvo-eval traj --ref GT --est EST [EST ...] --format kitti|tum|euroc [--camera-yaml SENSOR.yaml]
+                  [--align none|se3|sim3] [--kitti-align none|se3|sim3|7dof|6dof|scale|scale_7dof]
+                  [--rpe evo|kitti|tum] [--delta D] [--max-diff 0.01]
+                  [--json OUT] [--plot OUT.png] [--save-results DIR]
+    lvo-eval table RUN_DIR [RUN_DIR ...] --out DIR [--ref SEQ=FILE ...]
     lvo-eval depth --pred DIR --gt DIR [--max-depth 80] [--json OUT]
 
 Everything is computed before anything is written; outputs are written atomically.  Bad input
@@ -15,6 +18,8 @@ from pathlib import Path
 
 from ..errors import InputError, cli_entry
 
+KITTI_ALIGN_CHOICES = ("none", "se3", "sim3", "7dof", "6dof", "scale", "scale_7dof")
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lvo-eval", description="Evaluate trajectories (evo ATE, snippet ATE, "
@@ -26,20 +31,44 @@ def build_parser() -> argparse.ArgumentParser:
                                    "snippet ATE, the KITTI devkit t_err/r_err (KITTI format) and per-frame RPE.")
     t.add_argument("--ref", required=True, help="reference (ground-truth) trajectory file")
     t.add_argument("--est", required=True, nargs="+", help="estimated trajectory file(s)")
-    t.add_argument("--format", required=True, choices=("kitti", "tum"), dest="fmt",
-                   help="kitti: 12 numbers a line, equal pose counts; tum: 't x y z qx qy qz qw', "
-                        "associated by timestamp")
+    t.add_argument("--format", required=True, choices=("kitti", "tum", "euroc"), dest="fmt",
+                   help="kitti: 12 numbers a line (one pose per frame, equal counts) or 13 with a leading "
+                        "frame index (frames may be missing); tum: 't x y z qx qy qz qw', associated by "
+                        "timestamp; euroc: the reference is EuRoC ground truth (state_groundtruth_estimate0/"
+                        "data.csv, body frame) turned into camera poses with --camera-yaml, the estimates "
+                        "TUM files")
+    t.add_argument("--camera-yaml", type=Path, metavar="SENSOR_YAML",
+                   help="euroc: the camera's sensor.yaml (mav0/cam0/sensor.yaml) whose T_BS maps camera to body")
     t.add_argument("--align", default="sim3", choices=("none", "se3", "sim3"),
                    help="Umeyama alignment of the estimate for ATE and RPE (default sim3, as evo_ape -as)")
-    t.add_argument("--kitti-align", default="none", choices=("none", "se3", "sim3", "scale"),
-                   help="alignment before the KITTI devkit metric (default none, as the devkit)")
+    t.add_argument("--kitti-align", default="none", choices=KITTI_ALIGN_CHOICES,
+                   help="protocol of the KITTI segment metric: none (the devkit: no alignment, the default), "
+                        "se3/sim3 (evo's Umeyama first), or the kitti-odom-eval toolbox's 7dof, 6dof, scale "
+                        "(least-squares scale), scale_7dof (7-DoF fit, only its scale applied), which also "
+                        "report the toolbox's ATE and RPE")
+    t.add_argument("--rpe", default="evo", choices=("evo", "kitti", "tum"),
+                   help="RPE protocol: evo (rmse at --delta frames, default), kitti (kitti-odom-eval: mean of "
+                        "consecutive frame pairs), tum (evaluate_rpe.py: pairs --delta s apart, rmse in m/s "
+                        "and deg/s; needs timestamps)")
+    t.add_argument("--delta", type=float, default=None,
+                   help="RPE spacing: frames for --rpe evo/kitti (default 1), seconds for --rpe tum (default 1)")
     t.add_argument("--max-diff", type=float, default=0.01,
-                   help="TUM: largest timestamp difference of an associated pair, seconds (default 0.01)")
+                   help="TUM/EuRoC: largest timestamp difference of an associated pair, seconds (default 0.01)")
     t.add_argument("--json", type=Path, help="write the figures as JSON (estimate file name -> figures)")
     t.add_argument("--plot", type=Path, help="write a top-view PNG here and the error over distance beside it "
                                              "(<stem>_error.png)")
     t.add_argument("--save-results", type=Path, metavar="DIR",
                    help="write evo result archives (<estimate>_ape.zip, for evo_res) into DIR")
+
+    tb = sub.add_parser("table", help="a table over several lvo-run folders (run-to-run spread)",
+                        description="Gather lvo-run output folders (report.json and trajectories), group them by "
+                                    "sequence, preset (the run's mode, or LABEL=RUN_DIR) and method, and write "
+                                    "table.md, table.csv (mean, std, max over runs) and one top-view plot of all "
+                                    "runs per sequence.")
+    tb.add_argument("runs", nargs="+", metavar="RUN_DIR", help="lvo-run output folder, or LABEL=RUN_DIR")
+    tb.add_argument("--out", required=True, type=Path, help="folder for table.md, table.csv and the plots")
+    tb.add_argument("--ref", nargs="+", default=[], metavar="SEQ=FILE",
+                    help="ground truth (KITTI format) to draw and align the trajectories in the plots")
 
     d = sub.add_parser("depth", help="depth maps against ground truth (Eigen protocol)",
                        description="Garg crop, depth cap, per-image median scaling, clamp after scaling. "
@@ -74,30 +103,51 @@ def _write(path: Path, writer) -> None:
         raise InputError(f"cannot write output ({exc.strerror or exc.__class__.__name__})", path) from None
 
 
+def _read_reference(args):
+    from ..data.trajectory import camera_trajectory, read_euroc_groundtruth, read_sensor_extrinsics, \
+        read_trajectory
+
+    if args.fmt != "euroc":
+        if args.camera_yaml is not None:
+            raise InputError("--camera-yaml goes with --format euroc", args.camera_yaml)
+        return read_trajectory(args.ref, args.fmt)
+    if args.camera_yaml is None:
+        raise InputError("--format euroc needs --camera-yaml (the camera's sensor.yaml with T_BS): EuRoC ground "
+                         "truth is the body (IMU) frame", args.ref)
+    body = read_euroc_groundtruth(args.ref)
+    return camera_trajectory(body, read_sensor_extrinsics(args.camera_yaml))
+
+
 def _traj(args) -> int:
     from ..data.trajectory import read_trajectory
-    from ..eval import error_over_distance_figure, evaluate_all, format_table, save_ape_results, save_figure, \
-        top_view_figure, write_json
+    from ..eval import error_over_distance_figure, evaluate_all, format_table, protocol_name, rpe_label, \
+        save_ape_results, save_figure, top_view_figure, write_json
 
-    if args.fmt == "tum" and not args.max_diff >= 0:
+    if args.fmt in ("tum", "euroc") and not args.max_diff >= 0:
         raise InputError(f"--max-diff must be >= 0, got {args.max_diff}")
-    ref = read_trajectory(args.ref, args.fmt)
+    if args.fmt != "kitti" and args.kitti_align != "none":
+        raise InputError("--kitti-align needs --format kitti (the KITTI segment metric)", args.ref)
+    ref = _read_reference(args)
     ref.meta["path"] = args.ref
+    fmt = "tum" if args.fmt == "euroc" else args.fmt  # EuRoC: camera poses associated by time
     estimates = {}
     for name, path in zip(_names(args.est), args.est):
-        est = read_trajectory(path, args.fmt)
+        est = read_trajectory(path, fmt)
         est.meta["path"] = path
         est.name = name
         estimates[name] = est
-    evaluations = evaluate_all(ref, estimates, args.fmt, args.align, args.max_diff, args.kitti_align)
+    evaluations = evaluate_all(ref, estimates, fmt, args.align, args.max_diff, args.kitti_align, args.rpe,
+                               args.delta)
     figures = {name: ev.figures for name, ev in evaluations.items()}
     plots = []
     if args.plot is not None:
         err_path = args.plot.with_name(args.plot.stem + "_error.png")
-        plots = [(args.plot, top_view_figure(ref, estimates, args.fmt, args.align, args.max_diff)),
-                 (err_path, error_over_distance_figure(ref, estimates, args.fmt, args.align, args.max_diff))]
+        plots = [(args.plot, top_view_figure(ref, estimates, fmt, args.align, args.max_diff)),
+                 (err_path, error_over_distance_figure(ref, estimates, fmt, args.align, args.max_diff))]
     # All computed: now print and write.
-    print(f"reference {args.ref} ({args.fmt}, align {args.align})")
+    first = next(iter(figures.values()))
+    kitti = f"; KITTI metric: {protocol_name(args.kitti_align)}" if fmt == "kitti" else ""
+    print(f"reference {args.ref} ({args.fmt}, align {args.align}{kitti}; RPE: {rpe_label(first['rpe'])})")
     print(format_table(figures))
     if args.json is not None:
         _write(args.json, lambda: write_json(args.json, figures))
@@ -105,6 +155,22 @@ def _traj(args) -> int:
         _write(path, lambda: save_figure(path, fig))
     if args.save_results is not None:
         _write(args.save_results, lambda: save_ape_results(args.save_results, evaluations))
+    return 0
+
+
+def _table(args) -> int:
+    from ..data.trajectory import read_kitti
+    from ..eval.table import parse_run_args, write_run_table
+
+    refs = {}
+    for item in args.ref:
+        seq, sep, path = item.partition("=")
+        if not sep or not seq or not path:
+            raise InputError("give --ref as SEQ=FILE", item)
+        refs[seq] = read_kitti(path)
+    paths = write_run_table(args.out, parse_run_args(args.runs), references=refs)
+    print((paths["table.md"]).read_text().rstrip())
+    print(f"outputs in {args.out}")
     return 0
 
 
@@ -127,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "traj":
         return _traj(args)
+    if args.command == "table":
+        return _table(args)
     return _depth(args)
 
 

@@ -5,12 +5,17 @@ The numbers are those of ``evo_ape`` / ``evo_rpe`` with the same options:
 * ``fmt="tum"``: both trajectories need timestamps; they are associated with
   ``evo.core.sync.associate_trajectories(ref, est, max_diff=...)`` (nearest time, the CLI's
   ``--t_max_diff``), exactly as ``evo_ape tum REF EST`` does.
-* ``fmt="kitti"``: no association; the pose counts must be equal (``evo_ape kitti``).
+* ``fmt="kitti"``: no association; the pose counts must be equal (``evo_ape kitti``).  Files with a
+  frame index (13 numbers a line) are paired by frame instead: every frame of the estimate must be
+  in the reference, and the frames of the estimate are the pairs.
 * ``align``: ``"none"``, ``"se3"`` (``-a``), ``"sim3"`` (``-as``) or ``"scale"`` (``-s``), Umeyama
   on the positions of all associated poses; the estimate is scaled first, then transformed.
 
 evo's ``align`` and ``main_ape.ape`` mutate the estimate in place, so everything here works
-on deep copies: the caller's trajectories are never changed.
+on deep copies: the caller's trajectories are never changed.  The Umeyama fit is evo's
+(``PosePath3D.align`` -> ``evo.core.geometry.umeyama_alignment``); where evo refuses collinear
+positions the rotation comes from scipy's ``Rotation.align_vectors`` (the same least-squares
+problem; the roll about the line is free there).
 
 Poses are ``T_w_i`` (4, 4), metres; the error of pose i is ``||t_est,i - t_ref,i||`` after
 alignment (evo's ``PoseRelation.translation_part``).
@@ -29,7 +34,7 @@ import numpy as np
 from ..data.trajectory import Trajectory
 from ..errors import InputError
 
-_log = logging.getLogger(__name__)
+logger = logging.getLogger(__name__)
 
 ALIGN_MODES = ("none", "se3", "sim3", "scale")
 FORMATS = ("kitti", "tum")
@@ -67,12 +72,14 @@ def _align_flags(align: str) -> tuple[bool, bool]:
 class EvoPair:
     """A reference/estimate pair ready for evo metrics: equal length, pose k of one matches pose k
     of the other.  ``ref`` and ``est`` are evo ``PosePath3D`` / ``PoseTrajectory3D`` copies;
-    ``ref_ids`` / ``est_ids`` index the matched poses in the original trajectories (M,)."""
+    ``ref_ids`` / ``est_ids`` index the matched poses in the original trajectories (M,);
+    ``frames`` (KITTI only, None for TUM) holds the frame index of each pair (M,), increasing."""
 
     ref: object
     est: object
     ref_ids: np.ndarray
     est_ids: np.ndarray
+    frames: np.ndarray | None = None
 
     @property
     def pairs(self) -> int:
@@ -99,15 +106,26 @@ def associate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: fl
     _check_nonempty(ref, "reference")
     _check_nonempty(est, "estimate")
     if fmt == "kitti":
-        if len(ref) != len(est):
-            raise InputError(
-                f"KITTI format needs equal pose counts: the estimate has {len(est)} poses, "
-                f"the reference {where(ref, 'reference')} has {len(ref)}", where(est))
-        ids = np.arange(len(ref))
-        r = Trajectory(ref.poses, None, ref.name).to_evo()
-        e = Trajectory(est.poses, None, est.name).to_evo()
+        if ref.frame_ids is None and est.frame_ids is None:
+            if len(ref) != len(est):
+                raise InputError(
+                    f"KITTI format needs equal pose counts (or a frame index on each line): the estimate has "
+                    f"{len(est)} poses, the reference {where(ref, 'reference')} has {len(ref)}", where(est))
+            frames = np.arange(len(ref))
+            ref_ids, est_ids = frames, frames.copy()
+        else:
+            missing = np.setdiff1d(est.frames, ref.frames)
+            if missing.size:
+                raise InputError(
+                    f"frame {missing[0]} of the estimate is not in the reference {where(ref, 'reference')} "
+                    f"({missing.size} frame(s) missing; the reference has frames {ref.frames[0]}..{ref.frames[-1]})",
+                    where(est))
+            frames, ref_ids, est_ids = np.intersect1d(ref.frames, est.frames, assume_unique=True,
+                                                      return_indices=True)
+        r = Trajectory(ref.poses[ref_ids], None, ref.name).to_evo()
+        e = Trajectory(est.poses[est_ids], None, est.name).to_evo()
         r.name, e.name = ref.name or "reference", est.name or "estimate"
-        return EvoPair(r, e, ids, ids.copy())
+        return EvoPair(r, e, ref_ids, est_ids, frames)
     if fmt != "tum":
         raise InputError(f"unknown trajectory format {fmt!r} (kitti or tum)", where(est))
     for traj, role in ((ref, "reference"), (est, "estimate")):
@@ -135,23 +153,41 @@ def _ids_of(all_stamps: np.ndarray, chosen: np.ndarray) -> np.ndarray:
     return order[np.clip(pos, 0, len(order) - 1)]
 
 
-def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
-    """Umeyama's least-squares Sim(3)/SE(3) mapping points x (3, n) onto y (3, n) -> (R, t, s).
+def collinear_alignment(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """The least-squares Sim(3)/SE(3) map of points x (3, n) onto y (3, n) -> (R, t, s) where evo's
+    Umeyama refuses (collinear x: "Degenerate covariance rank").
 
-    evo's formula without its rank check: for collinear points (a straight path) the rotation about
-    the line is not determined and any minimiser (the one the SVD gives) is returned.
+    The rotation is scipy's ``Rotation.align_vectors`` of the centred points (Kabsch; about the line
+    it is not determined and scipy's choice is kept); the scale is the least-squares one for that
+    rotation, ``sum(y_c . R x_c) / sum(|x_c|^2)``, which is Umeyama's where Umeyama is defined.
     """
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
     mx, my = x.mean(axis=1), y.mean(axis=1)
-    xc, yc = x - mx[:, None], y - my[:, None]
-    n = x.shape[1]
-    sigma_x = float(np.sum(xc * xc)) / n
-    u, d, vt = np.linalg.svd(yc @ xc.T / n)
-    S = np.eye(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        S[2, 2] = -1.0
-    R = u @ S @ vt
-    c = float(np.trace(np.diag(d) @ S) / sigma_x) if with_scale else 1.0
+    xc, yc = (x - mx[:, None]).T, (y - my[:, None]).T
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Optimal rotation is not uniquely")
+        rot, _ = Rotation.align_vectors(yc, xc)
+    R = rot.as_matrix()
+    c = float(np.sum(yc * (xc @ R.T)) / np.sum(xc * xc)) if with_scale else 1.0
     return R, my - c * R @ mx, c
+
+
+def umeyama_fit(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """evo's ``umeyama_alignment`` of x (3, n) onto y (3, n) -> (R, t, s), with
+    :func:`collinear_alignment` where evo refuses collinear points (logged)."""
+    from evo.core.geometry import GeometryException, umeyama_alignment
+
+    try:
+        R, t, s = umeyama_alignment(x, y, with_scale)
+    except GeometryException as exc:
+        if "Degenerate" not in str(exc):
+            raise
+        logger.warning("collinear positions: least-squares alignment without evo's rank check")
+        return collinear_alignment(x, y, with_scale)
+    return R, t, float(s)
 
 
 def align_pair(pair: EvoPair, align: str = "sim3") -> tuple[object, np.ndarray, float]:
@@ -159,9 +195,9 @@ def align_pair(pair: EvoPair, align: str = "sim3") -> tuple[object, np.ndarray, 
 
     Returns ``(aligned evo trajectory, S (4, 4) Sim(3) [[sR, t], [0, 1]] applied to the estimate,
     scale s)``; S is the identity for ``"none"``.  Collinear positions, where evo refuses
-    ("Degenerate covariance rank"), fall back to :func:`umeyama` (same formula, no rank check) with
-    a logged warning.  Fewer than 2 pairs, or an estimate that does not move while a scale is
-    asked for -> InputError naming the estimate.
+    ("Degenerate covariance rank"), fall back to :func:`collinear_alignment` with a logged warning.
+    Fewer than 2 pairs, or an estimate that does not move while a scale is asked for -> InputError
+    naming the estimate.
     """
     from evo.core import lie_algebra as lie
     from evo.core.geometry import GeometryException
@@ -181,8 +217,8 @@ def align_pair(pair: EvoPair, align: str = "sim3") -> tuple[object, np.ndarray, 
     except GeometryException as exc:
         if "Degenerate" not in str(exc):
             raise InputError(f"cannot align the estimate ({align}): {exc}", name) from None
-        _log.warning("%s: collinear positions, Umeyama alignment without evo's rank check", name)
-        r, t, s = umeyama(pair.est.positions_xyz.T, pair.ref.positions_xyz.T, correct_scale)
+        logger.warning("%s: collinear positions, least-squares alignment without evo's rank check", name)
+        r, t, s = collinear_alignment(pair.est.positions_xyz.T, pair.ref.positions_xyz.T, correct_scale)
         if correct_scale:
             est.scale(s)
         if not only_scale:
@@ -246,29 +282,54 @@ def ate_errors(pair: EvoPair, align: str = "sim3") -> tuple[np.ndarray, object]:
     return err, est
 
 
+def frame_runs(frames: np.ndarray | None, n: int) -> list[tuple[int, int]]:
+    """[(start, stop)] slices of the pairs whose frames are consecutive (one slice when ``frames``
+    is None or has no gap)."""
+    if frames is None or n == 0:
+        return [(0, n)]
+    cuts = np.flatnonzero(np.diff(frames) != 1) + 1
+    edges = [0, *cuts.tolist(), n]
+    return list(zip(edges[:-1], edges[1:]))
+
+
 def rpe_from_pair(pair: EvoPair, aligned_est, delta: int = 1) -> dict:
-    """Per-frame RPE (delta frames) with evo on an aligned pair.
+    """evo's RPE (``evo_rpe --delta D --delta_unit f``) on an aligned pair.
 
     Returns ``{"trans_rmse", "trans_mean", "trans_max"}`` (m), ``{"rot_rmse_deg", "rot_mean_deg",
     "rot_max_deg"}`` and ``"pairs"``; the relative error is evo's
-    ``E_i = (Q_i^-1 Q_i+d)^-1 (P_i^-1 P_i+d)``.  Fewer than ``delta + 1`` poses -> None figures.
+    ``E_i = (Q_i^-1 Q_i+d)^-1 (P_i^-1 P_i+d)``.  With frame-indexed KITTI files the pairs are
+    ``delta`` frames apart: evo runs on each stretch of consecutive frames and the errors are
+    pooled.  Fewer than ``delta + 1`` poses -> None figures.
     """
     from evo.core import metrics
     from evo.core.metrics import PoseRelation, Unit
+    from evo.core.trajectory import PosePath3D
 
-    if pair.pairs <= delta:
-        return {"trans_rmse": None, "trans_mean": None, "trans_max": None,
-                "rot_rmse_deg": None, "rot_mean_deg": None, "rot_max_deg": None, "pairs": 0, "delta_frames": delta}
+    none = {"trans_rmse": None, "trans_mean": None, "trans_max": None,
+            "rot_rmse_deg": None, "rot_mean_deg": None, "rot_max_deg": None, "pairs": 0, "delta_frames": delta}
+    runs = [(a, b) for a, b in frame_runs(pair.frames, pair.pairs) if b - a > delta]
+    if not runs:
+        return none
     out = {}
     for rel, key, suffix in ((PoseRelation.translation_part, "trans", ""),
                              (PoseRelation.rotation_angle_deg, "rot", "_deg")):
-        m = metrics.RPE(rel, delta=delta, delta_unit=Unit.frames, all_pairs=False)
-        m.process_data((pair.ref, aligned_est))
-        s = m.get_all_statistics()
-        out[f"{key}_rmse{suffix}"] = float(s["rmse"])
-        out[f"{key}_mean{suffix}"] = float(s["mean"])
-        out[f"{key}_max{suffix}"] = float(s["max"])
-        out["pairs"] = int(len(m.error))
+        errors, stats = [], None
+        for a, b in runs:
+            m = metrics.RPE(rel, delta=delta, delta_unit=Unit.frames, all_pairs=False)
+            if (a, b) == (0, pair.pairs):
+                m.process_data((pair.ref, aligned_est))
+            else:
+                m.process_data((PosePath3D(poses_se3=pair.ref.poses_se3[a:b]),
+                                PosePath3D(poses_se3=aligned_est.poses_se3[a:b])))
+            errors.append(np.asarray(m.error))
+            stats = m.get_all_statistics()
+        if len(runs) > 1:  # pooled over the stretches
+            e = np.concatenate(errors)
+            stats = {"rmse": np.sqrt(np.mean(e ** 2)), "mean": np.mean(e), "max": np.max(e)}
+        out[f"{key}_rmse{suffix}"] = float(stats["rmse"])
+        out[f"{key}_mean{suffix}"] = float(stats["mean"])
+        out[f"{key}_max{suffix}"] = float(stats["max"])
+        out["pairs"] = int(sum(len(e) for e in errors))
     out["delta_frames"] = delta
     return out
 

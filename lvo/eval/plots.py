@@ -79,6 +79,32 @@ def error_over_distance_figure(ref: Trajectory, estimates: dict[str, Trajectory]
     return fig
 
 
+def runs_top_view_figure(ref: Trajectory | None, groups: dict[str, list[Trajectory]], align: str = "sim3",
+                         title: str | None = None):
+    """A matplotlib Figure of many runs: per group (a preset and method) one colour, every run's
+    trajectory drawn thin, the reference grey and dashed; each estimate ``align``-ed to the
+    reference (KITTI pairing), or drawn as it is without one."""
+    plot, Figure = _plot_modules()
+    fig = Figure(figsize=(7, 6))
+    ax = plot.prepare_axis(fig, plot.PlotMode.xz)
+    if ref is not None:
+        plot.traj(ax, plot.PlotMode.xz, Trajectory(ref.poses, None, ref.name).to_evo(), style="--", color="gray",
+                  label=ref.name or "reference")
+    for k, (label, trajs) in enumerate(groups.items()):
+        color = _COLORS[k % len(_COLORS)]
+        for i, traj in enumerate(trajs):
+            if ref is not None:
+                drawn, _, _ = align_pair(associate(ref, traj, "kitti"), align)
+            else:
+                drawn = Trajectory(traj.poses, None, traj.name).to_evo()
+            plot.traj(ax, plot.PlotMode.xz, drawn, style="-", color=color, alpha=0.8,
+                      label=f"{label} ({len(trajs)} runs)" if i == 0 else "")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize="small")
+    ax.set_title(title or ("all runs, top view (x-z), " + (f"{align} aligned" if ref is not None else "not aligned")))
+    return fig
+
+
 def save_figure(path: str | Path, fig) -> Path:
     """Write ``fig`` as PNG atomically."""
     atomic_savefig(path, fig)

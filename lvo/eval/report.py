@@ -4,9 +4,15 @@
 
     {"ate":  {rmse, mean, median, std, max, min, pairs, scale, align},       # evo APE, translation
      "snippet_ate": {mean, std, count, length},                               # Zhou et al. 5-frame
-     "kitti": {t_err_percent, r_err_deg_per_100m, r_err_rad_per_m, segments,  # devkit, KITTI input only
-               per_length, align, scale},
-     "rpe":  {trans_rmse, rot_rmse_deg, ..., pairs, delta_frames}}            # per frame, evo
+     "kitti": {t_err_percent, r_err_deg_per_100m, r_err_rad_per_m, segments,  # KITTI input only
+               per_length, align, scale, protocol,
+               [ate_rmse, rpe_trans_mean, rpe_rot_mean_deg, rpe_pairs]},      # kitti-odom-eval only
+     "rpe":  {trans, rot_deg, trans_rmse, rot_rmse_deg, ..., pairs,           # evo, kitti or tum
+              protocol, statistic, delta, delta_unit}}
+
+``kitti.protocol`` names the segment metric's protocol ("KITTI devkit", "KITTI devkit, evo sim3
+alignment", "kitti-odom-eval 7dof", ...); ``rpe.protocol`` the RPE's, whose published statistic
+(rmse or mean) is ``rpe.trans`` / ``rpe.rot_deg``.
 
 Figures that cannot exist (a path shorter than 100 m, fewer than 5 poses) are None.
 ``write_report`` writes ``report.json`` and ``report.md`` atomically; ``format_table`` is the
@@ -23,8 +29,9 @@ from pathlib import Path
 from ..data.trajectory import Trajectory
 from ..errors import InputError
 from ..fileio import atomic_open, atomic_write_text
-from .ate import FORMATS, ape_result, ate_from_result, associate, check_align, rpe_from_pair
-from .kitti_metric import kitti_metric_pair
+from .ate import FORMATS, ape_result, ate_from_result, associate, check_align
+from .kitti_metric import check_kitti_align, kitti_metric_pair
+from .rpe_protocols import check_rpe, relative_pose_error
 from .plots import plot_error_over_distance, plot_top_view  # noqa: F401  (the report API in one place)
 from .snippet import snippet_ate_poses
 
@@ -39,35 +46,46 @@ class EstimateEvaluation:
 
 
 def evaluate_one(ref: Trajectory, est: Trajectory, fmt: str = "kitti", align: str = "sim3",
-                 max_diff: float = 0.01, kitti_align: str = "none", name: str | None = None) -> EstimateEvaluation:
-    """All figures of one estimate (see the module docstring); bad input -> InputError naming it."""
+                 max_diff: float = 0.01, kitti_align: str = "none", name: str | None = None,
+                 rpe: str = "evo", delta: float | None = None) -> EstimateEvaluation:
+    """All figures of one estimate (see the module docstring); bad input -> InputError naming it.
+
+    ``kitti_align``: the KITTI metric's protocol (:data:`lvo.eval.kitti_metric.KITTI_ALIGN_MODES`);
+    ``rpe``/``delta``: the RPE protocol (:data:`lvo.eval.rpe.RPE_PROTOCOLS`) and its spacing."""
     if fmt not in FORMATS:
         raise InputError(f"unknown trajectory format {fmt!r} (kitti or tum)")
     check_align(align)
-    check_align(kitti_align)
+    check_kitti_align(kitti_align)
+    check_rpe(rpe)
     pair = associate(ref, est, fmt, max_diff)
     result = ape_result(pair, align)
-    figures = {"ate": {**ate_from_result(result, pair.pairs), "align": align}}
-    figures["snippet_ate"] = snippet_ate_poses(ref.poses[pair.ref_ids], est.poses[pair.est_ids])
+    ate_fig = {**ate_from_result(result, pair.pairs), "align": align}
+    figures = {"ate": ate_fig}
+    figures["snippet_ate"] = snippet_ate_poses(ref.poses[pair.ref_ids], est.poses[pair.est_ids],
+                                               frames=pair.frames)
     if fmt == "kitti":
-        figures["kitti"] = kitti_metric_pair(pair, kitti_align)
+        figures["kitti"] = kitti_metric_pair(pair, kitti_align, ref.poses)
     aligned = result.trajectories[pair.est.name]
-    figures["rpe"] = {**rpe_from_pair(pair, aligned, 1), "align": align}
+    figures["rpe"] = {**relative_pose_error(rpe, pair, aligned, ref, est, ate_fig["scale"], delta), "align": align}
     return EstimateEvaluation(name or est.name or "estimate", figures, result)
 
 
 def evaluate_all(ref: Trajectory, estimates: dict[str, Trajectory], fmt: str = "kitti", align: str = "sim3",
-                 max_diff: float = 0.01, kitti_align: str = "none") -> dict[str, EstimateEvaluation]:
+                 max_diff: float = 0.01, kitti_align: str = "none", rpe: str = "evo",
+                 delta: float | None = None) -> dict[str, EstimateEvaluation]:
     """:func:`evaluate_one` for each estimate (dict name -> Trajectory), keeping evo's results."""
     if not estimates:
         raise InputError("no estimate to evaluate")
-    return {name: evaluate_one(ref, est, fmt, align, max_diff, kitti_align, name) for name, est in estimates.items()}
+    return {name: evaluate_one(ref, est, fmt, align, max_diff, kitti_align, name, rpe, delta)
+            for name, est in estimates.items()}
 
 
 def evaluate(ref: Trajectory, estimates: dict[str, Trajectory], fmt: str = "kitti", align: str = "sim3",
-             max_diff: float = 0.01, kitti_align: str = "none") -> dict[str, dict]:
+             max_diff: float = 0.01, kitti_align: str = "none", rpe: str = "evo",
+             delta: float | None = None) -> dict[str, dict]:
     """dict name -> figures ({"ate", "snippet_ate", "kitti" (KITTI format only), "rpe"})."""
-    return {name: ev.figures for name, ev in evaluate_all(ref, estimates, fmt, align, max_diff, kitti_align).items()}
+    return {name: ev.figures
+            for name, ev in evaluate_all(ref, estimates, fmt, align, max_diff, kitti_align, rpe, delta).items()}
 
 
 # --- evo result archives ------------------------------------------------------------------------
@@ -126,9 +144,29 @@ _ROWS = (
     ("KITTI t_err [%]", "kitti", "t_err_percent", 4),
     ("KITTI r_err [deg/100 m]", "kitti", "r_err_deg_per_100m", 4),
     ("KITTI segments", "kitti", "segments", 0),
-    ("RPE trans rmse [m/frame]", "rpe", "trans_rmse", 4),
-    ("RPE rot rmse [deg/frame]", "rpe", "rot_rmse_deg", 4),
+    ("kitti-odom-eval ATE [m]", "kitti", "ate_rmse", 4),
+    ("kitti-odom-eval RPE trans mean [m]", "kitti", "rpe_trans_mean", 4),
+    ("kitti-odom-eval RPE rot mean [deg]", "kitti", "rpe_rot_mean_deg", 4),
+    ("RPE trans", "rpe", "trans", 4),
+    ("RPE rot", "rpe", "rot_deg", 4),
+    ("RPE pairs", "rpe", "pairs", 0),
 )
+
+
+def rpe_label(rpe: dict | None) -> str:
+    """'evo rmse, 1 frame(s)' / 'kitti mean, 1 frame(s)' / 'tum rmse, 1 s': what an RPE figure is."""
+    if not rpe:
+        return ""
+    proto, stat = rpe.get("protocol", "evo"), rpe.get("statistic", "rmse")
+    d = rpe.get("delta", rpe.get("delta_frames", 1))
+    unit = rpe.get("delta_unit", "frames")
+    return f"{proto} {stat}, {d:g} s" if unit == "s" else f"{proto} {stat}, {int(d)} frame(s)"
+
+
+def _rpe_units(rpe: dict | None) -> tuple[str, str]:
+    if rpe and rpe.get("delta_unit") == "s" and rpe.get("delta") == 1.0:
+        return "m/s", "deg/s"
+    return "m", "deg"
 
 _RUN_ROWS = (
     ("fps", "frames/s"),
@@ -155,8 +193,11 @@ def _alignment_note(figures: dict) -> str:
     notes = []
     for f in figures.values():
         a = f.get("ate", {}).get("align")
-        k = f.get("kitti", {}).get("align") if f.get("kitti") else None
-        s = f"ATE/RPE alignment: {a}" + (f"; KITTI metric alignment: {k}" if k else "")
+        kit = f.get("kitti") or {}
+        k = kit.get("protocol") or kit.get("align")
+        s = f"ATE/RPE alignment: {a}" + (f"; KITTI metric: {k}" if k else "")
+        if f.get("rpe") and f["rpe"].get("protocol"):
+            s += f"; RPE: {rpe_label(f['rpe'])}"
         if s not in notes:
             notes.append(s)
     return "; ".join(notes)
@@ -203,9 +244,22 @@ def _figure_rows(figures: dict) -> list[str]:
         lines += [f"_{note}._", ""]
     lines.append("| figure | " + " | ".join(names) + " |")
     lines.append("|---|" + "---:|" * len(names))
+    first_rpe = next((figures[n].get("rpe") for n in names if figures[n].get("rpe")), None)
+    units = {"trans": _rpe_units(first_rpe)[0], "rot_deg": _rpe_units(first_rpe)[1]}
     for label, group, key, digits in _ROWS:
-        if any(figures[n].get(group) for n in names):
-            lines.append(f"| {label} | " + " | ".join(_cell(figures[n], group, key, digits) for n in names) + " |")
+        if not any(figures[n].get(group) for n in names):
+            continue
+        if group == "kitti" and all((figures[n].get("kitti") or {}).get(key) is None for n in names) \
+                and key in ("ate_rmse", "rpe_trans_mean", "rpe_rot_mean_deg"):
+            continue  # kitti-odom-eval figures only where that protocol ran
+        if key in units:
+            stat = (first_rpe or {}).get("statistic", "rmse")
+            label = f"{label} {stat} [{units[key]}]"
+            if key == "trans" and not any("trans" in (figures[n].get("rpe") or {}) for n in names):
+                key = "trans_rmse"
+            elif key == "rot_deg" and not any("rot_deg" in (figures[n].get("rpe") or {}) for n in names):
+                key = "rot_rmse_deg"
+        lines.append(f"| {label} | " + " | ".join(_cell(figures[n], group, key, digits) for n in names) + " |")
     return lines
 
 
@@ -234,7 +288,13 @@ def format_table(figures: dict[str, dict]) -> str:
             ("snip mean", "snippet_ate", "mean", 4), ("snip std", "snippet_ate", "std", 4)]
     if any(f.get("kitti") for f in figures.values()):
         cols += [("t_err %", "kitti", "t_err_percent", 3), ("r_err deg/100m", "kitti", "r_err_deg_per_100m", 3)]
-    cols += [("RPE t [m]", "rpe", "trans_rmse", 4), ("RPE r [deg]", "rpe", "rot_rmse_deg", 4)]
+    if any((f.get("kitti") or {}).get("ate_rmse") is not None for f in figures.values()):
+        cols += [("odom ATE", "kitti", "ate_rmse", 4), ("odom RPE t [m]", "kitti", "rpe_trans_mean", 4),
+                 ("odom RPE r [deg]", "kitti", "rpe_rot_mean_deg", 4)]
+    first_rpe = next((f.get("rpe") for f in figures.values() if f.get("rpe")), None)
+    tu, ru = _rpe_units(first_rpe)
+    key_t, key_r = ("trans", "rot_deg") if first_rpe and "trans" in first_rpe else ("trans_rmse", "rot_rmse_deg")
+    cols += [(f"RPE t [{tu}]", "rpe", key_t, 4), (f"RPE r [{ru}]", "rpe", key_r, 4)]
     header = ["estimate"] + [c[0] for c in cols]
     rows = [[name] + [_cell(f, g, k, d) for _, g, k, d in cols] for name, f in figures.items()]
     widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]

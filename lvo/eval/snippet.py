@@ -87,13 +87,21 @@ def snippet_ate_from_snippets(pred_snippets: Sequence[np.ndarray] | np.ndarray,
     return _summary(snippet_errors(pred, gt), pred.shape[1])
 
 
-def snippet_ate_poses(ref_poses: np.ndarray, est_poses: np.ndarray, length: int = SNIPPET_LENGTH) -> dict:
-    """Snippet ATE of two equal-length pose sequences (N, 4, 4) ``T_w_i`` (pose k matches pose k)."""
+def snippet_ate_poses(ref_poses: np.ndarray, est_poses: np.ndarray, length: int = SNIPPET_LENGTH,
+                      frames: np.ndarray | None = None) -> dict:
+    """Snippet ATE of two equal-length pose sequences (N, 4, 4) ``T_w_i`` (pose k matches pose k).
+
+    ``frames`` (N,), the frame index of each pose (frame-indexed files with missing frames): only
+    snippets of ``length`` consecutive frames are scored."""
     ref_poses = np.asarray(ref_poses, dtype=np.float64).reshape(-1, 4, 4)
     est_poses = np.asarray(est_poses, dtype=np.float64).reshape(-1, 4, 4)
     if len(ref_poses) != len(est_poses):
         raise ValueError(f"{len(est_poses)} estimated poses but {len(ref_poses)} reference poses")
-    return _summary(snippet_errors(local_snippets(est_poses, length), local_snippets(ref_poses, length)), length)
+    err = snippet_errors(local_snippets(est_poses, length), local_snippets(ref_poses, length))
+    if frames is not None and len(err):
+        frames = np.asarray(frames)
+        err = err[frames[length - 1:] - frames[:len(err)] == length - 1]
+    return _summary(err, length)
 
 
 def snippet_ate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: float = 0.01,
