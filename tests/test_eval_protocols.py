@@ -446,3 +446,28 @@ def test_euroc_bad_inputs(tmp_path, capsys):
     with pytest.raises(InputError) as e:
         read_trajectory(bad_csv, "euroc")
     assert e.value.line == 6 and e.value.path == str(bad_csv)
+
+
+# --- the alignment: evo's Umeyama, scipy's Kabsch where evo refuses collinear points ------------
+
+def test_alignment_is_evos_umeyama_and_the_collinear_fallback_is_least_squares():
+    from evo.core.geometry import umeyama_alignment
+    from scipy.spatial.transform import Rotation
+
+    from lvo.eval import collinear_alignment, umeyama_fit
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(0, 3, (3, 40))
+    R_true = Rotation.from_rotvec([0.3, -1.2, 0.5]).as_matrix()
+    y = 0.7 * R_true @ x + np.array([[1.0], [-2.0], [0.5]]) + rng.normal(0, 0.01, (3, 40))
+    for with_scale in (True, False):
+        got, want = umeyama_fit(x, y, with_scale), umeyama_alignment(x, y, with_scale)
+        assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(got, want))
+    # a straight estimate (evo refuses it) mapped onto a straight reference along another direction
+    t = np.linspace(0, 50, 60)
+    line = np.outer([0.0, 0.0, 1.0], t) + np.array([[3.0], [1.0], [0.0]])
+    ref = 2.5 * np.outer(np.array([1.0, 2.0, 2.0]) / 3.0, t) + np.array([[-4.0], [0.0], [7.0]])
+    R, tr, s = collinear_alignment(line, ref, with_scale=True)
+    assert s == pytest.approx(2.5, rel=1e-12) and np.allclose(R @ R.T, np.eye(3)) and np.linalg.det(R) > 0
+    assert np.allclose(s * R @ line + tr[:, None], ref, atol=1e-9)
+    assert np.allclose(umeyama_fit(line, ref, True)[2], 2.5)

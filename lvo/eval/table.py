@@ -198,7 +198,8 @@ def render_table_csv(rows: list[TableRow]) -> str:
     """table.csv: sequence, preset, method, runs, then <metric>_mean, _std, _max for each metric."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["sequence", "preset", "method", "runs"] + [f"{m[0]}_{s}" for m in METRICS for s in ("mean", "std", "max")])
+    w.writerow(["sequence", "preset", "method", "runs"]
+               + [f"{m[0]}_{s}" for m in METRICS for s in ("mean", "std", "max")])
     for r in rows:
         vals = []
         for m in METRICS:
