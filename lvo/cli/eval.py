@@ -28,7 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("traj", help="trajectories against a reference",
                        description="One row per estimate: ATE (evo APE, translation), Zhou et al.'s 5-frame "
-                                   "snippet ATE, the KITTI devkit t_err/r_err (KITTI format) and per-frame RPE.")
+                                   "snippet ATE, KITTI t_err/r_err (KITTI format; the devkit's or the "
+                                   "kitti-odom-eval toolbox's protocol) and RPE (evo's, kitti-odom-eval's or "
+                                   "TUM's).")
     t.add_argument("--ref", required=True, help="reference (ground-truth) trajectory file")
     t.add_argument("--est", required=True, nargs="+", help="estimated trajectory file(s)")
     t.add_argument("--format", required=True, choices=("kitti", "tum", "euroc"), dest="fmt",
