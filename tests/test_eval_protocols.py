@@ -111,7 +111,10 @@ def kitti_eval_files(tmp_path_factory):
         gt, est = KITTI_EVAL / "poses" / f"{seq}.txt", KITTI_EVAL / "estimates" / f"{seq}.txt"
         lines = est.read_text().splitlines()
         indexed = tmp / f"{seq}.txt"
-        indexed.write_text("".join(f"{i} {line}\n" for i, line in enumerate(lines) if i >= drop))
+        if len(lines[0].split()) == 13:  # shipped with the index already
+            indexed.write_text(est.read_text())
+        else:
+            indexed.write_text("".join(f"{i} {line}\n" for i, line in enumerate(lines) if i >= drop))
         out[(seq, "as shipped")] = (gt, est)
         out[(seq, "indexed")] = (gt, indexed)
     return out
@@ -139,7 +142,7 @@ def test_kitti_odom_eval_protocols_match_independent_implementation(kitti_eval_f
     assert k["segments"] == want["segments"] > 400
     for key in ("t_err_percent", "r_err_deg_per_100m", "ate_rmse", "rpe_trans_mean", "rpe_rot_mean_deg", "scale"):
         assert k[key] == pytest.approx(want[key], rel=1e-9, abs=1e-12), key
-    n = len(read_kitti(gt)) - (DROPPED[seq] if variant == "indexed" else 0)
+    n = len(_tb_load(est))
     assert f["ate"]["pairs"] == n and k["rpe_pairs"] == n - 1
 
 
@@ -168,14 +171,14 @@ def test_indexed_estimate_ate_rpe_on_common_frames_and_segments_on_full_gt(kitti
     m = metrics.RPE(PoseRelation.translation_part, delta=1, delta_unit=Unit.frames, all_pairs=False)
     m.process_data((ref_cut, aligned))
     assert f["rpe"]["trans_rmse"] == pytest.approx(m.get_statistic(metrics.StatisticsType.rmse), rel=1e-9)
-    # devkit segments (no alignment): the full-GT first frames 0, 10, ... minus those starting at frame 0 (missing)
-    full = _cli_figures(tmp_path, capsys, ["traj", "--ref", str(gt_path), "--est",
-                                           str(KITTI_EVAL / "estimates" / "09.txt"), "--format", "kitti"])
-    assert f["kitti"]["segments"] < full["kitti"]["segments"]
+    # devkit segments (no alignment): first frames 0, 10, ... and lengths from the full ground truth,
+    # kept where the estimate has the first and the last frame
     dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff([gt[k][:3, 3] for k in sorted(gt)], axis=0),
                                                            axis=1))])
-    starting_at_0 = sum(1 for L in range(100, 900, 100) if dist[-1] > L)
-    assert f["kitti"]["segments"] == full["kitti"]["segments"] - starting_at_0
+    segs = [(first, int(np.argmax(dist > dist[first] + L))) for first in range(0, len(gt), 10)
+            for L in range(100, 900, 100) if dist[-1] > dist[first] + L]
+    kept = [(a, b) for a, b in segs if a in est and b in est]
+    assert len(kept) < len(segs) and f["kitti"]["segments"] == len(kept)
 
 
 def test_estimate_with_a_gap_scores_only_pairs_and_snippets_inside_its_stretches():
