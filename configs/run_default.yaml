@@ -18,6 +18,7 @@ frontend:  # ORB detection and matching (lvo.frontend.FrontendConfig)
   guided_max_hamming: 80     # largest Hamming distance, guided
   guided_radius: 0.02        # guided search radius: px, or a fraction of the width if < 1
   guided_max_candidates: 32  # nearest keypoints examined per projected landmark
+  ransac_seed: 0             # 0: OpenCV's fixed RANSAC sampling; k: matches shuffled with seed k first (run-to-run spread)
 init:  # Algorithm 1 (lvo.frontend.InitConfig)
   min_matches: 100                   # the paper's M: verified matches an initialization needs
   min_ref_features: null             # keypoints of a reference frame (null: M)

@@ -83,3 +83,21 @@ def test_run_bad_input(synth_root, tmp_path, args, message):
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr and "Traceback" not in proc.stderr
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_runs_table_has_spread_across_seeds(synth_root, tmp_path):
+    """--runs 3: three seeded runs of synthetic 09 and the table over them; the RANSAC seed moves the
+    optimized trajectory, the (deterministic) raw network chain stays the same."""
+    import csv
+
+    out = tmp_path / "out"
+    assert main(["--root", str(synth_root), "--sequence", "09", "--max-frames", "40", "--runs", "3",
+                 "--out", str(out), "--no-progress"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["09_runs_top_view.png", "run-0", "run-1", "run-2",
+                                                     "table.csv", "table.md"]
+    rows = {r["method"]: r for r in csv.DictReader((out / "table.csv").open())}
+    assert rows["optimized"]["runs"] == "3" and float(rows["optimized"]["ate_rmse_std"]) > 0
+    assert float(rows["raw"]["ate_rmse_std"]) == 0
+    opt = [read_kitti(out / f"run-{s}" / "09_optimized.txt").poses for s in range(3)]
+    assert not np.array_equal(opt[0], opt[1])

@@ -32,6 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-lm", action="store_true",
                    help="finish with a batch Levenberg-Marquardt pass over the last graph segment "
                         "(the whole graph with graph.segment_frames: 0)")
+    p.add_argument("--seed", type=int, help="RANSAC seed (frontend.ransac_seed; 0: OpenCV's fixed sampling)")
+    p.add_argument("--runs", type=int, default=1,
+                   help="run every sequence N times with seeds SEED, SEED+1, ... into OUT/run-<seed>/ and write "
+                        "OUT/table.md and table.csv (mean, std, max over the runs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbose(p)
     return p
@@ -64,12 +68,18 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.max_frames is not None and args.max_frames < 2:
         raise InputError("must be at least 2", "--max-frames")
+    if args.runs < 1:
+        raise InputError("must be at least 1", "--runs")
+    if args.seed is not None and args.seed < 0:
+        raise InputError("must be >= 0", "--seed")
     config = pipeline.load_run_config(args.config)
     if args.print_config:
         sys.stdout.write(pipeline.config_yaml(config))
         return 0
     if args.batch_lm:
         config = dataclasses.replace(config, batch_lm=True)
+    if args.seed is not None:
+        config = dataclasses.replace(config, frontend=dataclasses.replace(config.frontend, ransac_seed=args.seed))
     if args.demo:
         if args.root or args.sequence:
             raise InputError("--demo takes no --root/--sequence", "--demo")
@@ -89,12 +99,30 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(root, sequences, args, config, out, outputs, pipeline) -> str:
+    import dataclasses
+
     compare = _compare_map(args.compare, list(sequences))
     seqs = [pipeline.open_sequence(root, name, config) for name in sequences]  # validate all before running
     predictor = None if args.geometry_only else pipeline.load_predictor(args.checkpoint)
-    results = [pipeline.run_sequence(seq, predictor, config, max_frames=args.max_frames,
-                                     progress=not args.no_progress) for seq in seqs]
-    return outputs.write_outputs(out, results, compare)
+
+    def run_all(cfg):
+        return [pipeline.run_sequence(seq, predictor, cfg, max_frames=args.max_frames,
+                                      progress=not args.no_progress) for seq in seqs]
+
+    if args.runs == 1:
+        return outputs.write_outputs(out, run_all(config), compare)
+    from ..eval.table import write_run_table
+
+    first = config.frontend.ransac_seed
+    run_dirs, refs = [], {}
+    for seed in range(first, first + args.runs):
+        cfg = dataclasses.replace(config, frontend=dataclasses.replace(config.frontend, ransac_seed=seed))
+        run_dirs.append(out / f"run-{seed}")
+        results = run_all(cfg)
+        outputs.write_outputs(run_dirs[-1], results, compare)
+        refs.update({r.sequence: r.ground_truth for r in results if r.ground_truth is not None})
+    paths = write_run_table(out, run_dirs, references=refs)
+    return paths["table.md"].read_text().rstrip()
 
 
 if __name__ == "__main__":

@@ -57,6 +57,12 @@ class FrontendConfig:
     guided_max_hamming: Annotated[int, Check(ge=0, le=256, doc="largest Hamming distance, guided")] = 80
     guided_radius: Annotated[float, positive("guided search radius: px, or a fraction of the width if < 1")] = 0.02
     guided_max_candidates: Annotated[int, at_least(1, "nearest keypoints examined per projected landmark")] = 32
+    ransac_seed: Annotated[int, at_least(0, "0: OpenCV's fixed RANSAC sampling; k: matches shuffled with seed k "
+                                            "first (run-to-run spread)")] = 0
+
+    def ransac_rng(self) -> np.random.Generator | None:
+        """The generator of the RANSAC input order (None with ``ransac_seed`` 0)."""
+        return np.random.default_rng(self.ransac_seed) if self.ransac_seed else None
 
 
 @dataclass

@@ -46,9 +46,19 @@ def finite_pose(T: np.ndarray | None) -> bool:
     return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0)
 
 
+def ransac_order(n: int, rng: np.random.Generator | None) -> np.ndarray | None:
+    """The order in which ``n`` correspondences are handed to an OpenCV RANSAC, or None (as given).
+
+    OpenCV's RANSAC draws its samples from a generator re-seeded identically on every call, so a
+    run is deterministic; handing the same correspondences in a seeded random order draws other
+    samples: the run-to-run spread of a RANSAC-based system, made reproducible by the seed
+    (``FrontendConfig.ransac_seed``)."""
+    return None if rng is None else rng.permutation(n)
+
+
 def essential_ransac(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, threshold_px: float = 1.5,
-                     prob: float = 0.999) -> tuple[np.ndarray | None, np.ndarray]:
-    """Essential matrix with RANSAC (cv2.findEssentialMat).
+                     prob: float = 0.999, rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+    """Essential matrix with RANSAC (cv2.findEssentialMat); ``rng``: see :func:`ransac_order`.
 
     Returns:
         (E 3x3 or None, inlier mask (N,) bool).
@@ -56,6 +66,12 @@ def essential_ransac(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, threshol
     n = len(uv_a)
     if n < 8:
         return None, np.zeros(n, bool)
+    order = ransac_order(n, rng)
+    if order is not None:
+        E, mask = essential_ransac(uv_a[order], uv_b[order], K, threshold_px, prob)
+        out = np.zeros(n, bool)
+        out[order] = mask
+        return E, out
     try:  # degenerate input (e.g. identical images: zero motion) can make OpenCV's solver assert
         E, mask = cv2.findEssentialMat(uv_a.astype(np.float64), uv_b.astype(np.float64), K,
                                        method=cv2.RANSAC, prob=prob, threshold=float(threshold_px))
@@ -233,7 +249,7 @@ def reprojection_errors(points_w: np.ndarray, uv: np.ndarray, T_w_c: np.ndarray,
 
 def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px: float = 2.5,
                iterations: int = 300, T_w_guess: np.ndarray | None = None,
-               min_inliers: int = 6) -> tuple[np.ndarray | None, np.ndarray]:
+               min_inliers: int = 6, rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, np.ndarray]:
     """Camera pose from 3-D-2-D matches: cv2.solvePnPRansac with AP3P hypotheses, then
     Levenberg-Marquardt refinement on the inliers (cv2.solvePnPRefineLM) and a final inlier test.
 
@@ -242,6 +258,7 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
         T_w_guess: optional pose T_w_c, passed to OpenCV as the extrinsic guess; OpenCV uses it
             only with SOLVEPNP_ITERATIVE, so with AP3P it does not change the result (the guess
             matters upstream, where it steers the guided matching).
+        rng: the order of the matches handed to RANSAC (:func:`ransac_order`).
     Returns:
         (T_w_c 4x4 or None, inlier mask (N,) bool).  OpenCV's camera_T_world is inverted here.
     """
@@ -256,17 +273,19 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
     # AP3P hypotheses (half the time of EPnP's here); the LM refinements below polish the pose
     kw = dict(iterationsCount=int(iterations), reprojectionError=float(threshold_px), confidence=0.999,
               flags=cv2.SOLVEPNP_AP3P)
+    order = ransac_order(n, rng)
+    o_obj, o_img = (obj, img) if order is None else (obj[order], img[order])
     try:
         if T_w_guess is not None and finite_pose(T_w_guess):
             rvec0, tvec0 = _opencv_rt(T_w_guess)
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, rvec0, tvec0, True, **kw)
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(o_obj, o_img, K, None, rvec0, tvec0, True, **kw)
         else:
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, **kw)
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(o_obj, o_img, K, None, **kw)
     except cv2.error:
         return none
     if not ok or inl is None or len(inl) < min_inliers:
         return none
-    inl = inl.ravel()
+    inl = inl.ravel() if order is None else np.sort(order[inl.ravel()])
     try:
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
     except cv2.error:

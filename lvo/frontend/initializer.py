@@ -188,6 +188,7 @@ class Initializer:
         self.depth_fn = depth_fn
         self.config = config
         self.frontend = frontend
+        self.rng = frontend.ransac_rng()
         self.detector = detector or OrbDetector(frontend)
         self.last_attempt: InitAttempt | None = None
         self.n_reference_resets = 0
@@ -256,7 +257,7 @@ class Initializer:
         att.n_matches = len(pairs)
         ua = ref.features.uv[pairs[:, 0]]
         ub = cur.features.uv[pairs[:, 1]]
-        E, mask = essential_ransac(ua, ub, K, c.essential_threshold_px)
+        E, mask = essential_ransac(ua, ub, K, c.essential_threshold_px, rng=self.rng)
         flow = np.linalg.norm(ub - ua, axis=1)
         static = len(flow) >= 8 and float(np.median(flow)) < c.min_flow_px
         if static:  # no motion: the matches are right (identity) but carry no geometry
@@ -351,7 +352,8 @@ class Initializer:
             p2 = pairs_2d[pos[pairs_2d[:, 0]] >= 0]
             cand.append(np.stack([pos[p2[:, 0]], p2[:, 1]], 1))
         cand = np.unique(np.concatenate(cand), axis=0)
-        T, inl = pnp_ransac(pts[cand[:, 0]], cur.features.uv[cand[:, 1]], K, c.pnp_threshold_px, c.pnp_iterations)
+        T, inl = pnp_ransac(pts[cand[:, 0]], cur.features.uv[cand[:, 1]], K, c.pnp_threshold_px, c.pnp_iterations,
+                            rng=self.rng)
         if T is None:
             att.reason = "PnP failed"
             return None
@@ -364,7 +366,7 @@ class Initializer:
             if len(g) < 6:
                 break
             T2, inl2 = pnp_ransac(pts[g[:, 0]], cur.features.uv[g[:, 1]], K, c.pnp_threshold_px,
-                                  c.pnp_iterations, T_w_guess=best_T)
+                                  c.pnp_iterations, T_w_guess=best_T, rng=self.rng)
             if T2 is None or inl2.sum() < len(best_pairs):
                 break
             best_T, best_pairs = T2, g[inl2]

@@ -199,6 +199,7 @@ class Tracker:
         self.depth_fn = depth_fn
         self.config = config
         self.frontend = frontend
+        self.rng = frontend.ransac_rng()
         self.detector = detector or OrbDetector(frontend)
         self.map = LocalMap()
         self.next_id = 0
@@ -333,7 +334,7 @@ class Tracker:
             pairs = match_descriptors(self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming,
                                       fc.cross_check)
             T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], K, c.pnp_threshold_px,
-                                c.pnp_iterations) if len(pairs) >= 6 else (None, None)
+                                c.pnp_iterations, rng=self.rng) if len(pairs) >= 6 else (None, None)
         if T is None:
             return self._fail(ff, guess, "PnP failed", len(pairs))
         best_T, best = T, pairs[inl]
@@ -384,7 +385,7 @@ class Tracker:
         if len(pairs) < c.min_inliers:
             return pairs, None, None
         T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], ff.intrinsics.K,
-                            c.pnp_threshold_px, c.pnp_iterations, T_w_guess=T_w_guess)
+                            c.pnp_threshold_px, c.pnp_iterations, T_w_guess=T_w_guess, rng=self.rng)
         return pairs, T, inl
 
     def _keyframe_reason(self, T_w_c: np.ndarray, n_inl: int, rows: np.ndarray) -> str:

@@ -38,14 +38,14 @@ def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0))))
 
 
-def _essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_matches: int):
+def _essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_matches: int, rng=None):
     """Matched pixels of a and b with the essential-matrix RANSAC's E and inlier mask, or None."""
     pairs = match_descriptors(a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming,
                               fc.cross_check)
     if len(pairs) < min_matches:
         return None
     uva, uvb = a.features.uv[pairs[:, 0]], b.features.uv[pairs[:, 1]]
-    E, mask = essential_ransac(uva, uvb, a.intrinsics.K)
+    E, mask = essential_ransac(uva, uvb, a.intrinsics.K, rng=rng)
     if E is None:
         return None
     return E, mask, uva, uvb
@@ -69,10 +69,11 @@ def network_in_domain(seq: Sequence, predictor: Predictor, frontend: FrontendCon
     ffs = [prepare_frame(f, frontend, det) for f in frames]
     windows = np.stack([np.stack([frames[i + j].image for j in range(n)]) for i in range(k)])
     preds = predictor.predict_poses_batch(windows)
+    rng = frontend.ransac_rng()
 
     rot, dirs = [], []
     for i in range(k):
-        res = _essential_inliers(ffs[i], ffs[i + 1], frontend, cfg.min_matches)
+        res = _essential_inliers(ffs[i], ffs[i + 1], frontend, cfg.min_matches, rng)
         if res is None:
             continue
         E, mask, uva, uvb = res
@@ -92,7 +93,7 @@ def network_in_domain(seq: Sequence, predictor: Predictor, frontend: FrontendCon
     fractions = []
     for i in range(0, len(ffs) - gap, max(1, gap)):
         fa = ffs[i]
-        res = _essential_inliers(fa, ffs[i + gap], frontend, cfg.min_matches)
+        res = _essential_inliers(fa, ffs[i + gap], frontend, cfg.min_matches, rng)
         if res is None or res[1].sum() < cfg.min_matches:
             continue
         _, mask, uva, uvb = res
@@ -103,7 +104,7 @@ def network_in_domain(seq: Sequence, predictor: Predictor, frontend: FrontendCon
             continue
         pts = backproject_points(uva[ok], z[ok], fa.intrinsics.K)
         T, inliers = pnp_ransac(pts, uvb[ok], fa.intrinsics.K, threshold_px=cfg.pnp_threshold_px,
-                                iterations=cfg.pnp_iterations)
+                                iterations=cfg.pnp_iterations, rng=rng)
         fractions.append(0.0 if T is None else float(inliers.sum()) / float(ok.sum()))
     if fractions:
         out["depth_inlier_fraction"] = float(np.median(fractions))
