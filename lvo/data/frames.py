@@ -37,8 +37,15 @@ def read_image(path: str | Path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         raise InputError("unreadable image", path)
+    return decoded_to_rgb(img)
+
+
+def decoded_to_rgb(img: np.ndarray) -> np.ndarray:
+    """An image as OpenCV decodes it (BGR/BGRA/gray, 8 or 16 bit) -> uint8 RGB (H, W, 3) or gray (H, W)."""
     if img.dtype != np.uint8:
         img = (img / 257.0).astype(np.uint8) if img.dtype == np.uint16 else img.astype(np.uint8)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
     if img.ndim == 3:
         if img.shape[2] == 4:
             img = img[..., :3]
