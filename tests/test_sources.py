@@ -306,6 +306,17 @@ def test_fake_kitti_raw_drive_with_oxts(kitti_mini, tmp_path):
     assert np.allclose(gt.poses[0], np.eye(4), atol=1e-12)
     assert np.allclose(gt.poses[:, :3, 3], expected[:, :3, 3], atol=2e-3)  # mm: lat/lon round trip
     assert np.allclose(gt.poses[:, :3, :3], expected[:, :3, :3], atol=1e-9)
+    # the files the conversion needs are checked when the drive opens
+    packet = drive / "oxts" / "data" / "0000000004.txt"
+    saved = packet.read_text()
+    packet.unlink()
+    with pytest.raises(InputError, match="4 oxts packets but 5 images"):
+        open_input(drive)
+    packet.write_text(saved)
+    (drive.parent / "calib_imu_to_velo.txt").unlink()
+    with pytest.raises(InputError, match="calibration file not found") as e:
+        open_input(drive)
+    assert e.value.path.endswith("calib_imu_to_velo.txt")
 
 
 def test_kitti_raw_forward_motion_is_camera_z(kitti_mini, tmp_path):
@@ -880,6 +891,9 @@ distortion_coefficients: [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]
     with pytest.raises(InputError, match="unsupported distortion model"):
         read_camera_yaml(_write(tmp_path / "model_bad.yaml", "fx: 1\nfy: 1\ncx: 1\ncy: 1\nwidth: 4\nheight: 4\n"
                                 "model: polynomial\n"))
+    with pytest.raises(InputError, match="not a readable OpenCV YAML") as e:
+        read_camera_yaml(_write(tmp_path / "orb_broken.yaml", "%YAML:1.0\nCamera.fx: [1, 2\nCamera.fy 3\n"))
+    assert e.value.path.endswith("orb_broken.yaml")
     with pytest.raises(InputError, match="Camera.fx.*positive"):
         read_camera_yaml(_write(tmp_path / "orb_zero.yaml", "%YAML:1.0\nCamera.fx: 0.0\nCamera.fy: 500\n"
                                 "Camera.cx: 320\nCamera.cy: 240\n"))

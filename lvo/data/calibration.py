@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -158,9 +159,11 @@ def _load_yaml(path: Path) -> dict:
 
         try:
             fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-        except cv2.error as exc:
-            raise InputError(f"not a readable OpenCV YAML file ({str(exc).strip().splitlines()[-1][:120]})",
-                             path) from None
+        except (cv2.error, SystemError) as exc:  # the binding wraps OpenCV's parse error in a SystemError
+            text = f"{exc} {exc.__cause__ or ''}"
+            m = re.search(r"\((\d+)\): ([^'\n]*)", text)
+            raise InputError(f"not a readable OpenCV YAML file ({m.group(2).strip() if m else 'parse error'})",
+                             path, int(m.group(1)) if m else None) from None
         try:
             if not fs.isOpened():
                 raise InputError("not a readable OpenCV YAML file", path)

@@ -265,24 +265,25 @@ class CameraSource:
 
 # --------------------------------------------------------------------------- stride, start, end
 def check_range(stride, start, end) -> tuple[int, int, int | None]:
+    """Validate ``--stride`` (>= 1), ``--start`` (>= 0) and ``--end`` (> start, or None)."""
     def as_int(v, flag):
-        if isinstance(v, bool) or v != int(v):
-            raise InputError(f"{flag} must be an integer, got {v!r}", flag)
+        try:
+            ok = not isinstance(v, bool) and v == int(v)
+        except (TypeError, ValueError, OverflowError):
+            ok = False
+        if not ok:
+            raise InputError(f"must be an integer, got {v!r}", flag)
         return int(v)
 
-    try:
-        stride = as_int(stride, "--stride")
-        start = as_int(start, "--start")
-        end = None if end is None else as_int(end, "--end")
-    except (TypeError, ValueError):
-        raise InputError(f"--stride/--start/--end must be integers, got {stride!r}/{start!r}/{end!r}",
-                         "--stride") from None
+    stride = as_int(stride, "--stride")
+    start = as_int(start, "--start")
+    end = None if end is None else as_int(end, "--end")
     if stride < 1:
-        raise InputError(f"--stride must be at least 1, got {stride}", "--stride")
+        raise InputError(f"must be at least 1, got {stride}", "--stride")
     if start < 0:
-        raise InputError(f"--start must be 0 or more, got {start}", "--start")
+        raise InputError(f"must be 0 or more, got {start}", "--start")
     if end is not None and end <= start:
-        raise InputError(f"--end ({end}) must be greater than --start ({start})", "--end")
+        raise InputError(f"must be greater than --start ({start}), got {end}", "--end")
     return stride, start, end
 
 
@@ -463,8 +464,9 @@ def open_input(path: str | Path, *, camera: str | Path | CameraCalibration | Non
         max_diff: TUM/EuRoC association tolerance in seconds (rgb-depth pairs and ground truth).
     """
     check_range(stride, start, end)
-    if not (isinstance(max_diff, (int, float)) and np.isfinite(max_diff) and max_diff >= 0):
-        raise InputError(f"--max-diff must be a non-negative number of seconds, got {max_diff!r}", "--max-diff")
+    if isinstance(max_diff, bool) or not (isinstance(max_diff, (int, float)) and np.isfinite(max_diff)
+                                          and max_diff >= 0):
+        raise InputError(f"must be a non-negative number of seconds, got {max_diff!r}", "--max-diff")
     p = Path(path)
     layout = detect_layout(p)
     if topic is not None and layout != "rosbag":
