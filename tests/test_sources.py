@@ -340,7 +340,8 @@ def _ros_stamp(ts, t_ns):
     return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
 
 
-def _write_ros2_bag(path: Path, kitti_mini, n: int = 5) -> list[int]:
+def _write_ros2_bag(path: Path, kitti_mini, n: int = 5, stamps: list[int] | None = None,
+                    sizes: dict[int, tuple[int, int]] | None = None) -> list[int]:
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -353,16 +354,19 @@ def _write_ros2_bag(path: Path, kitti_mini, n: int = 5) -> list[int]:
     fx, fy, cx, cy = SEQ1_K
     K = np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1.0])
     images = sorted((kitti_mini / "sequences" / "seq1" / "image_0").glob("*.png"))[:n]
-    stamps = [1_600_000_000_000_000_000 + k * 100_000_000 + 7 for k in range(n)]
+    if stamps is None:
+        stamps = [1_600_000_000_000_000_000 + k * 100_000_000 + 7 for k in range(n)]
+    record = [1_600_000_000_000_000_000 + k * 100_000_000 + 3_000_000 for k in range(n)]  # recorded 3 ms later
     with Writer(path, version=8) as w:
         c_raw = w.add_connection("/cam/image_raw", Image.__msgtype__, typestore=ts)
         c_png = w.add_connection("/cam/image_raw/compressed", Compressed.__msgtype__, typestore=ts)
         c_info = w.add_connection("/cam/camera_info", Info.__msgtype__, typestore=ts)
-        for t, p in zip(stamps, images):
+        for k, (t, rec, p) in enumerate(zip(stamps, record, images)):
             gray = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            if sizes and k in sizes:
+                gray = cv2.resize(gray, sizes[k])
             h, wd = gray.shape
             hdr = Header(stamp=_ros_stamp(ts, t), frame_id="cam")
-            rec = t + 3_000_000  # recorded 3 ms after the exposure
             info = Info(header=hdr, height=h, width=wd, distortion_model="plumb_bob", d=np.zeros(5), k=K,
                         r=np.eye(3).ravel(), p=np.concatenate([K.reshape(3, 3), np.zeros((3, 1))], 1).ravel(),
                         binning_x=0, binning_y=0, roi=Roi(x_offset=0, y_offset=0, height=0, width=0,
@@ -396,6 +400,17 @@ def test_ros2_bag_raw_and_compressed(kitti_mini, kitti_seq, tmp_path):
     # a camera file replaces camera_info
     other = CameraCalibration(700.0, 700.0, 600.0, 180.0, *SEQ1_SIZE)
     assert open_input(bag, topic="/cam/image_raw", camera=other).intrinsics.fx == 700.0
+    # refused before any frame: header stamps out of order, mixed sizes
+    swapped = stamps.copy()
+    swapped[2], swapped[3] = swapped[3], swapped[2]
+    _write_ros2_bag(tmp_path / "unsorted", kitti_mini, stamps=swapped)
+    with pytest.raises(InputError, match="not strictly increasing on /cam/image_raw: message 3") as e:
+        open_input(tmp_path / "unsorted", topic="/cam/image_raw")
+    assert e.value.path.endswith("unsorted")
+    _write_ros2_bag(tmp_path / "mixed", kitti_mini, sizes={1: (613, 185)})
+    for topic in ("/cam/image_raw", "/cam/image_raw/compressed"):
+        with pytest.raises(InputError, match=f"mixed image sizes on {topic}: message 1 is 613x185"):
+            open_input(tmp_path / "mixed", topic=topic)
 
 
 def test_ros1_bag_bgr8(kitti_mini, kitti_seq, tmp_path):
@@ -916,3 +931,41 @@ def test_selection_interface_and_protocol(tum_dir):
     assert np.array_equal(src.depth(3), full.depth(35)) and np.array_equal(src[3].depth, full.depth(35))
     # TUM ground truth stays in the motion-capture world (not re-based)
     assert np.allclose(src.ground_truth.poses, full.ground_truth.poses[5:100:10])
+
+
+def test_raw_image_encodings():
+    """sensor_msgs/Image decoding against images built by hand: padded rows, 16-bit big-endian,
+    and a Bayer RGGB mosaic of a flat colour (ROS names the first row's pattern)."""
+    from types import SimpleNamespace
+
+    from lvo.data.rosbag import decode_raw_image
+
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (6, 5, 3), dtype=np.uint8)
+    padded = np.zeros((6, 5 * 3 + 7), np.uint8)  # step 22 > 15
+    padded[:, :15] = rgb.reshape(6, 15)
+    msg = SimpleNamespace(encoding="rgb8", height=6, width=5, step=22, is_bigendian=0, data=padded.ravel())
+    assert np.array_equal(decode_raw_image(msg, "m"), rgb)
+    msg = SimpleNamespace(encoding="bgr8", height=6, width=5, step=15, is_bigendian=0,
+                          data=rgb[..., ::-1].copy().ravel())
+    assert np.array_equal(decode_raw_image(msg, "m"), rgb)
+    deep = (rng.integers(0, 256, (4, 3)) * 257).astype(">u2")
+    msg = SimpleNamespace(encoding="mono16", height=4, width=3, step=6, is_bigendian=1,
+                          data=np.frombuffer(deep.tobytes(), np.uint8))
+    assert np.array_equal(decode_raw_image(msg, "m"), (deep.astype(np.uint16) // 257).astype(np.uint8))
+    colour = np.array([200, 30, 60], np.uint8)
+    mosaic = np.zeros((8, 8), np.uint8)
+    mosaic[0::2, 0::2] = colour[0]
+    mosaic[0::2, 1::2] = colour[1]
+    mosaic[1::2, 0::2] = colour[1]
+    mosaic[1::2, 1::2] = colour[2]
+    msg = SimpleNamespace(encoding="bayer_rggb8", height=8, width=8, step=8, is_bigendian=0, data=mosaic.ravel())
+    out = decode_raw_image(msg, "m")
+    assert out.shape == (8, 8, 3) and np.array_equal(out[3, 3], colour)
+    with pytest.raises(InputError, match="unsupported image encoding '32FC1'") as e:
+        decode_raw_image(SimpleNamespace(encoding="32FC1", height=1, width=1, step=4, is_bigendian=0,
+                                         data=np.zeros(4, np.uint8)), "bag [topic] message 3")
+    assert e.value.path == "bag [topic] message 3"
+    with pytest.raises(InputError, match="does not hold"):
+        decode_raw_image(SimpleNamespace(encoding="mono8", height=4, width=4, step=4, is_bigendian=0,
+                                         data=np.zeros(10, np.uint8)), "m")
