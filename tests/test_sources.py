@@ -194,8 +194,8 @@ def test_fake_euroc_layout(kitti_mini, tmp_path):
     xi = np.array([0.1, -0.2, 0.3, 0.8, 0.1, -0.05])
     gt_dir = seq / "mav0" / "state_groundtruth_estimate0"
     gt_dir.mkdir()
-    rows = ["#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], "
-            "v_RS_R_x, v_RS_R_y, v_RS_R_z, b_w_x, b_w_y, b_w_z, b_a_x, b_a_y, b_a_z"]
+    rows = [("#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], "
+             "v_RS_R_x, v_RS_R_y, v_RS_R_z, b_w_x, b_w_y, b_w_z, b_a_x, b_a_y, b_a_z")]
     for k in range(60):
         t_ns = t0 + 40_000_000 + k * 5_000_000 + 1_300_000  # not on the camera's clock ticks
         T = _twist_pose(T0, xi, (t_ns - t0) / 1e9)
@@ -839,6 +839,9 @@ Camera.k3: 1.163314
 Camera.fps: 30.0
 Camera.RGB: 1
 ORBextractor.nFeatures: 1000
+Viewer:
+  KeyFrameSize: 0.05
+  Points: [1, 2]
 """))
     assert (orb2.fx, orb2.cy, orb2.fps) == (517.306408, 255.313989, 30.0)
     assert orb2.distortion == (0.262383, -0.953104, -0.005358, 0.002628, 1.163314)

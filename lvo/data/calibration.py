@@ -140,10 +140,11 @@ def _fs_node(node):
     if node.isSeq():
         return [_fs_node(node.at(i)) for i in range(node.size())]
     if node.isMap():
-        mat = node.mat()
-        if mat is not None:
-            return np.asarray(mat, dtype=np.float64).tolist()
-        return {k: _fs_node(node.getNode(k)) for k in node.keys()}
+        keys = list(node.keys())
+        if {"rows", "cols", "dt", "data"} <= set(keys):  # an !!opencv-matrix
+            mat = node.mat()
+            return None if mat is None else np.asarray(mat, dtype=np.float64).tolist()
+        return {k: _fs_node(node.getNode(k)) for k in keys}
     return None
 
 
@@ -168,7 +169,10 @@ def _load_yaml(path: Path) -> dict:
             if not fs.isOpened():
                 raise InputError("not a readable OpenCV YAML file", path)
             root = fs.root()
-            return {k: _fs_node(root.getNode(k)) for k in root.keys()}
+            try:
+                return {k: _fs_node(root.getNode(k)) for k in root.keys()}
+            except (cv2.error, SystemError):
+                raise InputError("an entry OpenCV cannot read (a malformed !!opencv-matrix?)", path) from None
         finally:
             fs.release()
     import yaml

@@ -58,7 +58,7 @@ class ImageFolderSequence(CameraSource):
         self.load_depth = bool(load_depth)
         self.image_paths = list_images(self.dir)
         if not self.image_paths:
-            raise InputError("no images (" + ", ".join(("png", "jpg", "...")) + ") in folder", self.dir)
+            raise InputError("no images (png, jpg, ...) in folder", self.dir)
         if calibration is None:
             found = find_camera_yaml(self.dir)
             if found is None:

@@ -191,7 +191,7 @@ class BagSequence(CameraSource):
 
     def _camera_info(self, reader, topic: str, where: str) -> CameraCalibration:
         infos = sorted({c.topic for c in reader.connections if c.msgtype == CAMERA_INFO_TYPE})
-        base = topic[: -len("/compressed")] if topic.endswith("/compressed") else topic
+        base = topic.removesuffix("/compressed")
         ns = base.rsplit("/", 1)[0]
         match = [t for t in infos if t == f"{ns}/camera_info"]
         if not match and len(infos) == 1:
@@ -209,11 +209,10 @@ class BagSequence(CameraSource):
 
     def _message(self, i: int):
         t = int(self.record_ns[i])
-        k = 0
-        for conn, _, raw in self._reader.messages(connections=self._conns, start=t, stop=t + 1):
+        same_time = self._reader.messages(connections=self._conns, start=t, stop=t + 1)
+        for k, (conn, _, raw) in enumerate(same_time):
             if k == self._dup[i]:
                 return self._reader.deserialize(raw, conn.msgtype)
-            k += 1
         raise InputError(f"message {i} of {self.topic} could not be read back", self.dir)
 
     def read_raw(self, i: int) -> np.ndarray:
