@@ -972,3 +972,25 @@ def test_raw_image_encodings():
     with pytest.raises(InputError, match="does not hold"):
         decode_raw_image(SimpleNamespace(encoding="mono8", height=4, width=4, step=4, is_bigendian=0,
                                          data=np.zeros(10, np.uint8)), "m")
+
+
+def test_training_windows_from_any_input(kitti_mini, tum_dir, tmp_path):
+    """lvo.data.windows reads windows through any input: a video as the KITTI frames (within
+    compression), TUM undistorted with its pinhole intrinsics."""
+    from lvo.data.windows import WindowDataset, input_sources, odometry_sources
+
+    video = _video(kitti_mini, tmp_path / "seq1.mp4")
+    (vid,) = input_sources([video], (0.0, 0.5))
+    (ref,) = odometry_sources(kitti_mini, ["seq1"], None, (0.0, 0.5))
+    assert len(vid) == len(ref) == 25 and vid.intrinsics == ref.intrinsics
+    a = WindowDataset([vid], 3, 64, 208, augment=False)
+    b = WindowDataset([ref], 3, 64, 208, augment=False)
+    assert len(a) == len(b) == 23
+    assert np.allclose(a[4]["K"].numpy(), b[4]["K"].numpy())
+    assert (a[4]["images"] - b[4]["images"]).abs().mean() < 4 / 255
+    (tum,) = input_sources([tum_dir], (0.0, 0.05))
+    seq = open_input(tum_dir)
+    assert len(tum) == 15 and tum.intrinsics == seq.intrinsics
+    ds = WindowDataset([tum], 3, 48, 64, augment=False, cache=True)
+    expect = cv2.resize(np.rint(seq[2].image * 255).astype(np.uint8), (64, 48), interpolation=cv2.INTER_AREA)
+    assert np.array_equal(ds.frame(0, 2), expect)

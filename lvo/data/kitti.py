@@ -398,7 +398,8 @@ class KittiRawDrive:
 
     @property
     def name(self) -> str:
-        return f"{self.drive}/image_{self.camera:02d}"
+        """``<drive>_image_0X``: usable as a file-name stem (output files are named after it)."""
+        return f"{self.drive}_image_{self.camera:02d}"
 
     def camera_from_imu(self) -> np.ndarray:
         """T_cam_imu: IMU coordinates -> this rectified camera's (``calib_imu_to_velo.txt``,

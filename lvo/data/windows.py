@@ -47,7 +47,9 @@ class FrameSource:
     """Frames of one sequence: image paths in window order and their native intrinsics.
 
     ``indices`` are the frame numbers in the underlying sequence (for ground truth look-ups);
-    ``sequence`` is the KITTI-layout sequence object when there is one (depth / poses).
+    ``sequence`` is the sequence object when there is one (depth / poses).  Frames are read from
+    ``paths``, or through ``sequence[indices[k]]`` where ``through_sequence`` is set (inputs whose
+    frames are no plain files, or must be undistorted: :func:`input_sources`).
     """
 
     name: str
@@ -55,9 +57,36 @@ class FrameSource:
     intrinsics: Intrinsics
     indices: list[int]
     sequence: KittiOdometrySequence | None = None
+    through_sequence: bool = False
 
     def __len__(self) -> int:
         return len(self.paths)
+
+    def read(self, position: int) -> np.ndarray:
+        """Frame ``position`` as stored (or undistorted), uint8 RGB (H, W, 3) or gray (H, W)."""
+        if self.through_sequence:
+            image = self.sequence[self.indices[position]].image  # float32 = uint8 / 255: exact back
+            return np.rint(image * 255.0).astype(np.uint8)
+        return read_image(self.paths[position])
+
+
+def input_sources(inputs: Sequence[str | Path], frame_range: tuple[float, float] = (0.0, 1.0),
+                  **open_kwargs) -> list[FrameSource]:
+    """Frame sources for inputs of any layout (:func:`lvo.data.source.open_input`; ``open_kwargs``
+    go to it: ``camera``, ``topic``, ``stride``, ...).  Frames are read through the opened
+    source, so they come undistorted with its pinhole intrinsics; ``frame_range`` as in
+    :func:`odometry_sources`."""
+    from .source import open_input
+
+    out = []
+    for path in inputs:
+        seq = open_input(path, **open_kwargs)
+        n = len(seq)
+        a, b = int(np.floor(frame_range[0] * n)), int(np.floor(frame_range[1] * n))
+        idx = list(range(a, b))
+        out.append(FrameSource(str(seq.name), [Path(f"{seq.dir}#{i}") for i in idx], seq.intrinsics, idx, seq,
+                               through_sequence=True))
+    return out
 
 
 def odometry_sources(root: str | Path, names: Sequence[str], camera: int | None = None,
@@ -183,8 +212,8 @@ class WindowDataset(Dataset):
 
     def _load_source(self, src: FrameSource) -> np.ndarray:
         arr = np.empty((len(src), self.height, self.width, 3), dtype=np.uint8)
-        for i, p in enumerate(src.paths):
-            arr[i] = _to_rgb(resize_image(read_image(p), self.width, self.height))
+        for i in range(len(src)):
+            arr[i] = _to_rgb(resize_image(src.read(i), self.width, self.height))
         return arr
 
     def __len__(self) -> int:
@@ -194,7 +223,7 @@ class WindowDataset(Dataset):
         """Frame ``position`` of source ``source`` at (H, W), uint8 RGB (H, W, 3)."""
         if self._cache is not None:
             return self._cache[source][position]
-        return _to_rgb(resize_image(read_image(self.sources[source].paths[position]), self.width, self.height))
+        return _to_rgb(resize_image(self.sources[source].read(position), self.width, self.height))
 
     def __getitem__(self, key) -> dict:
         if isinstance(key, (tuple, list)):
