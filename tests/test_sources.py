@@ -140,7 +140,7 @@ def test_folder_and_video_give_the_kitti_trajectory(kitti_mini, kitti_seq, tmp_p
     within 1 % of the path of it (measured: Sim(3) ATE 0.078 m against the KITTI-layout run over
     28.6 m; against the ground truth 0.150 m for the video, 0.062 m for the KITTI layout; over all
     51 frames 0.077 m between them, 0.180 m and 0.189 m against the ground truth)."""
-    from lvo import vo
+    from lvo import pipeline as vo
     from lvo.eval.ate import ate
 
     n = 25
