@@ -4,19 +4,19 @@
 * :class:`FrontendResult`: one frame through the front end (an initialization, a keyframe, a frame).
 * :class:`PoseEstimate`: what :meth:`lvo.pipeline.Pipeline.push` returns for a frame.
 * :class:`RunResult`: what :meth:`lvo.pipeline.Pipeline.finish` returns for a sequence.
-* :class:`Predictor` and :class:`Sequence`: the protocols of the networks and of a frame source.
+* :class:`Predictor`: the protocol of the networks; a frame source is a
+  :class:`lvo.data.source.SequenceSource` (``Sequence`` here).
 """
 
 from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..data.frames import Frame
+from ..data.source import SequenceSource as Sequence
 from ..data.trajectory import Trajectory
 from ..frontend.tracker import NewLandmarks, TrackResult
 from ..geometry.camera import Intrinsics
@@ -125,19 +125,3 @@ class Predictor(Protocol):
 
     def predict_poses_prepared(self, window: list) -> np.ndarray:
         """n prepared frames -> (n-1, 4, 4) adjacent poses."""
-
-
-@runtime_checkable
-class Sequence(Protocol):
-    """A source of frames: ``len``, ``seq[i] -> Frame``, timestamps, ground truth where known."""
-
-    name: str
-    dir: Path
-    times: np.ndarray
-
-    @property
-    def ground_truth(self) -> Trajectory | None: ...
-
-    def __len__(self) -> int: ...
-
-    def __getitem__(self, i: int) -> Frame: ...
