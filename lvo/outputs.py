@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from .data.trajectory import Trajectory, read_kitti, write_kitti, write_tum
 from .errors import InputError
 from .eval import report as rep
@@ -22,7 +24,8 @@ def read_comparison(path: Path, like: Trajectory) -> Trajectory:
                          "per frame, or a frame index on each line)", path)
     if traj.frame_ids is not None and traj.frame_ids[-1] >= len(like):
         raise InputError(f"frame index {traj.frame_ids[-1]}, but the run has {len(like)} frames", path)
-    traj.timestamps = like.timestamps[traj.frames].copy()
+    stamps = like.timestamps if like.timestamps is not None else np.arange(len(like), dtype=np.float64)
+    traj.timestamps = stamps[traj.frames].copy()
     traj.name = Path(path).stem
     return traj
 
@@ -32,7 +35,7 @@ def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]
     out = Path(out)
     figures: dict[str, dict] = {}
     run_info: dict[str, dict] = {}
-    evaluations: dict[str, object] = {}
+    evaluations: dict[str, rep.EstimateEvaluation] = {}
     plots = []
     for res in results:
         seq = res.sequence

@@ -44,9 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _compare_map(items: list[str], sequences: list[str]) -> dict[str, list[Path]]:
     out: dict[str, list[Path]] = {s: [] for s in sequences}
     for item in items:
-        seq, sep, path = item.partition("=")
+        seq, sep, file = item.partition("=")
         if sep and seq in out:
-            out[seq].append(Path(path))
+            out[seq].append(Path(file))
         elif len(sequences) == 1:
             out[sequences[0]].append(Path(item))
         else:
@@ -62,8 +62,9 @@ def _compare_map(items: list[str], sequences: list[str]) -> dict[str, list[Path]
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    from .. import outputs, pipeline  # heavy imports after argument parsing
     import dataclasses
+
+    from .. import outputs, pipeline  # heavy imports after argument parsing
 
 
     if args.max_frames is not None and args.max_frames < 2:

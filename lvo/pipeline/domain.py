@@ -15,16 +15,19 @@ Out of domain (any median past its threshold), the run goes geometry first (:cla
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
+from ..data.frames import Frame
 from ..frontend.depth import sample_depth, sanitize_depth
 from ..frontend.features import FrontendConfig, FrontFrame, OrbDetector, match_descriptors, prepare_frame
 from ..frontend.geometry import essential_ransac, pnp_ransac, recover_pose
 from ..geometry import se3
 from ..geometry.camera import backproject_points
 from .config import DomainConfig
-from .types import Predictor, Sequence
+from .types import Predictor
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +54,7 @@ def _essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_mat
     return E, mask, uva, uvb
 
 
-def network_in_domain(seq: Sequence, predictor: Predictor, frontend: FrontendConfig, cfg: DomainConfig,
+def network_in_domain(seq: Sequence[Frame], predictor: Predictor, frontend: FrontendConfig, cfg: DomainConfig,
                       start: int = 0) -> dict:
     """Compare the networks with two-view geometry on the first frames of ``seq``.
 
@@ -60,7 +63,8 @@ def network_in_domain(seq: Sequence, predictor: Predictor, frontend: FrontendCon
     n = predictor.n_frames
     gap = cfg.depth_gap
     k = min(cfg.pairs, len(seq) - n + 1 - start)
-    out = {"in_domain": True, "rot_deg": None, "dir_deg": None, "depth_inlier_fraction": None, "pairs": 0}
+    out: dict[str, Any] = {"in_domain": True, "rot_deg": None, "dir_deg": None, "depth_inlier_fraction": None,
+                           "pairs": 0}
     if cfg.pairs <= 0 or k <= 0:
         return out
     det = OrbDetector(frontend)
@@ -114,5 +118,6 @@ def network_in_domain(seq: Sequence, predictor: Predictor, frontend: FrontendCon
     bad_depth = frac is not None and frac < cfg.depth_inlier_fraction
     out["in_domain"] = not (bad_rot or bad_dir or bad_depth)
     logger.info("domain check: rotation %s deg, direction %s deg, depth inliers %s over %d pairs: %s",
-                out["rot_deg"], out["dir_deg"], frac, out["pairs"], "in domain" if out["in_domain"] else "out of domain")
+                out["rot_deg"], out["dir_deg"], frac, out["pairs"],
+                "in domain" if out["in_domain"] else "out of domain")
     return out

@@ -171,7 +171,8 @@ class Pipeline:
         """Earlier frames of the live segment whose estimate moved since last reported."""
         out = {}
         for i, T in self.graph.current.committed_poses().items():
-            if i < t and not np.array_equal(self._reported.get(i), T):
+            prev = self._reported.get(i)
+            if i < t and (prev is None or not np.array_equal(prev, T)):
                 out[i] = T
             self._reported[i] = T
         return out

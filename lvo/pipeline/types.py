@@ -24,7 +24,7 @@ from ..geometry.camera import Intrinsics
 __all__ = ["Mode", "FrontendResult", "PoseEstimate", "RunResult", "Predictor", "Sequence"]
 
 
-class Mode(str, enum.Enum):
+class Mode(enum.StrEnum):
     """How the networks take part in a run.
 
     FULL: the networks are in their domain: depth-aided initialization, depth-seeded landmarks,
@@ -38,7 +38,7 @@ class Mode(str, enum.Enum):
     GEOMETRY_ONLY = "geometry_only"
 
 
-class FrameKind(str, enum.Enum):
+class FrameKind(enum.StrEnum):
     INIT = "init"
     KEYFRAME = "keyframe"
     FRAME = "frame"

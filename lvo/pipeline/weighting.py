@@ -81,27 +81,29 @@ class Weighting:
         if self.scale_measured is not None:
             self.scale_measured.observe(T_net, T_geo)
         Tn = self.scaled(T_net)
-        self.rot_dis.add(se3.rotation_angle(se3.invert(Tn) @ T_geo))
-        self.trans_dis.add(np.linalg.norm(Tn[:3, 3] - T_geo[:3, 3]))
+        self.rot_dis.add(float(se3.rotation_angle(se3.invert(Tn) @ T_geo)))
+        self.trans_dis.add(float(np.linalg.norm(Tn[:3, 3] - T_geo[:3, 3])))
 
     def observe_depth(self, z_map: float, z_net: float) -> None:
-        self.depth_dis.add(abs(np.log(z_map / z_net)))
+        self.depth_dis.add(float(abs(np.log(z_map / z_net))))
 
     def net_multiplier(self) -> float:
         w = self.cfg
         if not self.full:
             return w.max_multiplier
-        if len(self.rot_dis) < w.min_samples:
+        rot, trans = self.rot_dis.median(), self.trans_dis.median()
+        if len(self.rot_dis) < w.min_samples or rot is None or trans is None:
             return 1.0
         gc = self.graph
-        m = max(1.0, self.rot_dis.median() / gc.rot_sigma, self.trans_dis.median() / (gc.trans_sigma * self.unit))
+        m = max(1.0, rot / gc.rot_sigma, trans / (gc.trans_sigma * self.unit))
         return float(min(m, w.max_multiplier))
 
     def depth_sigma(self, d: float) -> float:
         gc = self.graph
         base = gc.depth_sigma_a * self.unit + gc.depth_sigma_b * d * d / self.unit
-        if len(self.depth_dis) >= self.cfg.depth_min_samples:
-            base = max(base, 1.5 * self.depth_dis.median() * d)
+        med = self.depth_dis.median()
+        if len(self.depth_dis) >= self.cfg.depth_min_samples and med is not None:
+            base = max(base, 1.5 * med * d)
         return base
 
     def measured_scale(self) -> float | None:
