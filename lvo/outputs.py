@@ -13,6 +13,7 @@ import numpy as np
 from .data.trajectory import Trajectory, read_kitti, write_kitti, write_tum
 from .errors import InputError
 from .eval import report as rep
+from .eval.ate import ate
 
 
 def read_comparison(path: Path, like: Trajectory) -> Trajectory:
@@ -28,6 +29,26 @@ def read_comparison(path: Path, like: Trajectory) -> Trajectory:
     traj.timestamps = stamps[traj.frames].copy()
     traj.name = Path(path).stem
     return traj
+
+
+def evaluate_run(res, estimates: dict[str, Trajectory]) -> tuple[dict, dict]:
+    """Figures of a run's estimates against its ground truth: ``({name: figures}, {name: evaluation})``.
+
+    Frame-indexed ground truth (KITTI): ATE, snippet ATE, RPE and the devkit's t_err/r_err, all after a
+    Sim(3) alignment (monocular trajectories have no metric scale; SC-SfMLearner and DF-VO report the
+    devkit segments that way).  Timestamped ground truth (TUM RGB-D, EuRoC): association within
+    ``res.max_diff`` seconds, ATE after Sim(3) and the TUM benchmark's RPE per second.  Both add the
+    SE(3) ATE (``ate_se3``), the figure that counts for a metric trajectory."""
+    gt = res.ground_truth
+    if res.evaluation == "timestamps":
+        fmt, kw = "tum", {"max_diff": res.max_diff, "rpe": "tum"}
+    else:
+        fmt, kw = "kitti", {"kitti_align": "sim3"}
+    evs = rep.evaluate_all(gt, estimates, fmt=fmt, align="sim3", **kw)
+    figures = {name: ev.figures for name, ev in evs.items()}
+    for name, est in estimates.items():
+        figures[name]["ate_se3"] = ate(gt, est, fmt=fmt, align="se3", max_diff=res.max_diff)
+    return figures, evs
 
 
 def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]) -> str:
@@ -47,13 +68,11 @@ def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]
             estimates[f"{seq}_{Path(path).stem}"] = read_comparison(path, res.optimized)
         figures[seq] = {}
         if res.ground_truth is not None:
-            # monocular trajectories have no metric scale: the devkit segments are scored after a
-            # Sim(3) alignment too (as SC-SfMLearner and DF-VO report them)
-            evs = rep.evaluate_all(res.ground_truth, estimates, fmt="kitti", align="sim3", kitti_align="sim3")
-            figures[seq] = {name: ev.figures for name, ev in evs.items()}
+            figures[seq], evs = evaluate_run(res, estimates)
             evaluations.update(evs)
-        run_info[seq] = {**res.stats, "alignment": "sim3 (ATE, RPE and KITTI t_err/r_err)"}
-        plots.append((seq, res.ground_truth, estimates))
+        run_info[seq] = {**res.stats, "alignment": "sim3 (ATE, RPE and KITTI t_err/r_err)" if
+                         res.evaluation == "frames" else "sim3 (ATE; RPE per second, TUM protocol)"}
+        plots.append((seq, res, estimates))
     out.mkdir(parents=True, exist_ok=True)
     for res in results:
         if res.raw is not None:
@@ -61,10 +80,12 @@ def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]
             write_tum(out / f"{res.sequence}_raw.tum", res.raw)
         write_kitti(out / f"{res.sequence}_optimized.txt", res.optimized)
         write_tum(out / f"{res.sequence}_optimized.tum", res.optimized)
-    for seq, gt, estimates in plots:
-        rep.plot_top_view(out / f"{seq}_top_view.png", gt, estimates)
+    for seq, res, estimates in plots:
+        gt, kw = res.ground_truth, {"fmt": "tum" if res.evaluation == "timestamps" else "kitti",
+                                    "max_diff": res.max_diff}
+        rep.plot_top_view(out / f"{seq}_top_view.png", gt, estimates, **kw)
         if gt is not None:
-            rep.plot_error_over_distance(out / f"{seq}_error_over_distance.png", gt, estimates)
+            rep.plot_error_over_distance(out / f"{seq}_error_over_distance.png", gt, estimates, **kw)
     if evaluations:
         rep.save_ape_results(out, evaluations)
     rep.write_report(out, figures, run_info)

@@ -14,10 +14,29 @@ from .common import add_verbose, setup_logging
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="lvo-run",
-        description="Run learned-depth visual odometry on KITTI-layout sequences and report ATE, "
-                    "snippet ATE and KITTI t_err/r_err for the raw network and the optimized trajectory.")
-    p.add_argument("--root", help="KITTI odometry root (holding sequences/ and poses/)")
+        description="Run learned-depth visual odometry on a camera's frames (KITTI odometry or raw, TUM RGB-D, "
+                    "EuRoC, a ROS bag, an image folder or a video) and report ATE, snippet ATE, RPE and KITTI "
+                    "t_err/r_err for the raw network and the optimized trajectory.")
+    p.add_argument("--input", nargs="+", metavar="PATH",
+                   help="what to run: a KITTI odometry sequence folder or raw drive, a TUM RGB-D or EuRoC folder, "
+                        "a ROS bag, a folder of images or a video file (the layout is detected)")
+    p.add_argument("--root", help="KITTI odometry root (holding sequences/ and poses/), with --sequence")
     p.add_argument("--sequence", nargs="+", help="sequence name(s), e.g. 09 10 or seq1")
+    p.add_argument("--camera", metavar="FILE",
+                   help="camera YAML (lvo's own, ROS camera_info or ORB-SLAM settings) for --input; replaces the "
+                        "layout's own calibration (TUM defaults, EuRoC sensor.yaml, a bag's camera_info)")
+    p.add_argument("--camera-name", help="which camera of the layout: KITTI 0-3, EuRoC cam0/cam1, TUM fr1/fr2/fr3")
+    p.add_argument("--topic", help="image topic of a ROS bag (needed when it has several)")
+    p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
+    p.add_argument("--start", type=int, default=0, help="first frame to use")
+    p.add_argument("--end", type=int, help="frame to stop before (exclusive)")
+    p.add_argument("--max-diff", type=float, default=0.02,
+                   help="seconds: TUM/EuRoC association of depth and ground truth with the frames (default 0.02)")
+    p.add_argument("--depth-source", choices=("network", "sensor"), default="network",
+                   help="sensor: the sensor's depth (TUM RGB-D, a depth/ folder) in the initializer and the depth "
+                        "priors instead of the network's (an RGB-D mode)")
+    p.add_argument("--camera-height", type=float, metavar="H",
+                   help="metres (KITTI: 1.65): recover the metric scale from the ground plane in the depth")
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped demo model)")
     p.add_argument("--config", help="run config YAML (default: the built-in defaults, see --print-config)")
     p.add_argument("--print-config", action="store_true",
@@ -81,16 +100,25 @@ def main(argv: list[str] | None = None) -> int:
         config = dataclasses.replace(config, batch_lm=True)
     if args.seed is not None:
         config = dataclasses.replace(config, frontend=dataclasses.replace(config.frontend, ransac_seed=args.seed))
+    if args.camera_height is not None and not (0 < args.camera_height < 100):
+        raise InputError(f"must be a height in metres, got {args.camera_height}", "--camera-height")
     if args.demo:
-        if args.root or args.sequence:
-            raise InputError("--demo takes no --root/--sequence", "--demo")
+        if args.root or args.sequence or args.input:
+            raise InputError("--demo takes no --root/--sequence/--input", "--demo")
         out = Path(args.out) if args.out else Path("runs") / f"demo-{_dt.datetime.now():%Y%m%d-%H%M%S}"
         with tempfile.TemporaryDirectory(prefix="lvo-demo-") as tmp:
             root, sequences = pipeline.render_demo_sequence(Path(tmp), progress=not args.no_progress)
             summary = _run(root, sequences, args, config, out, outputs, pipeline)
+    elif args.input:
+        if args.root or args.sequence:
+            raise InputError("give --input, or --root with --sequence, not both", "--input")
+        seqs = [_open_input(path, args) for path in args.input]
+        out = Path(args.out) if args.out else \
+            Path("runs") / f"{'-'.join(s.name for s in seqs)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        summary = _run_sequences(seqs, args, config, out, outputs, pipeline)
     else:
         if not args.root or not args.sequence:
-            raise InputError("give --root and --sequence (or --demo)", "lvo-run")
+            raise InputError("give --input PATH, or --root and --sequence (or --demo)", "lvo-run")
         out = Path(args.out) if args.out else \
             Path("runs") / f"{'-'.join(args.sequence)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
         summary = _run(Path(args.root), args.sequence, args, config, out, outputs, pipeline)
@@ -99,16 +127,33 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _open_input(path: str, args):
+    from ..data.source import open_input
+
+    return open_input(path, camera=args.camera, topic=args.topic, stride=args.stride, start=args.start,
+                      end=args.end, depth=args.depth_source == "sensor", camera_name=args.camera_name,
+                      max_diff=args.max_diff)
+
+
 def _run(root, sequences, args, config, out, outputs, pipeline) -> str:
+    if args.camera or args.topic or args.camera_name:
+        raise InputError("--camera, --camera-name and --topic go with --input", "--root")
+    seqs = [pipeline.open_sequence(root, name, config, stride=args.stride, start=args.start, end=args.end,
+                                   depth=args.depth_source == "sensor")
+            for name in sequences]  # every sequence is checked before any runs
+    return _run_sequences(seqs, args, config, out, outputs, pipeline)
+
+
+def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
     import dataclasses
 
-    compare = _compare_map(args.compare, list(sequences))
-    seqs = [pipeline.open_sequence(root, name, config) for name in sequences]  # validate all before running
+    compare = _compare_map(args.compare, [s.name for s in seqs])
     predictor = None if args.geometry_only else pipeline.load_predictor(args.checkpoint)
 
     def run_all(cfg):
-        return [pipeline.run_sequence(seq, predictor, cfg, max_frames=args.max_frames,
-                                      progress=not args.no_progress) for seq in seqs]
+        return [pipeline.run_sequence(seq, predictor, cfg, max_frames=args.max_frames, progress=not args.no_progress,
+                                      depth_source=args.depth_source, camera_height=args.camera_height)
+                for seq in seqs]
 
     if args.runs == 1:
         return outputs.write_outputs(out, run_all(config), compare)

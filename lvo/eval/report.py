@@ -29,10 +29,10 @@ from pathlib import Path
 from ..data.trajectory import Trajectory
 from ..errors import InputError
 from ..fileio import atomic_open, atomic_write_text
-from .ate import FORMATS, ape_result, ate_from_result, associate, check_align
+from .ate import FORMATS, ape_result, associate, ate_from_result, check_align
 from .kitti_metric import check_kitti_align, kitti_metric_pair
-from .rpe_protocols import check_rpe, relative_pose_error
 from .plots import plot_error_over_distance, plot_top_view  # noqa: F401  (the report API in one place)
+from .rpe_protocols import check_rpe, relative_pose_error
 from .snippet import snippet_ate_poses
 
 
@@ -138,6 +138,7 @@ _ROWS = (
     ("ATE max [m]", "ate", "max", 4),
     ("ATE pairs", "ate", "pairs", 0),
     ("ATE alignment scale", "ate", "scale", 6),
+    ("ATE SE(3) rmse [m]", "ate_se3", "rmse", 4),
     ("snippet ATE mean [m]", "snippet_ate", "mean", 4),
     ("snippet ATE std [m]", "snippet_ate", "std", 4),
     ("snippets", "snippet_ate", "count", 0),
@@ -284,8 +285,10 @@ def render_report_md(figures: dict, run_info: dict | None = None, title: str = "
 
 def format_table(figures: dict[str, dict]) -> str:
     """Plain-text console table: one row per estimate ({name: figures}) with the main figures."""
-    cols = [("ATE rmse", "ate", "rmse", 4), ("pairs", "ate", "pairs", 0), ("scale", "ate", "scale", 4),
-            ("snip mean", "snippet_ate", "mean", 4), ("snip std", "snippet_ate", "std", 4)]
+    cols = [("ATE rmse", "ate", "rmse", 4), ("pairs", "ate", "pairs", 0), ("scale", "ate", "scale", 4)]
+    if any(f.get("ate_se3") for f in figures.values()):
+        cols += [("ATE SE3", "ate_se3", "rmse", 4)]
+    cols += [("snip mean", "snippet_ate", "mean", 4), ("snip std", "snippet_ate", "std", 4)]
     if any(f.get("kitti") for f in figures.values()):
         cols += [("t_err %", "kitti", "t_err_percent", 3), ("r_err deg/100m", "kitti", "r_err_deg_per_100m", 3)]
     if any((f.get("kitti") or {}).get("ate_rmse") is not None for f in figures.values()):

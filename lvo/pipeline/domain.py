@@ -15,7 +15,7 @@ Out of domain (any median past its threshold), the run goes geometry first (:cla
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -55,16 +55,18 @@ def _essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_mat
 
 
 def network_in_domain(seq: Sequence[Frame], predictor: Predictor, frontend: FrontendConfig, cfg: DomainConfig,
-                      start: int = 0) -> dict:
+                      start: int = 0, depth_of: Callable[[Frame], np.ndarray] | None = None) -> dict:
     """Compare the networks with two-view geometry on the first frames of ``seq``.
 
-    Returns ``{"in_domain", "rot_deg", "dir_deg", "depth_inlier_fraction", "pairs"}``.
+    ``depth_of``: where the depth comes from (default: the depth network; the sensor's in RGB-D mode).
+    Returns ``{"in_domain", "pose_in_domain", "depth_in_domain", "rot_deg", "dir_deg",
+    "depth_inlier_fraction", "pairs"}``.
     """
     n = predictor.n_frames
     gap = cfg.depth_gap
     k = min(cfg.pairs, len(seq) - n + 1 - start)
-    out: dict[str, Any] = {"in_domain": True, "rot_deg": None, "dir_deg": None, "depth_inlier_fraction": None,
-                           "pairs": 0}
+    out: dict[str, Any] = {"in_domain": True, "pose_in_domain": True, "depth_in_domain": True, "rot_deg": None,
+                           "dir_deg": None, "depth_inlier_fraction": None, "pairs": 0}
     if cfg.pairs <= 0 or k <= 0:
         return out
     det = OrbDetector(frontend)
@@ -102,7 +104,8 @@ def network_in_domain(seq: Sequence[Frame], predictor: Predictor, frontend: Fron
             continue
         _, mask, uva, uvb = res
         uva, uvb = uva[mask], uvb[mask]
-        depth = sanitize_depth(predictor.predict_depth(frames[i].image[None])[0])
+        depth = sanitize_depth(predictor.predict_depth(frames[i].image[None])[0] if depth_of is None
+                               else depth_of(frames[i]))
         z, ok = sample_depth(depth, uva, fa.intrinsics.width, fa.intrinsics.height)
         if ok.sum() < cfg.min_depth_points:
             continue
@@ -116,6 +119,8 @@ def network_in_domain(seq: Sequence[Frame], predictor: Predictor, frontend: Fron
     bad_dir = out["dir_deg"] is not None and out["dir_deg"] > cfg.dir_deg
     frac = out["depth_inlier_fraction"]
     bad_depth = frac is not None and frac < cfg.depth_inlier_fraction
+    out["pose_in_domain"] = not (bad_rot or bad_dir)
+    out["depth_in_domain"] = not bad_depth
     out["in_domain"] = not (bad_rot or bad_dir or bad_depth)
     logger.info("domain check: rotation %s deg, direction %s deg, depth inliers %s over %d pairs: %s",
                 out["rot_deg"], out["dir_deg"], frac, out["pairs"],

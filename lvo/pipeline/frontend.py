@@ -40,9 +40,9 @@ class Tracking:
     """Initializer and tracker; remembers the front end's pose of every tracked frame."""
 
     def __init__(self, cfg: TrackingConfig, frontend: FrontendConfig, init: InitConfig, tracker: TrackerConfig,
-                 depth_fn: DepthFn | None, full: bool):
-        self.cfg, self.full = cfg, full
-        self.initializer = Initializer("depth_aided" if full else "orb_only", depth_fn, init, frontend)
+                 depth_fn: DepthFn | None, depth_aided: bool, guided: bool):
+        self.cfg, self.guided = cfg, guided
+        self.initializer = Initializer("depth_aided" if depth_aided else "orb_only", depth_fn, init, frontend)
         self.tracker = Tracker(depth_fn, tracker, frontend, self.initializer.detector)
         self.initialized = False
         self.tracked: dict[int, np.ndarray] = {}   # frame -> front-end (PnP) pose, map frame
@@ -53,13 +53,13 @@ class Tracking:
              pose_of: Callable[[int], np.ndarray]) -> FrontendResult | None:
         """Frame ``t`` through the front end: a :class:`FrontendResult`, or None when it gave no pose.
 
-        ``motion``: the network's ``T_t-1->t`` in map units (a tracking guess), or None.
+        ``motion``: the network's ``T_t-1->t`` in map units (a tracking guess where ``guided``), or None.
         ``pose_of``: the current estimate of an earlier frame (anchors a new map at its reference)."""
         tr = self.tracker
         if not self.initialized or tr.consecutive_failures >= self.cfg.reinit_after_failures:
             return self._initialize(t, frame, pose_of)
         guess = None
-        if motion is not None and tr.pose is not None and self.full:
+        if motion is not None and tr.pose is not None and self.guided:
             guess = tr.pose @ motion
         res = tr.track(frame, guess)
         if not res.ok:

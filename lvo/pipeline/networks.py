@@ -19,7 +19,7 @@ from .types import Predictor
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DepthCache", "PoseWindows"]
+__all__ = ["DepthCache", "PoseWindows", "SensorDepth"]
 
 
 class DepthCache:
@@ -41,6 +41,26 @@ class DepthCache:
         self.calls += 1
         self.cache.append((image, depth))
         return depth
+
+
+class SensorDepth:
+    """The sensor's depth as the front end's ``depth_fn``: the depth of the recent frame with that image."""
+
+    def __init__(self, keep: int = 8):
+        self.frames: deque = deque(maxlen=keep)
+        self.calls = 0
+
+    def add(self, frame) -> None:
+        if frame.depth is None:
+            raise ValueError(f"frame {frame.index} has no sensor depth")
+        self.frames.append((frame.image, frame.depth))
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        for img, depth in reversed(self.frames):
+            if img is image:
+                return depth
+        raise KeyError("no sensor depth for this image (not one of the recent frames)")
 
 
 class PoseWindows:

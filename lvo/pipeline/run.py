@@ -49,7 +49,8 @@ from .config import RunConfig, load_run_config
 from .domain import network_in_domain
 from .frontend import Tracking
 from .landmarks import LandmarkAdmission
-from .networks import DepthCache, PoseWindows
+from .metric import MetricScale
+from .networks import DepthCache, PoseWindows, SensorDepth
 from .types import FrameKind, FrontendResult, Mode, PoseEstimate, Predictor, RunResult, Sequence
 from .weighting import Weighting
 
@@ -68,19 +69,28 @@ class Pipeline:
 
     ``predictor``: the networks (None: geometry only).  ``mode``: None decides it with the start-up
     domain check (the first frames are held until it has); give it to skip the check.
-    ``report_updates``: fill :attr:`PoseEstimate.updated` (one full graph estimate per frame).
+    ``depth_source``: "network", or "sensor" (every frame carries ``Frame.depth`` in metres: RGB-D
+    mode, the map metric; the pose network's factors only where its poses pass the check).
+    ``camera_height``: metres; the trajectory comes out metric through the ground plane
+    (:mod:`lvo.pipeline.metric`).  ``report_updates``: fill :attr:`PoseEstimate.updated` (one full
+    graph estimate per frame).
     """
 
     def __init__(self, predictor: Predictor | None, config: RunConfig | None = None, *, name: str = "seq",
-                 mode: Mode | None = None, report_updates: bool = False):
+                 mode: Mode | None = None, report_updates: bool = False, depth_source: str = "network",
+                 camera_height: float | None = None):
         self.config = config if config is not None else load_run_config()
         validate(self.config, "run config")
+        if depth_source not in ("network", "sensor"):
+            raise ValueError(f"depth_source must be network or sensor, got {depth_source!r}")
         self.predictor = predictor
         self.name = name
         self.report_updates = report_updates
+        self.sensor_depth = depth_source == "sensor"
+        self.metric = MetricScale(camera_height) if camera_height is not None else None
         self.domain: dict = {"in_domain": predictor is not None, "rot_deg": None, "dir_deg": None, "pairs": 0}
         if predictor is None:
-            mode = Mode.GEOMETRY_ONLY
+            mode = Mode.RGBD if self.sensor_depth else Mode.GEOMETRY_ONLY
         self.mode: Mode | None = mode
         dc = self.config.domain
         n = predictor.n_frames if predictor is not None else 0
@@ -93,38 +103,52 @@ class Pipeline:
         self._reported: dict[int, np.ndarray] = {}
         self._last_estimate: PoseEstimate | None = None
         if mode is not None:
-            self._build(mode)
+            self._build(mode, pose_ok=mode is Mode.FULL)
 
     # ------------------------------------------------------------------ set-up
-    def _build(self, mode: Mode) -> None:
-        """The stages for ``mode``."""
+    def _build(self, mode: Mode, pose_ok: bool) -> None:
+        """The stages for ``mode``; ``pose_ok``: the pose network passed the start-up check."""
         cfg = self.config
         self.mode = mode
-        full = mode is Mode.FULL
-        self.full = full
-        self.depth_priors = full and cfg.fusion.use_depth_priors
-        self.use_net = full and cfg.fusion.use_network_poses
+        depth_on = mode in (Mode.FULL, Mode.RGBD)     # depth-aided initialization, seeded landmarks, priors
+        self.guided = pose_ok and self.predictor is not None   # network motion as guesses and weights
+        self.depth_priors = depth_on and cfg.fusion.use_depth_priors
+        self.use_net = self.guided and cfg.fusion.use_network_poses
         tracker_cfg = cfg.tracker
-        if not full:   # without depth seeding, triangulation is the only source of landmarks
+        if not depth_on:   # without depth seeding, triangulation is the only source of landmarks
             tracker_cfg = dataclasses.replace(
                 tracker_cfg, triangulate_min_parallax_deg=float(cfg.tracking.parallax_without_depth_deg))
-        self.depth_fn = DepthCache(self.predictor) if full and self.predictor is not None else None
+        self.depth_fn: DepthCache | SensorDepth | None = None
+        if mode is Mode.RGBD:
+            self.depth_fn = SensorDepth()
+        elif mode is Mode.FULL and self.predictor is not None:
+            self.depth_fn = DepthCache(self.predictor)
+        # the metric scale reads depth even where the run does not use it (geometry first)
+        self.metric_depth = self.depth_fn if self.depth_fn is not None or self.predictor is None \
+            else DepthCache(self.predictor)
         self.windows = PoseWindows(self.predictor) if self.predictor is not None else None
         self.n_win = self.predictor.n_frames if self.predictor is not None else 0
-        self.tracking = Tracking(cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, full)
-        self.weighting = Weighting(cfg.weighting, cfg.graph, cfg.fusion, full, self.use_net)
+        self.tracking = Tracking(cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on,
+                                 self.guided)
+        self.weighting = Weighting(cfg.weighting, cfg.graph, cfg.fusion, self.guided, self.use_net,
+                                   running_scale=mode is Mode.RGBD)
         self.graph = SegmentedGraph(cfg.graph, self.n_win)
         self.landmarks = LandmarkAdmission(cfg.landmarks, self.weighting, self.depth_priors, self.pose_of)
         self.keyframes: list[int] = []
         self.last_pose = np.eye(4)
-        logger.info("%s: mode %s", self.name, mode.value)
+        self.metric_unit = mode is not Mode.RGBD    # sensor depth: the map is metric from the start
+        logger.info("%s: mode %s%s", self.name, mode.value, ", network poses" if self.use_net else "")
 
     def _decide_mode(self) -> None:
         """The start-up domain check on the held frames, then the held frames in order."""
         assert self.predictor is not None
         held, self._held = self._held, []
-        self.domain = network_in_domain(held, self.predictor, self.config.frontend, self.config.domain)
-        self._build(Mode.FULL if self.domain["in_domain"] else Mode.GEOMETRY_FIRST)
+        sensor = (lambda f: f.depth) if self.sensor_depth else None
+        self.domain = network_in_domain(held, self.predictor, self.config.frontend, self.config.domain, depth_of=sensor)
+        if self.sensor_depth:
+            self._build(Mode.RGBD, pose_ok=self.domain["pose_in_domain"])
+        else:
+            self._build(Mode.FULL if self.domain["in_domain"] else Mode.GEOMETRY_FIRST, self.domain["in_domain"])
         for frame in held:
             self._step(frame)
 
@@ -154,10 +178,12 @@ class Pipeline:
 
     def _step(self, frame: Frame) -> PoseEstimate:
         t = frame.index
+        if isinstance(self.depth_fn, SensorDepth):
+            self.depth_fn.add(frame)
         adj = self.windows.push(t, frame.image) if self.windows is not None else None
-        motion = self.weighting.scaled(adj[-1]) if adj is not None else None
+        motion = self.weighting.scaled(adj[-1]) if adj is not None and self.weighting.scale_ready() else None
         front = self.tracking.step(t, frame, motion, self.pose_of)
-        if front is not None and front.init_depths is not None:
+        if front is not None and front.init_depths is not None and self.metric_unit:
             self.weighting.set_unit(front.init_depths, self.config.tracking.nominal_depth)
         self._graph_step(t, frame, adj, motion, front)
         kept = self.graph.maybe_close(t)
@@ -191,7 +217,7 @@ class Pipeline:
         # node t with its initial guess
         if t in tracked:
             guess = tracked[t]
-        elif motion is not None and g.has_node(t - 1) and self.full:
+        elif motion is not None and g.has_node(t - 1) and self.guided:
             guess = g.pose(t - 1) @ motion
         else:
             guess = self.last_pose
@@ -203,15 +229,19 @@ class Pipeline:
         if adj is not None and T_geo is not None:
             w.observe_pair(adj[-1], T_geo)
         # the network window: adjacent and composed between factors
-        if adj is not None and self.use_net:
+        net_factors = self.use_net and w.scale_ready()
+        if adj is not None and net_factors:
             gc = self.config.graph
             g.add_window(list(range(t - self.n_win + 1, t + 1)), adj, sigmas=w.sigmas(gc.rot_sigma, gc.trans_sigma),
                          sigma_scale=w.net_multiplier(), translation_scale=w.net_scale())
         # geometry between consecutive tracked frames
         if T_geo is not None:
-            trans = fu.geometry_trans_sigma_fused if self.use_net else fu.geometry_trans_sigma
+            # beside the networks the PnP translation carries the map's drifting scale; a sensor-depth map
+            # does not drift
+            loose = self.use_net and self.mode is not Mode.RGBD
+            trans = fu.geometry_trans_sigma_fused if loose else fu.geometry_trans_sigma
             g.add_between(t - 1, t, T_geo, sigmas=w.sigmas(fu.geometry_rot_sigma, trans), source="geometry")
-        elif not self.use_net and t > 0 and g.has_node(t - 1) and t not in tracked:
+        elif not net_factors and t > 0 and g.has_node(t - 1) and t not in tracked:
             # no network: bridge an untracked frame with constant velocity, loosely
             g.add_between(t - 1, t, self._velocity(t), sigmas=w.sigmas(fu.bridge_rot_sigma, fu.bridge_trans_sigma),
                           source="bridge")
@@ -230,6 +260,10 @@ class Pipeline:
             prev = front.new_landmarks.prev_frame
             if init and g.has_node(prev) and prev not in self.keyframes:
                 self.keyframes.append(prev)
+            if self.metric is not None and self.metric_depth is not None:
+                d = depth_map if depth_map is not None else sanitize_depth(self.metric_depth(frame.image))
+                if d is not None:
+                    self.metric.observe(t, d, frame.intrinsics, front)
         # one iSAM2 step per frame: iSAM2 takes one Gauss-Newton step per update, so fewer updates
         # also means less convergence
         g.update()
@@ -254,9 +288,12 @@ class Pipeline:
         return np.eye(4)
 
     # ------------------------------------------------------------------ the end
-    def finish(self, ground_truth: Trajectory | None = None) -> RunResult:
+    def finish(self, ground_truth: Trajectory | None = None, evaluation: str = "frames",
+               max_diff: float = 0.02) -> RunResult:
         """Close the run: the optimized and raw trajectories (one pose per pushed frame, the first the
-        identity) and the run statistics.  ``ground_truth`` is attached (cut to the frames pushed)."""
+        identity) and the run statistics.  ``ground_truth`` is attached: with ``evaluation="frames"``
+        one pose per frame (cut to the frames pushed), with ``"timestamps"`` as it is (associated by
+        time within ``max_diff`` seconds when evaluated)."""
         n = len(self.times)
         if n < 2:
             raise InputError(f"a sequence needs at least 2 frames, {n} were given", self.name)
@@ -271,16 +308,21 @@ class Pipeline:
         else:
             est = se3.interpolate(times[known], np.array([final[i] for i in known]), times)
         est = se3.invert(est[0]) @ est   # first pose is the identity (KITTI convention)
+        raw_poses = self.windows.raw_chain(n) if self.windows is not None else None
+        if self.metric is not None:      # map (and network) units -> metres
+            est = self.metric.apply(est, "map")
+            if raw_poses is not None:
+                raw_poses = self.metric.apply(raw_poses, "depth")
         assert self._t0 is not None
         seconds = time.perf_counter() - self._t0
         seconds_online = t_end_online - self._t0
         optimized = Trajectory(est, times, name=f"{self.name}_optimized")
-        raw_poses = self.windows.raw_chain(n) if self.windows is not None else None
         raw = None if raw_poses is None else Trajectory(raw_poses, times, name=f"{self.name}_raw")
         gt = ground_truth
-        if gt is not None and len(gt) != n:
+        if gt is not None and evaluation == "frames" and len(gt) != n:
             gt = Trajectory(gt.poses[:n], gt.timestamps[:n] if gt.timestamps is not None else times, name=gt.name)
-        return RunResult(self.name, raw, optimized, gt, self._stats(n, len(known), seconds, seconds_online))
+        return RunResult(self.name, raw, optimized, gt, self._stats(n, len(known), seconds, seconds_online),
+                         evaluation, max_diff)
 
     def _stats(self, n: int, n_known: int, seconds: float, seconds_online: float) -> dict:
         assert self.mode is not None
@@ -308,21 +350,32 @@ class Pipeline:
             "rejected_factors": gs["rejected_total"],
             "graph_segments": gs["segments"],
             "failed_updates": gs["failed_updates"],
+            "network_poses": self.use_net,
+            "depth_source": "sensor" if self.sensor_depth else ("network" if self.predictor is not None else None),
+            **(self.metric.stats() if self.metric is not None else {}),
             "peak_mb": peak_memory_mb(),
         }
 
 
+#: layouts whose ground truth is a motion-capture stream, evaluated by timestamp association
+TIMESTAMPED_LAYOUTS = ("tum", "euroc")
+
+
 def run_sequence(seq: Sequence, predictor: Predictor | None, config: RunConfig | None = None,
-                 max_frames: int | None = None, progress: bool = True) -> RunResult:
+                 max_frames: int | None = None, progress: bool = True, depth_source: str = "network",
+                 camera_height: float | None = None) -> RunResult:
     """Run the pipeline over a sequence (``len``, ``[i] -> Frame``, ``name``, ``times``,
     ``ground_truth``).  ``predictor`` None: the geometry-only pipeline (ORB initialization,
-    PnP, reprojection factors; no network factors, no depth priors)."""
+    PnP, reprojection factors; no network factors, no depth priors).  ``depth_source`` and
+    ``camera_height``: see :class:`Pipeline`."""
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     if n < 2:
         raise InputError("a sequence needs at least 2 frames", seq.dir)
     if predictor is not None and n < predictor.n_frames:
         raise InputError(f"the pose network needs {predictor.n_frames} frames, the sequence has {n}", seq.dir)
-    pipe = Pipeline(predictor, config, name=str(seq.name))
+    if camera_height is not None and predictor is None and depth_source != "sensor":
+        raise InputError("--camera-height needs depth: a network or --depth-source sensor", seq.dir)
+    pipe = Pipeline(predictor, config, name=str(seq.name), depth_source=depth_source, camera_height=camera_height)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -336,15 +389,27 @@ def run_sequence(seq: Sequence, predictor: Predictor | None, config: RunConfig |
                 bar.set_postfix(kf=len(set(pipe.keyframes)), lost=len(pipe.tracking.lost))
     if bar is not None:
         bar.close()
+    if getattr(seq, "layout", "") in TIMESTAMPED_LAYOUTS:   # motion capture: associate by time
+        return pipe.finish(getattr(seq, "ground_truth_raw", None) or seq.ground_truth, "timestamps",
+                           float(getattr(seq, "max_diff", 0.02)))
     return pipe.finish(seq.ground_truth)
 
 
 # --------------------------------------------------------------------------- inputs
-def open_sequence(root: str | Path, name: str, config: RunConfig | None = None) -> KittiOdometrySequence:
-    """A KITTI-layout sequence at its native resolution (the front end picks its own size),
-    without its ground-truth depth maps (a run never reads them)."""
+def open_sequence(root: str | Path, name: str, config: RunConfig | None = None, *, stride: int = 1, start: int = 0,
+                  end: int | None = None, depth: bool = False) -> Sequence:
+    """A KITTI-layout sequence at its native resolution (the front end picks its own size), every
+    image header checked; its depth maps only with ``depth`` (``--depth-source sensor``);
+    frames ``start, start + stride, ...`` before ``end``."""
+    from ..data.source import FrameSelection
+
     camera = None if config is None else config.camera
-    return KittiOdometrySequence(root, name, camera=camera, load_depth=False)
+    seq = KittiOdometrySequence(root, name, camera=camera, load_depth=depth, check_readable=True)
+    if depth and not seq.has_depth:
+        raise InputError("--depth-source sensor needs a depth/ folder", seq.dir)
+    if (stride, start, end) != (1, 0, None):
+        return FrameSelection(seq, stride, start, end)
+    return seq
 
 
 def load_predictor(checkpoint: str | Path | None = None, threads: int = 1) -> Predictor:

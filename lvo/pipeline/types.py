@@ -30,12 +30,14 @@ class Mode(enum.StrEnum):
     FULL: the networks are in their domain: depth-aided initialization, depth-seeded landmarks,
     depth priors and pose-network factors.  GEOMETRY_FIRST: a network is given but failed the
     start-up domain check: ORB geometry alone (its raw trajectory is still reported).
-    GEOMETRY_ONLY: no network.
+    GEOMETRY_ONLY: no network.  RGBD: the sensor's depth in the network's place (a metric map),
+    the pose network's factors only where its poses passed the check.
     """
 
     FULL = "full"
     GEOMETRY_FIRST = "geometry_first"
     GEOMETRY_ONLY = "geometry_only"
+    RGBD = "rgbd"
 
 
 class FrameKind(enum.StrEnum):
@@ -101,11 +103,17 @@ class PoseEstimate:
 
 @dataclass
 class RunResult:
+    """A run's trajectories.  ``evaluation``: how they meet the ground truth: "frames" (one reference
+    pose per frame, KITTI style) or "timestamps" (association within ``max_diff`` seconds, as the
+    TUM RGB-D and EuRoC benchmarks do)."""
+
     sequence: str
     raw: Trajectory | None          # chained network poses (None without a network)
     optimized: Trajectory
     ground_truth: Trajectory | None
     stats: dict
+    evaluation: str = "frames"
+    max_diff: float = 0.02
 
 
 @runtime_checkable

@@ -48,15 +48,21 @@ class RunningMedian:
 class Weighting:
     """Sigma multipliers and depth sigmas from measured disagreement; the network translation scale."""
 
-    def __init__(self, cfg: WeightingConfig, graph: GraphConfig, fusion: FusionConfig, full: bool, use_net: bool):
+    def __init__(self, cfg: WeightingConfig, graph: GraphConfig, fusion: FusionConfig, full: bool, use_net: bool,
+                 running_scale: bool = False):
         self.cfg, self.graph, self.full = cfg, graph, full
         self.unit = 1.0                            # map units per metre (set at the first initialization)
         self.rot_dis, self.trans_dis = RunningMedian(cfg.window), RunningMedian(cfg.window)
         self.depth_dis = RunningMedian(cfg.window * 10)
         n_scale = fusion.network_scale_frames
         self.scale_frames = n_scale
+        # running_scale: the map's unit is not the network's (sensor depth): the ratio is measured all along
+        self.running = running_scale and use_net
         self.scale_measured = ScaleTracker(window=50) if use_net else None
-        self.scale = ScaleTracker(window=n_scale, min_pairs=min(3, n_scale)) if use_net and n_scale > 0 else None
+        if self.running:
+            self.scale: ScaleTracker | None = ScaleTracker(window=50, min_pairs=3)
+        else:
+            self.scale = ScaleTracker(window=n_scale, min_pairs=min(3, n_scale)) if use_net and n_scale > 0 else None
 
     def set_unit(self, depths: np.ndarray, nominal_depth: float) -> None:
         z = depths[np.isfinite(depths) & (depths > 0)]
@@ -70,13 +76,17 @@ class Weighting:
     def net_scale(self) -> float:
         return 1.0 if self.scale is None else float(self.scale.scale)
 
+    def scale_ready(self) -> bool:
+        """Network translations can enter the graph: in the map's unit by training, or measured."""
+        return not self.running or (self.scale is not None and len(self.scale) >= self.scale.min_pairs)
+
     def scaled(self, T_net: np.ndarray) -> np.ndarray:
         """A network relative pose with its translation in map units."""
         return se3.make(T_net[:3, :3], T_net[:3, 3] * self.net_scale())
 
     def observe_pair(self, T_net: np.ndarray, T_geo: np.ndarray) -> None:
         """The network's and the geometry's ``T_t-1->t`` of one frame pair."""
-        if self.scale is not None and len(self.scale) < self.scale_frames:
+        if self.scale is not None and (self.running or len(self.scale) < self.scale_frames):
             self.scale.observe(T_net, T_geo)
         if self.scale_measured is not None:
             self.scale_measured.observe(T_net, T_geo)
