@@ -24,7 +24,7 @@ import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal, get_args, get_origin, get_type_hints
+from typing import Annotated, Any, Literal, cast, get_args, get_origin, get_type_hints
 
 import yaml
 
@@ -149,7 +149,7 @@ def _check_type(value: Any, tp: Any, key: str, source: str) -> Any:
             raise InputError(f"{key}: expected a mapping, got {type(value).__name__}", source)
         return dict(value)
     if dataclasses.is_dataclass(tp):
-        if isinstance(value, tp):
+        if isinstance(value, cast(type, tp)):  # tp is an annotation: a dataclass type, not an instance
             validate(value, source, prefix=key + ".")
             return value
         if not isinstance(value, dict):

@@ -5,12 +5,16 @@ A reader (or a crash) never sees a half-written file: either the old file or the
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Iterator
+from typing import IO
 
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 
 def _umask() -> int:

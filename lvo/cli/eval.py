@@ -13,10 +13,14 @@ gives one line ``error: FILE[:LINE]: message`` on stderr and exit status 2.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+from functools import partial
 from pathlib import Path
 
 from ..errors import InputError, cli_entry
+
+logger = logging.getLogger(__name__)
 
 KITTI_ALIGN_CHOICES = ("none", "se3", "sim3", "7dof", "6dof", "scale", "scale_7dof")
 
@@ -106,8 +110,7 @@ def _write(path: Path, writer) -> None:
 
 
 def _read_reference(args):
-    from ..data.trajectory import camera_trajectory, read_euroc_groundtruth, read_sensor_extrinsics, \
-        read_trajectory
+    from ..data.trajectory import camera_trajectory, read_euroc_groundtruth, read_sensor_extrinsics, read_trajectory
 
     if args.fmt != "euroc":
         if args.camera_yaml is not None:
@@ -122,8 +125,17 @@ def _read_reference(args):
 
 def _traj(args) -> int:
     from ..data.trajectory import read_trajectory
-    from ..eval import error_over_distance_figure, evaluate_all, format_table, protocol_name, rpe_label, \
-        save_ape_results, save_figure, top_view_figure, write_json
+    from ..eval import (
+        error_over_distance_figure,
+        evaluate_all,
+        format_table,
+        protocol_name,
+        rpe_label,
+        save_ape_results,
+        save_figure,
+        top_view_figure,
+        write_json,
+    )
 
     if args.fmt in ("tum", "euroc") and not args.max_diff >= 0:
         raise InputError(f"--max-diff must be >= 0, got {args.max_diff}")
@@ -154,7 +166,7 @@ def _traj(args) -> int:
     if args.json is not None:
         _write(args.json, lambda: write_json(args.json, figures))
     for path, fig in plots:
-        _write(path, lambda: save_figure(path, fig))
+        _write(path, partial(save_figure, path, fig))
     if args.save_results is not None:
         _write(args.save_results, lambda: save_ape_results(args.save_results, evaluations))
     return 0

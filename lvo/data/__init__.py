@@ -4,3 +4,7 @@
 bags, image folders and video files as one :class:`lvo.data.source.SequenceSource`; camera
 files are read by :mod:`lvo.data.calibration`.
 """
+
+import logging
+
+logger = logging.getLogger(__name__)

@@ -79,7 +79,7 @@ class CameraCalibration:
     def distorted(self) -> bool:
         return bool(np.any(np.asarray(self.distortion, dtype=np.float64)))
 
-    def with_size(self, width: int, height: int, image: str | Path) -> "CameraCalibration":
+    def with_size(self, width: int, height: int, image: str | Path) -> CameraCalibration:
         """This calibration for images of ``width`` x ``height`` (read from ``image``): fills a
         missing size in and refuses a stated size that differs."""
         if not self.has_size:
@@ -89,7 +89,7 @@ class CameraCalibration:
                              f"{width}x{height}", self.source or None)
         return self
 
-    def check(self) -> "CameraCalibration":
+    def check(self) -> CameraCalibration:
         """Finite, positive focal lengths, principal point inside the image, finite distortion."""
         check_intrinsics(self.intrinsics, self.source or None, self.key)
         d = np.asarray(self.distortion, dtype=np.float64)

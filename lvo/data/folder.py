@@ -145,11 +145,11 @@ class VideoSequence(CameraSource):
                                  "fps in the camera YAML", self.path)
             logger.warning("%s: frame times from the container are not increasing; using %.3f fps", self.path, rate)
             self.times = np.arange(self.n_frames) / rate
-        self._cap = None
+        self._cap: cv2.VideoCapture | None = None
         self._next = 0
         self._gt = None
 
-    def _open(self):
+    def _open(self) -> cv2.VideoCapture:
         cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
             cap.release()

@@ -1,6 +1,7 @@
 """Frames and image reading shared by every dataset reader."""
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -9,6 +10,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.camera import Intrinsics
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass

@@ -31,6 +31,7 @@ import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,15 +46,15 @@ logger = logging.getLogger(__name__)
 _IMG_EXT = (".png", ".jpg", ".jpeg")
 
 
-class CalibEntries(dict):
+class CalibEntries(dict[str, np.ndarray]):
     """{KEY: numbers} read from a calibration file, with ``lines[KEY]``, the 1-based line of each."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.lines: dict[str, int] = {}
 
 
-def read_calib(path: str | Path) -> dict[str, np.ndarray]:
+def read_calib(path: str | Path) -> CalibEntries:
     """Parse a KITTI odometry ``calib.txt``: ``KEY: 12 numbers`` per line -> {KEY: (3, 4)}
     (a :class:`CalibEntries`, which also knows each key's line)."""
     path = Path(path)
@@ -133,7 +134,7 @@ class KittiOdometrySequence:
 
     @classmethod
     def from_dir(cls, folder: str | Path, camera: int | None = None, size: tuple[int, int] | None = None,
-                 load_depth: bool = True, check_readable: bool = True) -> "KittiOdometrySequence":
+                 load_depth: bool = True, check_readable: bool = True) -> KittiOdometrySequence:
         """The sequence in ``folder`` (``.../sequences/NN``; poses from ``../../poses/NN.txt`` where the
         folder sits in a ``sequences/`` folder)."""
         folder = Path(folder)
@@ -229,7 +230,7 @@ class KittiOdometrySequence:
 
 
 # --------------------------------------------------------------------------- KITTI raw
-def read_calib_cam_to_cam(path: str | Path) -> dict[str, np.ndarray]:
+def read_calib_cam_to_cam(path: str | Path) -> CalibEntries:
     """Parse a KITTI raw calibration file (``KEY: numbers``; ``calib_time`` is skipped) -> a
     :class:`CalibEntries` {KEY: flat numbers} that also knows each key's line."""
     path = Path(path)
@@ -327,7 +328,7 @@ def parse_raw_timestamps(path: str | Path) -> np.ndarray:
 
 def _raw_timestamps(path: str | Path) -> tuple[np.ndarray, list[int]]:
     path = Path(path)
-    from datetime import datetime, timezone
+    from datetime import UTC, datetime
 
     stamps, lines = [], []
     for lineno, line in enumerate(path.read_text().splitlines(), 1):
@@ -337,7 +338,7 @@ def _raw_timestamps(path: str | Path) -> tuple[np.ndarray, list[int]]:
         m = re.match(r"(\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2})(?:\.(\d+))?$", s)
         if not m:
             raise InputError("not a KITTI raw timestamp", path, lineno)
-        base = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S").replace(tzinfo=timezone.utc).timestamp()
+        base = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S").replace(tzinfo=UTC).timestamp()
         frac = float("0." + m.group(2)) if m.group(2) else 0.0
         stamps.append(base + frac)
         lines.append(lineno)
@@ -365,7 +366,7 @@ class KittiRawDrive:
     ground_truth_starts_at_identity = True
     has_depth = False
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         self.date_dir = Path(self.date_dir)
         self.dir = self.date_dir / self.drive
         self.image_dir = self.dir / f"image_{self.camera:02d}" / "data"

@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import logging
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -131,7 +132,7 @@ class BagSequence(CameraSource):
 
         self.dir = _bag_path(Path(path))
         self.size = size
-        self._reader = None
+        self._reader: AnyReader | None = None
         try:
             reader = AnyReader([self.dir], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
             reader.open()
@@ -156,7 +157,7 @@ class BagSequence(CameraSource):
         where = f"{self.dir} [{topic}]"
         record, stamps, sizes = [], [], []
         for conn, t, raw in reader.messages(connections=self._conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+            msg: Any = reader.deserialize(raw, conn.msgtype)  # a generated sensor_msgs class
             st = msg.header.stamp
             stamp = int(st.sec) * 1_000_000_000 + int(st.nanosec)
             record.append(int(t))
@@ -209,6 +210,8 @@ class BagSequence(CameraSource):
 
     def _message(self, i: int):
         t = int(self.record_ns[i])
+        if self._reader is None:  # as a closed file does
+            raise ValueError(f"{self.dir}: read from a closed bag")
         same_time = self._reader.messages(connections=self._conns, start=t, stop=t + 1)
         for k, (conn, _, raw) in enumerate(same_time):
             if k == self._dup[i]:

@@ -61,9 +61,11 @@ DEFAULT_MAX_DIFF = 0.02
 class SequenceSource(Protocol):
     """What every reader offers (see the module docstring)."""
 
-    name: str
     dir: Path
     times: np.ndarray
+
+    @property
+    def name(self) -> str: ...  # read-only: KittiRawDrive derives it from the drive
 
     @property
     def ground_truth(self) -> Trajectory | None: ...
@@ -114,8 +116,9 @@ def check_image_sizes(paths, what: str = "image", unreadable: str = "raise") -> 
     for p in paths[1:]:
         try:
             size = image_size(p)
-        except InputError:
+        except InputError as exc:
             if unreadable == "skip":
+                logger.debug("%s: header unreadable (%s), refused when the frame is read", p, exc)
                 continue
             raise
         if size != first:
@@ -199,6 +202,9 @@ class CameraSource:
     undistorted pinhole :attr:`intrinsics`.
     """
 
+    name: str  # set by the subclasses
+    dir: Path
+    times: np.ndarray
     layout = ""
     has_depth = False
     load_depth = False
@@ -472,6 +478,7 @@ def open_input(path: str | Path, *, camera: str | Path | CameraCalibration | Non
     if topic is not None and layout != "rosbag":
         raise InputError("--topic applies to ROS bags only", p)
     calib = _camera(camera)
+    src: SequenceSource
     if layout in ("kitti_odometry", "kitti_raw"):
         if calib is not None:
             raise InputError("KITTI images are rectified and calibrated by their calib files; --camera "

@@ -11,9 +11,12 @@ path, the camera's x), arc length ``s`` from the path start.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 
 def fwd(theta):
@@ -189,6 +192,7 @@ class StreetPath:
         best_l = np.full(len(q), np.inf)
         best_d = np.full(len(q), np.inf)
         for k, pc in enumerate(self.pieces):
+            sel: slice | np.ndarray
             if reach is None:
                 sel = slice(None)
             else:

@@ -12,9 +12,12 @@ exactly), bricks, slabs and panels; nothing finer than about 0.1 m.
 from __future__ import annotations
 
 import functools
+import logging
 
 import cv2
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 _CHUNK = 1024  # cv2.remap wants maps narrower than SHRT_MAX
 
@@ -29,7 +32,7 @@ class Texture:
 
     def __init__(self, image: np.ndarray, texel: float):
         self.texel = float(texel)
-        img = np.ascontiguousarray(image, dtype=np.float32)
+        img: np.ndarray = np.ascontiguousarray(image, dtype=np.float32)
         self.levels = [img]
         while img.shape[0] > 4:
             h, w = img.shape[:2]
@@ -72,6 +75,7 @@ class Texture:
             n_lo, n_hi = present[k], (present[k - 1] if k > 0 else 0)
             if n_lo + n_hi == 0:
                 continue
+            sel: slice | np.ndarray
             if n_lo == len(a):
                 sel = slice(None)
                 wk = 1.0 - w

@@ -19,11 +19,14 @@ Primitives (all arrays, one row per object):
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 
 from .synth_path import StreetPath, fwd, right
+
+logger = logging.getLogger(__name__)
 
 GROUND_Y = 1.65  # camera height above the road; the road is y = +1.65 in the world frame
 
@@ -132,7 +135,7 @@ class StreetWorld:
         self._sph: list[dict] = []
         self._footprints: list[tuple[np.ndarray, float, float, float]] = []  # buildings (c, yaw, ha, hl)
         self._circles: list[tuple[np.ndarray, float]] = []
-        self._fp = None
+        self._fp: tuple[np.ndarray, ...] | None = None  # _footprints as arrays (c, yaw, ha, hl), cached
         for side in (1.0, -1.0):
             self._place_buildings(side)
         for side in (1.0, -1.0):

@@ -239,6 +239,7 @@ class TumRgbdSequence(CameraSource):
         ``max_diff``, the benchmark's association): (frame indices, Trajectory at the frame times)."""
         if self.groundtruth is None:
             raise InputError("no groundtruth.txt", self.dir)
+        assert self.groundtruth.timestamps is not None  # groundtruth.txt lines start with the time
         pairs = associate(self.times, self.groundtruth.timestamps, max_diff)
         idx = [i for i, _ in pairs]
         gt = Trajectory(self.groundtruth.poses[[j for _, j in pairs]], self.times[idx], name="groundtruth")

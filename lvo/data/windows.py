@@ -27,9 +27,11 @@ Items are dicts: ``images`` (n, 3, H, W) float32 RGB in [0, 1], ``K`` (3, 3) flo
 """
 from __future__ import annotations
 
+import logging
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -40,6 +42,11 @@ from ..errors import InputError
 from ..geometry.camera import Intrinsics
 from .frames import read_image, resize_image
 from .kitti import KittiOdometrySequence, KittiRawDrive, available_sequences
+
+if TYPE_CHECKING:
+    from .source import SequenceSource
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -56,7 +63,7 @@ class FrameSource:
     paths: list[Path]
     intrinsics: Intrinsics
     indices: list[int]
-    sequence: KittiOdometrySequence | None = None
+    sequence: SequenceSource | None = None
     through_sequence: bool = False
 
     def __len__(self) -> int:
@@ -65,6 +72,7 @@ class FrameSource:
     def read(self, position: int) -> np.ndarray:
         """Frame ``position`` as stored (or undistorted), uint8 RGB (H, W, 3) or gray (H, W)."""
         if self.through_sequence:
+            assert self.sequence is not None  # through_sequence reads need the sequence
             image = self.sequence[self.indices[position]].image  # float32 = uint8 / 255: exact back
             return np.rint(image * 255.0).astype(np.uint8)
         return read_image(self.paths[position])
@@ -281,13 +289,14 @@ class WindowBatchSampler(Sampler):
         self.start_step = int(start_step)
         self.rank, self.world = int(rank), int(world_size)
         self._perm_epoch = -1
-        self._perm = None
+        self._perm: np.ndarray | None = None
 
     def _key(self, p: int) -> tuple[int, int]:
         e, off = divmod(p, self.N)
         if e != self._perm_epoch:
             self._perm = np.random.default_rng([self.seed, e]).permutation(self.N)
             self._perm_epoch = e
+        assert self._perm is not None  # drawn above for every epoch e >= 0
         aug = int(np.random.SeedSequence([self.seed, p]).generate_state(1)[0])
         return int(self._perm[off]), aug
 

@@ -28,11 +28,15 @@ import functools
 import logging
 import sys
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..data.trajectory import Trajectory
 from ..errors import InputError
+
+if TYPE_CHECKING:  # evo is imported lazily (and quietly) at run time
+    from evo.core.trajectory import PosePath3D
 
 logger = logging.getLogger(__name__)
 
@@ -75,8 +79,8 @@ class EvoPair:
     ``ref_ids`` / ``est_ids`` index the matched poses in the original trajectories (M,);
     ``frames`` (KITTI only, None for TUM) holds the frame index of each pair (M,), increasing."""
 
-    ref: object
-    est: object
+    ref: PosePath3D
+    est: PosePath3D
     ref_ids: np.ndarray
     est_ids: np.ndarray
     frames: np.ndarray | None = None
@@ -141,6 +145,7 @@ def associate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: fl
         raise InputError(
             f"no timestamp pairs with the reference {where(ref, 'reference')} within max-diff {max_diff} s",
             where(est)) from None
+    assert ref.timestamps is not None and est.timestamps is not None  # checked above
     ref_ids = _ids_of(ref.timestamps, r.timestamps)
     est_ids = _ids_of(est.timestamps, e.timestamps)
     return EvoPair(r, e, ref_ids, est_ids)
@@ -190,7 +195,7 @@ def umeyama_fit(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndar
     return R, t, float(s)
 
 
-def align_pair(pair: EvoPair, align: str = "sim3") -> tuple[object, np.ndarray, float]:
+def align_pair(pair: EvoPair, align: str = "sim3") -> tuple[PosePath3D, np.ndarray, float]:
     """Align a deep copy of ``pair.est`` onto ``pair.ref`` with evo's ``align`` (Umeyama on positions).
 
     Returns ``(aligned evo trajectory, S (4, 4) Sim(3) [[sR, t], [0, 1]] applied to the estimate,
@@ -275,7 +280,7 @@ def ate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", align: str = "sim3
     return ate_from_result(ape_result(pair, align), pair.pairs)
 
 
-def ate_errors(pair: EvoPair, align: str = "sim3") -> tuple[np.ndarray, object]:
+def ate_errors(pair: EvoPair, align: str = "sim3") -> tuple[np.ndarray, PosePath3D]:
     """Per-pose translation errors (M,) after alignment, and the aligned evo estimate."""
     est, _, _ = align_pair(pair, align)
     err = np.linalg.norm(est.positions_xyz - pair.ref.positions_xyz, axis=1)
@@ -323,6 +328,7 @@ def rpe_from_pair(pair: EvoPair, aligned_est, delta: int = 1) -> dict:
                                 PosePath3D(poses_se3=aligned_est.poses_se3[a:b])))
             errors.append(np.asarray(m.error))
             stats = m.get_all_statistics()
+        assert stats is not None  # runs is not empty
         if len(runs) > 1:  # pooled over the stretches
             e = np.concatenate(errors)
             stats = {"rmse": np.sqrt(np.mean(e ** 2)), "mean": np.mean(e), "max": np.max(e)}

@@ -16,14 +16,17 @@ numpy (for a trainer's validation); :func:`evaluate_depth_dirs` reads files and 
 """
 from __future__ import annotations
 
+import logging
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import cv2
 import numpy as np
 
 from ..data.frames import read_depth_png
 from ..errors import InputError
+
+logger = logging.getLogger(__name__)
 
 METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)  # rows top/bottom, cols left/right (fractions)

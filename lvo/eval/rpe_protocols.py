@@ -22,6 +22,7 @@ Every function returns the same keys: ``trans_rmse``, ``trans_mean``, ``trans_ma
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 import numpy as np
 
@@ -47,6 +48,7 @@ def _angles(E: np.ndarray) -> np.ndarray:
 
 def _figures(trans: np.ndarray, rot_rad: np.ndarray, protocol: str, delta, unit: str) -> dict:
     stat = _STATISTIC[protocol]
+    out: dict[str, Any]
     if len(trans) == 0:
         out = {k: None for k in ("trans_rmse", "trans_mean", "trans_max", "rot_rmse_deg", "rot_mean_deg",
                                  "rot_max_deg", "trans", "rot_deg")}
@@ -101,6 +103,7 @@ def rpe_tum(ref: Trajectory, est: Trajectory, scale: float = 1.0, delta: float =
             raise InputError(f"the TUM RPE (--rpe tum) needs timestamps, the {role} has none", where(traj, role))
     if not (delta > 0):
         raise InputError(f"--delta must be > 0 seconds for --rpe tum, got {delta}")
+    assert ref.timestamps is not None and est.timestamps is not None  # checked above
     go, eo = np.argsort(ref.timestamps, kind="stable"), np.argsort(est.timestamps, kind="stable")
     g_t, G = ref.timestamps[go], ref.poses[go]
     e_t, P = est.timestamps[eo], est.poses[eo]

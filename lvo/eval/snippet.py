@@ -13,13 +13,16 @@ errors, in metres.  A prediction with no motion at all (sum(pred . pred) = 0) ge
 """
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+import logging
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
 from ..data.trajectory import Trajectory
 from ..geometry import se3
 from .ate import associate
+
+logger = logging.getLogger(__name__)
 
 SNIPPET_LENGTH = 5
 

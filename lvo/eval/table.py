@@ -26,6 +26,7 @@ import io
 import json
 import logging
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -80,7 +81,7 @@ class TableRow:
 
 def parse_run_args(items: list[str | Path]) -> list[tuple[str | None, Path]]:
     """``RUN_DIR`` or ``LABEL=RUN_DIR`` -> [(label or None, Path)]."""
-    out = []
+    out: list[tuple[str | None, Path]] = []
     for item in items:
         text = str(item)
         label, sep, path = text.partition("=")
@@ -209,8 +210,8 @@ def render_table_csv(rows: list[TableRow]) -> str:
     return buf.getvalue()
 
 
-def write_run_table(out_dir: str | Path, run_dirs: list[str | Path | tuple[str | None, str | Path]],
-                    references: dict[str, Trajectory | str | Path] | None = None,
+def write_run_table(out_dir: str | Path, run_dirs: Sequence[str | Path | tuple[str | None, str | Path]],
+                    references: Mapping[str, Trajectory | str | Path] | None = None,
                     align: str = "sim3") -> dict[str, Path]:
     """Gather ``run_dirs`` (paths, or (label, path) pairs to name the preset) and write
     ``table.md``, ``table.csv`` and ``<seq>_runs_top_view.png`` into ``out_dir``.

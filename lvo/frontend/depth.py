@@ -7,10 +7,13 @@ Non-finite or non-positive depth is "no depth"; a map that is not 2-D is wholly 
 """
 from __future__ import annotations
 
-from typing import Callable
+import logging
+from collections.abc import Callable
 
 import cv2
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 DepthFn = Callable[[np.ndarray], np.ndarray]
 

@@ -10,6 +10,7 @@ network's: :func:`prepare_frame` resizes the gray image and scales the intrinsic
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import cv2
@@ -18,6 +19,8 @@ from scipy.spatial import cKDTree
 
 from ..config import Annotated, Check, at_least, doc, positive
 from ..geometry.camera import Intrinsics
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -42,7 +45,8 @@ class FrontendConfig:
             (the cap bounds the work of the tracker's wide first pass at 3x the radius).
     """
 
-    size: Annotated[tuple[int, int] | None, at_least(16, "(height, width) of the front end; null: each frame's own")] = None
+    size: Annotated[tuple[int, int] | None,
+                    at_least(16, "(height, width) of the front end; null: each frame's own")] = None
     n_features: Annotated[int, at_least(50, "target keypoints per frame, spread over the grid")] = 1000
     grid: Annotated[tuple[int, int], at_least(1, "(rows, cols) of detection buckets")] = (4, 8)
     fast_threshold: Annotated[int, at_least(1, "FAST threshold")] = 20
@@ -85,10 +89,10 @@ class Features:
         return len(self.uv)
 
     @classmethod
-    def empty(cls) -> "Features":
+    def empty(cls) -> Features:
         return cls(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0, int), np.zeros(0, np.float32))
 
-    def subset(self, idx) -> "Features":
+    def subset(self, idx) -> Features:
         return Features(self.uv[idx], self.descriptors[idx], self.octave[idx], self.response[idx])
 
 
@@ -123,7 +127,7 @@ def _to_gray_u8(frame) -> np.ndarray:
     return gray
 
 
-def prepare_frame(frame, config: FrontendConfig, detector: "OrbDetector") -> FrontFrame:
+def prepare_frame(frame, config: FrontendConfig, detector: OrbDetector) -> FrontFrame:
     """Resize a :class:`lvo.data.frames.Frame` (anything with ``index``, ``image``, ``gray``,
     ``intrinsics``) to the front-end resolution and detect its features."""
     gray = _to_gray_u8(frame)
@@ -143,15 +147,15 @@ def prepare_frame(frame, config: FrontendConfig, detector: "OrbDetector") -> Fro
 
 
 class OrbDetector:
-    """Grid-bucketed ORB detection (cv2.ORB_create) so keypoints spread over the image."""
+    """Grid-bucketed ORB detection (cv2.ORB.create) so keypoints spread over the image."""
 
     def __init__(self, config: FrontendConfig = FrontendConfig()):
         self.config = config
         c = config
         edge = max(3, int(c.patch_size))
-        self._orb_hi = cv2.ORB_create(nfeatures=4 * c.n_features, scaleFactor=c.scale_factor, nlevels=c.n_levels,
+        self._orb_hi = cv2.ORB.create(nfeatures=4 * c.n_features, scaleFactor=c.scale_factor, nlevels=c.n_levels,
                                       edgeThreshold=edge, patchSize=edge, fastThreshold=c.fast_threshold)
-        self._orb_lo = cv2.ORB_create(nfeatures=4 * c.n_features, scaleFactor=c.scale_factor, nlevels=c.n_levels,
+        self._orb_lo = cv2.ORB.create(nfeatures=4 * c.n_features, scaleFactor=c.scale_factor, nlevels=c.n_levels,
                                       edgeThreshold=edge, patchSize=edge, fastThreshold=c.min_fast_threshold)
 
     def detect(self, gray: np.ndarray) -> Features:
@@ -184,12 +188,12 @@ class OrbDetector:
         chosen = [kps[i] for i in order[rank < per_cell]]
         if not chosen:
             return Features.empty()
-        chosen, desc = self._orb_hi.compute(gray, chosen)
-        if desc is None or len(chosen) == 0:
+        described, desc = self._orb_hi.compute(gray, chosen)
+        if desc is None or len(described) == 0:
             return Features.empty()
-        uv = np.array([k.pt for k in chosen], dtype=np.float64)
-        octave = np.array([k.octave for k in chosen], dtype=int)
-        resp = np.array([k.response for k in chosen], dtype=np.float32)
+        uv = np.array([k.pt for k in described], dtype=np.float64)
+        octave = np.array([k.octave for k in described], dtype=int)
+        resp = np.array([k.response for k in described], dtype=np.float32)
         return Features(uv, np.ascontiguousarray(desc, dtype=np.uint8), octave, resp)
 
 
@@ -198,7 +202,7 @@ def _keypoint_arrays(kps, rows: int, cols: int, h: int, w: int):
     if not kps:
         z = np.zeros(0, np.int64)
         return np.zeros((0, 2)), z, np.zeros(0), z
-    uv = cv2.KeyPoint_convert(kps).astype(np.float64).reshape(-1, 2)
+    uv = np.asarray(cv2.KeyPoint.convert(kps), dtype=np.float64).reshape(-1, 2)
     resp = np.fromiter((k.response for k in kps), np.float64, len(kps))
     octave = np.fromiter((k.octave for k in kps), np.int64, len(kps))
     r = np.minimum(rows - 1, (uv[:, 1] * rows / h).astype(np.int64))
@@ -231,21 +235,21 @@ def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8
         return np.zeros((0, 2), np.int64)
     bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
     knn = bf.knnMatch(desc_a, desc_b, k=2)
-    pairs = []
+    found: list[tuple[int, int]] = []
     for m in knn:
         if len(m) < 2:
             continue
         best, second = m
         if best.distance <= max_hamming and best.distance < ratio * second.distance:
-            pairs.append((best.queryIdx, best.trainIdx))
-    if not pairs:
+            found.append((best.queryIdx, best.trainIdx))
+    if not found:
         return np.zeros((0, 2), np.int64)
-    pairs = np.array(pairs, np.int64)
+    pairs = np.array(found, np.int64)
     if cross_check:
         back = bf.match(desc_b, desc_a)
         best_a_of_b = np.full(len(desc_b), -1, np.int64)
-        for m in back:
-            best_a_of_b[m.queryIdx] = m.trainIdx
+        for mb in back:
+            best_a_of_b[mb.queryIdx] = mb.trainIdx
         pairs = pairs[best_a_of_b[pairs[:, 1]] == pairs[:, 0]]
     else:
         # still one-to-one: a keypoint of b keeps only its closest a

@@ -7,12 +7,22 @@ Pixels ``uv`` are (column, row); ``K`` is 3x3 at the pixels' resolution.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 
 from ..geometry import se3
+
+logger = logging.getLogger(__name__)
+
+
+def _cv_reason(exc: Exception) -> str:
+    """The last line of an OpenCV error (the failed assertion), for a debug line."""
+    lines = str(exc).strip().splitlines()
+    return lines[-1] if lines else type(exc).__name__
 
 
 def _rt_to_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -56,8 +66,8 @@ def ransac_order(n: int, rng: np.random.Generator | None) -> np.ndarray | None:
     return None if rng is None else rng.permutation(n)
 
 
-def essential_ransac(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, threshold_px: float = 1.5,
-                     prob: float = 0.999, rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+def essential_ransac(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, threshold_px: float = 1.5, prob: float = 0.999,
+                     rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, np.ndarray]:
     """Essential matrix with RANSAC (cv2.findEssentialMat); ``rng``: see :func:`ransac_order`.
 
     Returns:
@@ -75,7 +85,8 @@ def essential_ransac(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, threshol
     try:  # degenerate input (e.g. identical images: zero motion) can make OpenCV's solver assert
         E, mask = cv2.findEssentialMat(uv_a.astype(np.float64), uv_b.astype(np.float64), K,
                                        method=cv2.RANSAC, prob=prob, threshold=float(threshold_px))
-    except cv2.error:
+    except cv2.error as exc:
+        logger.debug("essential_ransac: OpenCV refused %d matches: %s", n, _cv_reason(exc))
         return None, np.zeros(n, bool)
     if E is None or mask is None:
         return None, np.zeros(n, bool)
@@ -94,7 +105,8 @@ def recover_pose(E: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarra
     try:
         _, R, t, _ = cv2.recoverPose(E, uv_a.astype(np.float64), uv_b.astype(np.float64), K,
                                      mask=mask.astype(np.uint8).reshape(-1, 1).copy())
-    except cv2.error:
+    except cv2.error as exc:
+        logger.debug("recover_pose: OpenCV failed: %s", _cv_reason(exc))
         return None
     T_b_a = _rt_to_T(R, t)
     if not finite_pose(T_b_a):
@@ -146,10 +158,13 @@ def refine_relative_pose(T_a_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, 
         T[:3, 3] = t / np.linalg.norm(t)
         return T
 
-    fun = lambda x: sampson_errors(pose(x), uv_a, uv_b, K)
+    def fun(x):
+        return sampson_errors(pose(x), uv_a, uv_b, K)
+
     try:
         sol = least_squares(fun, np.zeros(5), loss="huber", f_scale=loss_scale_px, max_nfev=100)
-    except (ValueError, np.linalg.LinAlgError):
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        logger.debug("refine_relative_pose: least squares failed (%s), the pose is kept", exc)
         return T0
     T = pose(sol.x)
     if not finite_pose(T) or sol.cost > 0.5 * np.sum(_huber(fun(np.zeros(5)), loss_scale_px)):
@@ -271,7 +286,7 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
     if not (np.all(np.isfinite(obj)) and np.all(np.isfinite(img))):
         return none
     # AP3P hypotheses (half the time of EPnP's here); the LM refinements below polish the pose
-    kw = dict(iterationsCount=int(iterations), reprojectionError=float(threshold_px), confidence=0.999,
+    kw: dict[str, Any] = dict(iterationsCount=int(iterations), reprojectionError=float(threshold_px), confidence=0.999,
               flags=cv2.SOLVEPNP_AP3P)
     order = ransac_order(n, rng)
     o_obj, o_img = (obj, img) if order is None else (obj[order], img[order])
@@ -281,15 +296,16 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
             ok, rvec, tvec, inl = cv2.solvePnPRansac(o_obj, o_img, K, None, rvec0, tvec0, True, **kw)
         else:
             ok, rvec, tvec, inl = cv2.solvePnPRansac(o_obj, o_img, K, None, **kw)
-    except cv2.error:
+    except cv2.error as exc:
+        logger.debug("pnp_ransac: OpenCV failed on %d matches: %s", n, _cv_reason(exc))
         return none
     if not ok or inl is None or len(inl) < min_inliers:
         return none
     inl = inl.ravel() if order is None else np.sort(order[inl.ravel()])
     try:
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-    except cv2.error:
-        pass
+    except cv2.error as exc:
+        logger.debug("pnp_ransac: LM refinement failed, the RANSAC pose is kept: %s", _cv_reason(exc))
     T_w_c = _pose_from_opencv(rvec, tvec)
     if not finite_pose(T_w_c):
         return none
@@ -305,8 +321,8 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
                 m2 = reprojection_errors(points_w, uv, T2, K) < threshold_px
                 if m2.sum() >= mask.sum():
                     T_w_c, mask = T2, m2
-        except cv2.error:
-            pass
+        except cv2.error as exc:
+            logger.debug("pnp_ransac: second LM refinement failed, the first is kept: %s", _cv_reason(exc))
     return T_w_c, mask
 
 
@@ -336,7 +352,8 @@ def pnp_refine(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, T_w_guess: n
             return none
         try:
             rvec, tvec = cv2.solvePnPRefineLM(obj[mask], img[mask], K, None, *_opencv_rt(T_w_c))
-        except cv2.error:
+        except cv2.error as exc:
+            logger.debug("pnp_refine: LM failed at gate %s: %s", gate, _cv_reason(exc))
             return none
         T_w_c = _pose_from_opencv(rvec, tvec)
         if not finite_pose(T_w_c):

@@ -37,6 +37,7 @@ The map's world frame is the reference camera.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,11 +47,22 @@ from ..errors import InputError
 from ..geometry.camera import Intrinsics, backproject_points
 from .depth import DepthFn, call_depth, sample_depth
 from .features import FrontendConfig, FrontFrame, OrbDetector, guided_match, match_descriptors, prepare_frame
-from .geometry import (essential_ransac, finite_pose, pnp_ransac, project_world, recover_pose, refine_relative_pose,
-                       sampson_errors, triangulate)
+from .geometry import (
+    essential_ransac,
+    finite_pose,
+    pnp_ransac,
+    project_world,
+    recover_pose,
+    refine_relative_pose,
+    sampson_errors,
+    triangulate,
+)
+
+logger = logging.getLogger(__name__)
 
 MODES = ("orb_only", "depth_aided")
 LOW_PARALLAX_DEG = 0.36  # ORB-SLAM's cos(parallax) < 0.99998
+_DEFAULT_FRONTEND = FrontendConfig()  # frozen: one shared default
 
 
 @dataclass(frozen=True)
@@ -178,7 +190,7 @@ class Initializer:
     """
 
     def __init__(self, mode: str = "depth_aided", depth_fn: DepthFn | None = None,
-                 config: InitConfig = InitConfig(), frontend: FrontendConfig = FrontendConfig(),
+                 config: InitConfig = InitConfig(), frontend: FrontendConfig = _DEFAULT_FRONTEND,
                  detector: OrbDetector | None = None):
         if mode not in MODES:
             raise InputError(f"initializer mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -347,11 +359,11 @@ class Initializer:
         # putative 3-D-2-D matches: the verified 2-D matches plus looser descriptor matches
         loose = match_descriptors(ref.features.descriptors[vidx], cur.features.descriptors, fc.guided_ratio,
                                   fc.guided_max_hamming, fc.cross_check)
-        cand = [loose]
+        cands = [loose]
         if len(pairs_2d):
             p2 = pairs_2d[pos[pairs_2d[:, 0]] >= 0]
-            cand.append(np.stack([pos[p2[:, 0]], p2[:, 1]], 1))
-        cand = np.unique(np.concatenate(cand), axis=0)
+            cands.append(np.stack([pos[p2[:, 0]], p2[:, 1]], 1))
+        cand = np.unique(np.concatenate(cands), axis=0)
         T, inl = pnp_ransac(pts[cand[:, 0]], cur.features.uv[cand[:, 1]], K, c.pnp_threshold_px, c.pnp_iterations,
                             rng=self.rng)
         if T is None:

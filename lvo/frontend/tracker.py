@@ -32,6 +32,7 @@ says when the pipeline should re-initialize (through the same :class:`Initialize
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -41,10 +42,22 @@ from ..config import Annotated, at_least, doc, fraction, positive
 from ..geometry import se3
 from ..geometry.camera import Intrinsics, backproject_points
 from .depth import DepthFn, call_depth, sample_depth
-from .features import (FrontendConfig, FrontFrame, OrbDetector, _unique_by_distance, guided_match, hamming,
-                       match_descriptors, prepare_frame)
+from .features import (
+    FrontendConfig,
+    FrontFrame,
+    OrbDetector,
+    _unique_by_distance,
+    guided_match,
+    hamming,
+    match_descriptors,
+    prepare_frame,
+)
 from .geometry import finite_pose, pnp_ransac, pnp_refine, project_world, triangulate
 from .initializer import InitResult
+
+logger = logging.getLogger(__name__)
+
+_DEFAULT_FRONTEND = FrontendConfig()  # frozen: one shared default
 
 
 @dataclass(frozen=True)
@@ -99,7 +112,7 @@ class NewLandmarks:
     prev_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     @classmethod
-    def empty(cls) -> "NewLandmarks":
+    def empty(cls) -> NewLandmarks:
         return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, "<U12"))
 
     def __len__(self) -> int:
@@ -193,7 +206,7 @@ class Tracker:
     """
 
     def __init__(self, depth_fn: DepthFn | None = None, config: TrackerConfig = TrackerConfig(),
-                 frontend: FrontendConfig = FrontendConfig(), detector: OrbDetector | None = None):
+                 frontend: FrontendConfig = _DEFAULT_FRONTEND, detector: OrbDetector | None = None):
         if config.new_landmarks not in ("auto", "depth", "triangulate", "both"):
             raise ValueError(f"new_landmarks must be auto, depth, triangulate or both, got {config.new_landmarks!r}")
         self.depth_fn = depth_fn
@@ -218,8 +231,8 @@ class Tracker:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_init(cls, init: InitResult, depth_fn: DepthFn | None = None, config: TrackerConfig = TrackerConfig(),
-                  frontend: FrontendConfig = FrontendConfig(), T_w_ref: np.ndarray | None = None,
-                  detector: OrbDetector | None = None) -> "Tracker":
+                  frontend: FrontendConfig = _DEFAULT_FRONTEND, T_w_ref: np.ndarray | None = None,
+                  detector: OrbDetector | None = None) -> Tracker:
         """A tracker whose map is ``init``'s landmarks (world = ``T_w_ref`` @ reference camera)."""
         tr = cls(depth_fn, config, frontend, detector)
         tr.reinitialize(init, T_w_ref)
@@ -439,6 +452,7 @@ class Tracker:
         free_cur = np.nonzero(assoc < 0)[0]
         if len(free_kf) < 2 or len(free_cur) < 2:
             return NewLandmarks.empty()
+        assert kf is not None  # free keyframe features imply a keyframe (set together)
         T_kf_c = se3.invert(self._T_w_kf) @ T_w_c
         if np.linalg.norm(T_kf_c[:3, 3]) < 1e-9:
             return NewLandmarks.empty()

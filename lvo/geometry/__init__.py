@@ -11,3 +11,7 @@ Conventions (pinned by tests against gtsam):
 * Twist layout for exp/log: ``[v, w]`` (translation part first).  gtsam's tangent is
   ``[w, v]``: convert only with :func:`lvo.geometry.se3.twist_to_gtsam` / ``twist_from_gtsam``.
 """
+
+import logging
+
+logger = logging.getLogger(__name__)

@@ -7,9 +7,12 @@ scales all four by 2^-s).
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -22,7 +25,7 @@ class Intrinsics:
     height: int
 
     @classmethod
-    def from_matrix(cls, K: np.ndarray, width: int, height: int) -> "Intrinsics":
+    def from_matrix(cls, K: np.ndarray, width: int, height: int) -> Intrinsics:
         K = np.asarray(K, dtype=np.float64)
         return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
 
@@ -34,28 +37,28 @@ class Intrinsics:
     def K_inv(self) -> np.ndarray:
         return np.linalg.inv(self.K)
 
-    def scaled(self, sx: float, sy: float | None = None) -> "Intrinsics":
+    def scaled(self, sx: float, sy: float | None = None) -> Intrinsics:
         """Intrinsics after resizing the image by factors (sx, sy)."""
         sy = sx if sy is None else sy
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy,
                           int(round(self.width * sx)), int(round(self.height * sy)))
 
-    def resized(self, width: int, height: int) -> "Intrinsics":
+    def resized(self, width: int, height: int) -> Intrinsics:
         """Intrinsics for the image resized to ``width`` x ``height``."""
         out = self.scaled(width / self.width, height / self.height)
         return replace(out, width=int(width), height=int(height))
 
-    def pyramid(self, level: int) -> "Intrinsics":
+    def pyramid(self, level: int) -> Intrinsics:
         """Intrinsics at pyramid level ``level`` (resolution divided by 2^level)."""
         f = 2.0 ** (-level)
         return Intrinsics(self.fx * f, self.fy * f, self.cx * f, self.cy * f,
                           max(1, self.width >> level), max(1, self.height >> level))
 
-    def cropped(self, x0: float, y0: float, width: int, height: int) -> "Intrinsics":
+    def cropped(self, x0: float, y0: float, width: int, height: int) -> Intrinsics:
         """Intrinsics of the crop whose top-left pixel is (x0, y0) of this image."""
         return Intrinsics(self.fx, self.fy, self.cx - x0, self.cy - y0, int(width), int(height))
 
-    def flipped(self) -> "Intrinsics":
+    def flipped(self) -> Intrinsics:
         """Intrinsics of the horizontally mirrored image."""
         return replace(self, cx=(self.width - 1) - self.cx)
 
@@ -188,6 +191,7 @@ class Undistorter:
             return img
         import cv2
 
+        assert self.map1 is not None  # set in __init__ whenever the distortion is not identity
         return cv2.remap(img, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def depth(self, depth: np.ndarray) -> np.ndarray:

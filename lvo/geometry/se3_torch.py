@@ -4,7 +4,12 @@ Shapes: poses ``(..., 4, 4)``, pose vectors ``(..., 6)`` = ``[tx ty tz rx ry rz]
 """
 from __future__ import annotations
 
+import logging
+from typing import cast
+
 import torch
+
+logger = logging.getLogger(__name__)
 
 
 def skew(w: torch.Tensor) -> torch.Tensor:
@@ -131,8 +136,12 @@ def window_poses_from(adjacent: torch.Tensor, target: int) -> torch.Tensor:
     eye = torch.eye(4, dtype=adjacent.dtype, device=adjacent.device).expand(B, 4, 4)
     poses: list[torch.Tensor | None] = [None] * n
     poses[target] = eye
+    pose = eye
     for k in range(target + 1, n):
-        poses[k] = poses[k - 1] @ adjacent[:, k - 1]
+        pose = pose @ adjacent[:, k - 1]
+        poses[k] = pose
+    pose = eye
     for k in range(target - 1, -1, -1):
-        poses[k] = poses[k + 1] @ invert(adjacent[:, k])
-    return torch.stack(poses, 1)
+        pose = pose @ invert(adjacent[:, k])
+        poses[k] = pose
+    return torch.stack(cast(list[torch.Tensor], poses), 1)  # every index from 0 to n-1 is filled above

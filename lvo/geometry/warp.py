@@ -10,10 +10,14 @@ source camera or outside the source image.
 """
 from __future__ import annotations
 
+import logging
+
 import torch
 import torch.nn.functional as F
 
 from . import se3_torch
+
+logger = logging.getLogger(__name__)
 
 _MIN_DEPTH = 1e-3
 

@@ -16,6 +16,8 @@ This room knows poses and factors (numpy, gtsam), never torch.
 Conventions: ``T_w_i`` camera -> world; ``T_i->j = T_w_i^-1 T_w_j`` (the measurement of
 ``BetweenFactorPose3(X(i), X(j))``); sigma 6-vectors are gtsam's ``[rot]*3 + [trans]*3``.
 """
+import logging
+
 from lvo.graph.factors import depth_prior_error, depth_prior_factor, depth_sigma
 from lvo.graph.noise import ROBUST_KERNELS, between_sigmas, make_robust
 from lvo.graph.scale import ScaleTracker, scale_ratio, scale_translation
@@ -28,6 +30,8 @@ from lvo.graph.window import (
     window_graph,
     window_pairs,
 )
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "GraphConfig", "KeyframeGraph", "SegmentedGraph", "clean_pose", "to_calibration",

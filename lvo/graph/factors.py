@@ -16,12 +16,15 @@ asks for them: an unfilled Jacobian in a Python ``CustomFactor`` crashes the opt
 """
 from __future__ import annotations
 
+import logging
 from functools import partial
 
-import numpy as np
 import gtsam
+import numpy as np
 
 from lvo.graph.noise import make_robust
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["depth_sigma", "depth_prior_error", "depth_prior_factor"]
 

@@ -7,10 +7,14 @@ units of "sigmas of the whole vector" (a 6-D inlier has a whitened norm around s
 """
 from __future__ import annotations
 
+import logging
 import math
+from collections.abc import Callable
 
-import numpy as np
 import gtsam
+import numpy as np
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "ROBUST_KERNELS",
@@ -64,5 +68,7 @@ def make_robust(base: gtsam.noiseModel.Base, kernel: str | None = "cauchy", k: f
     if not (math.isfinite(k) and k > 0):
         raise ValueError(f"robust kernel parameter must be finite and > 0, got {k}")
     est = gtsam.noiseModel.mEstimator
-    m = {"cauchy": est.Cauchy, "huber": est.Huber, "tukey": est.Tukey, "gemanmcclure": est.GemanMcClure}[name]
-    return gtsam.noiseModel.Robust.Create(m.Create(k), base)
+    create: dict[str, Callable[[float], gtsam.noiseModel.mEstimator.Base]] = {
+        "cauchy": est.Cauchy.Create, "huber": est.Huber.Create, "tukey": est.Tukey.Create,
+        "gemanmcclure": est.GemanMcClure.Create}
+    return gtsam.noiseModel.Robust.Create(create[name](k), base)

@@ -18,9 +18,12 @@ and are skipped; outliers are removed with a median-absolute-deviation test.
 """
 from __future__ import annotations
 
+import logging
 from collections import deque
 
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["scale_ratio", "scale_translation", "ScaleTracker"]
 
@@ -74,7 +77,8 @@ class ScaleTracker:
     """
 
     def __init__(self, window: int = 20, min_pairs: int = 3, min_norm: float = 1e-3, default: float = 1.0):
-        self.window, self.min_pairs, self.min_norm, self.default = int(window), int(min_pairs), float(min_norm), float(default)
+        self.window, self.min_pairs = int(window), int(min_pairs)
+        self.min_norm, self.default = float(min_norm), float(default)
         self._net: deque = deque(maxlen=self.window)
         self._geo: deque = deque(maxlen=self.window)
 

@@ -47,7 +47,7 @@ import math
 import re
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, cast
 
 import gtsam
 import numpy as np
@@ -207,6 +207,7 @@ class ProjectionRecord(_Record):
 
     def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
         noise = make_robust(gtsam.noiseModel.Isotropic.Sigma(2, self.sigma), self.kernel, self.kernel_param)
+        assert graph.calibration is not None  # add_projection refuses without one; it is never unset
         return gtsam.GenericProjectionFactorCal3_S2(self.uv, noise, self.keys[0], self.keys[1], graph.calibration)
 
 
@@ -253,7 +254,7 @@ class KeyframeGraph:
         self.config = config
         self.calibration = None if calibration is None else to_calibration(calibration)
         self._isam = self._new_isam()
-        self._initial: dict[int, object] = {}        # gtsam key -> Pose3 / (3,) point
+        self._initial: dict[int, Pose3 | np.ndarray] = {}  # gtsam key -> Pose3 / (3,) point
         self._committed: set[int] = set()            # keys inside iSAM2
         self._nodes: dict[int, int] = {}             # node id -> key (insertion order)
         self._landmarks: dict[int, int] = {}         # landmark id -> key
@@ -479,7 +480,7 @@ class KeyframeGraph:
             return None
         # cheirality: rejected only when the point is behind the camera both for the caller's initial
         # guesses and for the current estimates (either may be stale or unconverged)
-        if (self._initial[kx].transformTo(self._initial[kl])[2] <= 1e-6
+        if (self._initial_pose(kx).transformTo(self._initial_point(kl))[2] <= 1e-6
                 and self._current_pose(kx).transformTo(self._current_point(kl))[2] <= 1e-6):
             self._reject("behind_camera")
             return None
@@ -521,19 +522,25 @@ class KeyframeGraph:
         return self._add(PointPriorRecord, (kl,), point=p, sigma=float(sigma))
 
     # ------------------------------------------------------------------ determinacy
+    def _initial_pose(self, key: int) -> Pose3:
+        return cast(Pose3, self._initial[key])  # pose keys (X) always hold a Pose3
+
+    def _initial_point(self, key: int) -> np.ndarray:
+        return cast(np.ndarray, self._initial[key])  # landmark keys (L) always hold a (3,) array
+
     def _current_pose(self, key: int) -> Pose3:
         if key in self._committed:
             P = self._isam.calculateEstimatePose3(key)
             if np.all(np.isfinite(P.matrix())):
                 return P
-        return self._initial[key]
+        return self._initial_pose(key)
 
     def _current_point(self, key: int) -> np.ndarray:
         if key in self._committed:
             p = self._isam.calculateEstimatePoint3(key)
             if np.all(np.isfinite(p)):
                 return p
-        return self._initial[key]
+        return self._initial_point(key)
 
     def _determined(self, v: int, recs: list[_Record], det) -> bool:
         """Whether variable ``v`` is determined by its pending factors ``recs`` and the variables ``det``."""
@@ -661,6 +668,7 @@ class KeyframeGraph:
                 break
             except Exception as again:  # the kept factors are ill-posed themselves: drop the variable named
                 self.errors.append(f"{type(again).__name__} while rebuilding: {again}")
+                logger.debug("graph: rebuild failed (%s: %s)", type(again).__name__, str(again).strip()[:200])
                 key = _named_key(str(again))
                 if key is None or key not in committed:
                     key = None
@@ -697,6 +705,7 @@ class KeyframeGraph:
             return self._isam.calculateEstimate()
         except RuntimeError as exc:
             self.errors.append(f"calculateEstimate: {str(exc).strip().splitlines()[0]}")
+            logger.debug("graph: full estimate failed, reading variables one by one: %s", self.errors[-1])
         out = gtsam.Values()
         for k in self._committed:
             x0 = self._initial[k]
@@ -707,7 +716,8 @@ class KeyframeGraph:
                 else:
                     out.insertPoint3(k, self._isam.calculateEstimatePoint3(k))
             except RuntimeError:
-                if pose:
+                logger.debug("graph: variable %s unreadable, its initial guess is kept", gtsam.DefaultKeyFormatter(k))
+                if isinstance(x0, Pose3):  # == pose
                     out.insert(k, x0)
                 else:
                     out.insertPoint3(k, np.asarray(x0, dtype=np.float64))
@@ -748,13 +758,13 @@ class KeyframeGraph:
 
     # ------------------------------------------------------------------ results
     def _initial_poses(self) -> np.ndarray:
-        return np.array([self._initial[self._nodes[i]].matrix() for i in sorted(self._nodes)]).reshape(-1, 4, 4)
+        return np.array([self._initial_pose(self._nodes[i]).matrix() for i in sorted(self._nodes)]).reshape(-1, 4, 4)
 
     def _poses_from(self, values: gtsam.Values) -> np.ndarray:
         out = []
         for i in sorted(self._nodes):
             k = self._nodes[i]
-            out.append(values.atPose3(k).matrix() if values.exists(k) else self._initial[k].matrix())
+            out.append(values.atPose3(k).matrix() if values.exists(k) else self._initial_pose(k).matrix())
         return np.array(out).reshape(-1, 4, 4)
 
     def node_ids(self) -> list[int]:
@@ -777,7 +787,8 @@ class KeyframeGraph:
                 continue
             try:
                 p = np.asarray(self._isam.calculateEstimatePoint3(k), dtype=np.float64)
-            except RuntimeError:
+            except RuntimeError as exc:
+                logger.debug("graph: landmark %d unreadable, left out: %s", lid, str(exc).strip()[:200])
                 continue
             if np.all(np.isfinite(p)):
                 ids.append(int(lid))
@@ -789,7 +800,7 @@ class KeyframeGraph:
         k = self._nodes[int(node_id)]
         if k in self._committed:
             return self._isam.calculateEstimatePose3(k).matrix()
-        return self._initial[k].matrix()
+        return self._initial_pose(k).matrix()
 
     def poses(self) -> np.ndarray:
         """Current iSAM2 estimate of all nodes, (N, 4, 4) in id order (full calculateEstimate, O(N))."""
@@ -806,8 +817,8 @@ class KeyframeGraph:
         vals = self._batch if source == "batch" and self._batch is not None else (
             self._safe_estimate() if self._committed else gtsam.Values())
         ids = np.array(self.landmark_ids(), dtype=np.int64)
-        pts = [vals.atPoint3(self._landmarks[i]) if vals.exists(self._landmarks[i]) else self._initial[self._landmarks[i]]
-               for i in ids]
+        pts = [vals.atPoint3(self._landmarks[i]) if vals.exists(self._landmarks[i])
+               else self._initial[self._landmarks[i]] for i in ids]
         return ids, np.array(pts, dtype=np.float64).reshape(-1, 3)
 
     @property

@@ -17,12 +17,16 @@ functions, ``(B, n-1, 4, 4)``.  Poses are float64 numpy arrays; nothing here imp
 """
 from __future__ import annotations
 
-import numpy as np
+import logging
+
 import gtsam
+import numpy as np
 from gtsam import Pose3
 from gtsam.symbol_shorthand import X
 
 from lvo.geometry import se3
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "as_pose3",
