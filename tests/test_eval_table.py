@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,6 +15,7 @@ from lvo.errors import InputError
 from lvo.eval import write_run_table
 from lvo.geometry import se3
 from lvo.outputs import write_outputs
+from lvo.pipeline.types import RunResult
 
 PNG = b"\x89PNG\r\n\x1a\n"
 FRAMES = {"09": 260, "10": 160}
@@ -42,9 +42,8 @@ def _run_folder(root: Path, name: str, seed: int, mode: str, compare: dict | Non
     for seq in FRAMES:
         gt = _ground_truth(seq)
         stats = {"mode": mode, "frames": len(gt), "frames_lost": seed % 4, "fps": 20.0 + seed, "seconds": 1.0}
-        results.append(SimpleNamespace(sequence=seq, raw=_noisy(gt, 100 + seed, 0.05, f"{seq}_raw"),
-                                       optimized=_noisy(gt, seed, 0.02, f"{seq}_optimized"),
-                                       ground_truth=gt, stats=stats))
+        results.append(RunResult(sequence=seq, raw=_noisy(gt, 100 + seed, 0.05, f"{seq}_raw"),
+                                 optimized=_noisy(gt, seed, 0.02, f"{seq}_optimized"), ground_truth=gt, stats=stats))
     out = root / name
     write_outputs(out, results, compare or {})
     return out
