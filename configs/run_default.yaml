@@ -48,6 +48,7 @@ tracker:  # tracking and keyframes (lvo.frontend.TrackerConfig)
   reproj_threshold_px: 2.0           # largest reprojection error of a new landmark, px
   epipolar_threshold_px: 2.0         # epipolar gate of new-landmark matches, px
   depth_scale_min_samples: 10        # samples before the map-to-depth scale is used
+  metric_depth: false                # the depth is the map's unit (sensor depth): depth-seeded landmarks are not rescaled
   depth_edge_tolerance: 0.1          # depth sampling edge tolerance (null: off)
   max_landmarks: 2000                # landmarks kept in the tracker's map
   cull_after_frames: 30              # frames before an unproductive landmark is culled

@@ -46,8 +46,11 @@ def evaluate_run(res, estimates: dict[str, Trajectory]) -> tuple[dict, dict]:
         fmt, kw = "kitti", {"kitti_align": "sim3"}
     evs = rep.evaluate_all(gt, estimates, fmt=fmt, align="sim3", **kw)
     figures = {name: ev.figures for name, ev in evs.items()}
+    metric = res.stats.get("camera_height_m") is not None or res.stats.get("depth_source") == "sensor"
     for name, est in estimates.items():
         figures[name]["ate_se3"] = ate(gt, est, fmt=fmt, align="se3", max_diff=res.max_diff)
+        if metric:  # a metric trajectory: the Sim(3) alignment's scale should be 1
+            figures[name]["ate_se3"]["scale_error_percent"] = 100.0 * (1.0 / figures[name]["ate"]["scale"] - 1.0)
     return figures, evs
 
 

@@ -210,3 +210,45 @@ def test_protocols_hold_for_the_real_types(seq):
     assert isinstance(NetworkPredictor.from_checkpoint(None), Predictor)
     assert isinstance(OraclePredictor(seq), Predictor)
     assert isinstance(seq, Sequence)
+
+
+def test_ground_plane_height_from_exact_depth(seq):
+    """The synthetic camera rides 1.65 m above the road: the plane fitted to its exact depth says so."""
+    from lvo.geometry.ground import camera_height
+
+    heights = []
+    for i in (0, 20, 40):
+        f = seq[i]
+        plane = camera_height(f.depth, f.intrinsics.K)
+        assert plane is not None and plane.normal[1] > 0.9 and plane.inliers > 0.5
+        heights.append(plane.height)
+    assert np.median(heights) == pytest.approx(1.65, rel=0.02)
+    assert camera_height(np.full((128, 416), 10.0), seq[0].intrinsics.K) is None   # a wall, no ground
+
+
+@pytest.mark.slow
+def test_camera_height_makes_a_half_scale_map_metric(seq):
+    """Depth at half the metric scale puts the map in half-metres; --camera-height brings it back."""
+    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
+    res = run_sequence(seq, pred, RunConfig(), max_frames=N, progress=False, camera_height=1.65)
+    assert res.stats["metric_keyframes"] >= 3 and res.stats["metric_scale"] == pytest.approx(2.0, rel=0.1)
+    gt_len = res.ground_truth.path_lengths()[-1]
+    assert res.optimized.path_lengths()[-1] == pytest.approx(gt_len, rel=0.05)
+    assert ate(res.ground_truth, res.optimized, align="se3")["rmse"] < 0.02 * gt_len
+
+
+@pytest.mark.slow
+def test_sensor_depth_gives_a_metric_rgbd_run(synth_root):
+    """--depth-source sensor with the synthetic world's exact depth and no network: an RGB-D run whose
+    motion is metric without any alignment scale (from the first initialization on: the frames before
+    it are not estimated yet)."""
+    from lvo.geometry import se3
+
+    seq = KittiOdometrySequence(synth_root, "09", load_depth=True)
+    res = run_sequence(seq, None, RunConfig(), max_frames=N, progress=False, depth_source="sensor")
+    assert res.stats["mode"] == "rgbd" and res.stats["frames_lost"] == 0
+    k0 = res.stats["init_frames"][0]   # the frames the first initialization consumed come first
+    est, gt = res.optimized.poses, res.ground_truth.poses
+    ratio = [np.linalg.norm(se3.relative(est[a], est[a + 1])[:3, 3]) / np.linalg.norm(se3.relative(gt[a], gt[a + 1])[:3, 3])
+             for a in range(k0, N - 1)]
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.02) and np.percentile(ratio, 90) < 1.06

@@ -21,11 +21,13 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=400)
     ap.add_argument("--sequences", default="09,10")
     ap.add_argument("--root", help="use sequences already rendered here")
+    ap.add_argument("--camera-height", type=float, default=1.65,
+                    help="also a metric run with the ground-plane scale (0: none)")
     args = ap.parse_args(argv)
 
     from lvo import pipeline
     from lvo.data.synthetic import parse_sequences, sequence_name, write_synthetic_dataset
-    from lvo.eval import report
+    from lvo.eval import ate, report
 
     cfg = pipeline.load_run_config()
     predictor = pipeline.load_predictor(args.checkpoint)
@@ -52,6 +54,17 @@ def main(argv=None) -> int:
             out[name]["mode"] = full.stats["mode"]
             out[name]["keyframes"] = full.stats["keyframes"]
             out[name]["frames_lost"] = {"lvo": full.stats["frames_lost"], "geometry_only": geo.stats["frames_lost"]}
+            if args.camera_height:
+                # metric scale from the ground plane (the synthetic camera rides 1.65 m above the road)
+                met = pipeline.run_sequence(seq, predictor, cfg, progress=False, camera_height=args.camera_height)
+                a_sim = ate(met.ground_truth, met.optimized, align="sim3")
+                a_se3 = ate(met.ground_truth, met.optimized, align="se3")
+                out[name]["metric"] = {"camera_height_m": args.camera_height,
+                                       "scale_error_percent": 100.0 * (1.0 / a_sim["scale"] - 1.0),
+                                       "ate_se3": a_se3["rmse"], "ate_sim3": a_sim["rmse"],
+                                       "metric_scale": met.stats["metric_scale"],
+                                       "metric_keyframes": met.stats["metric_keyframes"],
+                                       "keyframes": met.stats["keyframes"]}
     json.dump(out, sys.stdout, indent=2)
     print()
     return 0

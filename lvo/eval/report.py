@@ -139,6 +139,7 @@ _ROWS = (
     ("ATE pairs", "ate", "pairs", 0),
     ("ATE alignment scale", "ate", "scale", 6),
     ("ATE SE(3) rmse [m]", "ate_se3", "rmse", 4),
+    ("metric scale error [%]", "ate_se3", "scale_error_percent", 2),
     ("snippet ATE mean [m]", "snippet_ate", "mean", 4),
     ("snippet ATE std [m]", "snippet_ate", "std", 4),
     ("snippets", "snippet_ate", "count", 0),

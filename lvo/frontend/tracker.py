@@ -20,7 +20,8 @@ Scale: the map's unit is fixed at initialization (the depth function's unit for 
 initializer, the unit initial baseline for ORB-only).  Depth-seeded landmarks added later are
 rescaled into the map's unit by the median ratio of tracked-landmark depth to predicted depth at
 the same pixels (at least ``depth_scale_min_samples`` of them), so an up-to-scale depth network
-whose scale wanders from frame to frame cannot change the map's scale.
+whose scale wanders from frame to frame cannot change the map's scale; with ``metric_depth``
+(sensor depth) the depth is the map's unit and is taken as it is.
 
 Memory: landmarks not matched for ``cull_after_frames`` frames, or found in fewer than
 ``cull_min_found_ratio`` of the frames they were predicted visible in (after 5 such frames), are
@@ -82,6 +83,8 @@ class TrackerConfig:
     reproj_threshold_px: Annotated[float, positive("largest reprojection error of a new landmark, px")] = 2.0
     epipolar_threshold_px: Annotated[float, positive("epipolar gate of new-landmark matches, px")] = 2.0
     depth_scale_min_samples: Annotated[int, at_least(1, "samples before the map-to-depth scale is used")] = 10
+    metric_depth: Annotated[bool, doc("the depth is the map's unit (sensor depth): depth-seeded landmarks are "
+                                      "not rescaled")] = False
     depth_edge_tolerance: Annotated[float | None, at_least(0, "depth sampling edge tolerance (null: off)")] = 0.1
     max_landmarks: Annotated[int, at_least(1, "landmarks kept in the tracker's map")] = 2000
     cull_after_frames: Annotated[int, at_least(1, "frames before an unproductive landmark is culled")] = 30
@@ -504,7 +507,7 @@ class Tracker:
         sel = valid[inl_feat] & (z_map > 0)
         if sel.sum() < c.depth_scale_min_samples:
             return NewLandmarks.empty()
-        s = float(np.median(z_map[sel] / z[inl_feat][sel]))
+        s = 1.0 if c.metric_depth else float(np.median(z_map[sel] / z[inl_feat][sel]))
         if not np.isfinite(s) or s <= 0:
             return NewLandmarks.empty()
         free = np.nonzero((assoc < 0) & valid)[0]

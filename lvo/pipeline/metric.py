@@ -5,9 +5,12 @@ At every keyframe the ground plane is fitted to the depth of its image
 the camera's height ``h_d`` in the depth's unit; the median ratio ``r = z_map / z_depth`` of the
 landmarks the keyframe observes brings it into the map's unit (about 1 where depth priors hold the
 map to the network's unit; any value in geometry-first mode).  ``s_k = H / (h_d r)`` is that
-keyframe's metres per map unit.  The per-keyframe scales are smoothed by a running median and
-interpolated over the frames; :meth:`MetricScale.apply` multiplies each relative motion of a
-trajectory by the scale at its frame, so a map whose unit drifts comes out in metres throughout.
+keyframe's metres per map unit.  :meth:`MetricScale.apply` scales a trajectory by the median over
+the keyframes.  A scale that follows the keyframes (a running median, interpolated over the frames)
+was tried and dropped: the per-keyframe estimates scatter by about +-12 % (10th-90th percentile)
+on synthetic 09/10, more than the map's unit drifts over 400 frames with depth priors, and following
+them bent the trajectory (Sim(3) ATE 1.45 -> 3.0 m on 09 with a 51-keyframe window; see
+docs/experiments.md).
 """
 
 from __future__ import annotations
@@ -30,9 +33,8 @@ __all__ = ["MetricScale"]
 class MetricScale:
     """Per-keyframe metric scale of the map from the ground plane; ``height``: the mounting height (m)."""
 
-    def __init__(self, height: float, smooth: int = 9):
+    def __init__(self, height: float):
         self.height = float(height)
-        self.smooth = int(smooth)
         self.frames: list[int] = []
         self.map_scales: list[float] = []     # metres per map unit, per keyframe
         self.depth_scales: list[float] = []   # metres per depth unit, per keyframe
@@ -61,23 +63,19 @@ class MetricScale:
     def __len__(self) -> int:
         return len(self.frames)
 
-    def per_frame(self, n: int, which: str = "map") -> np.ndarray | None:
-        """The smoothed scale at frames 0..n-1 (held before the first and after the last keyframe)."""
-        if not self.frames:
-            return None
-        s = np.asarray(self.map_scales if which == "map" else self.depth_scales)
-        h = self.smooth // 2
-        smoothed = np.array([np.median(s[max(0, k - h):k + h + 1]) for k in range(len(s))])
-        return np.interp(np.arange(n), np.asarray(self.frames, float), smoothed)
+    def scale(self, which: str = "map") -> float | None:
+        """Metres per map unit (``"map"``) or per depth unit (``"depth"``): the median over the keyframes."""
+        s = self.map_scales if which == "map" else self.depth_scales
+        return float(np.median(s)) if s else None
 
     def apply(self, poses: np.ndarray, which: str = "map") -> np.ndarray:
-        """``poses`` (n, 4, 4) with every relative motion's translation times the scale at its frame."""
-        s = self.per_frame(len(poses), which)
+        """``poses`` (n, 4, 4) with their translations in metres (unchanged when no keyframe gave a scale)."""
+        s = self.scale(which)
         if s is None:
             return poses
-        rel = se3.relative(poses[:-1], poses[1:])
-        rel[:, :3, 3] *= s[1:, None]
-        return se3.chain(rel, start=poses[0])
+        out = np.array(poses, dtype=np.float64, copy=True)
+        out[:, :3, 3] *= s
+        return out
 
     def stats(self) -> dict:
         ms = np.asarray(self.map_scales)

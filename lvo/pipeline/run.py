@@ -118,6 +118,8 @@ class Pipeline:
         if not depth_on:   # without depth seeding, triangulation is the only source of landmarks
             tracker_cfg = dataclasses.replace(
                 tracker_cfg, triangulate_min_parallax_deg=float(cfg.tracking.parallax_without_depth_deg))
+        if mode is Mode.RGBD:   # the sensor's depth is metric: it sets the map's unit, it is not rescaled to it
+            tracker_cfg = dataclasses.replace(tracker_cfg, metric_depth=True)
         self.depth_fn: DepthCache | SensorDepth | None = None
         if mode is Mode.RGBD:
             self.depth_fn = SensorDepth()
