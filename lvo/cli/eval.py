@@ -5,7 +5,7 @@
                   [--rpe evo|kitti|tum] [--delta D] [--max-diff 0.01]
                   [--json OUT] [--plot OUT.png] [--save-results DIR]
     lvo-eval table RUN_DIR [RUN_DIR ...] --out DIR [--ref SEQ=FILE ...]
-    lvo-eval depth --pred DIR --gt DIR [--max-depth 80] [--json OUT]
+    lvo-eval depth --pred DIR --gt DIR [--protocol kitti|tum] [--max-depth M] [--json OUT]
 
 Everything is computed before anything is written; outputs are written atomically.  Bad input
 gives one line ``error: FILE[:LINE]: message`` on stderr and exit status 2.
@@ -82,9 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "matched by file stem.")
     d.add_argument("--pred", required=True, type=Path, help="directory of predicted depth maps")
     d.add_argument("--gt", required=True, type=Path, help="directory of ground-truth depth PNGs")
-    d.add_argument("--max-depth", type=float, default=80.0, help="depth cap in metres (default 80)")
+    d.add_argument("--protocol", choices=("kitti", "tum"), default="kitti",
+                   help="kitti: GT PNG in metres x 256, cap 80 m, Garg crop; tum: Kinect PNG in metres x 5000, "
+                        "cap 10 m, whole image (both with per-image median scaling)")
+    d.add_argument("--max-depth", type=float, help="depth cap in metres (default: the protocol's)")
     d.add_argument("--min-depth", type=float, default=1e-3, help="smallest valid depth in metres (default 1e-3)")
-    d.add_argument("--no-crop", action="store_true", help="evaluate the whole image, not the Garg crop")
+    d.add_argument("--no-crop", action="store_true", help="evaluate the whole image, not the Garg crop (kitti)")
     d.add_argument("--no-median-scaling", action="store_true", help="no per-image median scaling")
     d.add_argument("--json", type=Path, help="write the metrics as JSON")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -190,10 +193,15 @@ def _table(args) -> int:
 
 def _depth(args) -> int:
     from ..eval import METRIC_KEYS, evaluate_depth_dirs, write_json
+    from ..eval.depth import DEPTH_PROTOCOLS
 
-    res = evaluate_depth_dirs(args.pred, args.gt, args.min_depth, args.max_depth, crop=not args.no_crop,
-                              median_scaling=not args.no_median_scaling, progress=not args.no_progress)
-    res.update({"max_depth": args.max_depth, "min_depth": args.min_depth, "crop": not args.no_crop,
+    per_metre, cap, crop = DEPTH_PROTOCOLS[args.protocol]
+    max_depth = cap if args.max_depth is None else args.max_depth
+    crop = crop and not args.no_crop
+    res = evaluate_depth_dirs(args.pred, args.gt, args.min_depth, max_depth, crop=crop,
+                              median_scaling=not args.no_median_scaling, progress=not args.no_progress,
+                              gt_per_metre=per_metre)
+    res.update({"protocol": args.protocol, "max_depth": max_depth, "min_depth": args.min_depth, "crop": crop,
                 "median_scaling": not args.no_median_scaling})
     print("  ".join(f"{k:>8}" for k in METRIC_KEYS) + "  images")
     print("  ".join(f"{res[k]:8.4f}" for k in METRIC_KEYS) + f"  {res['count']:6d}")

@@ -183,18 +183,26 @@ def match_depth_files(pred_dir: str | Path, gt_dir: str | Path) -> list[tuple[Pa
     return [(preds[s], gts[s]) for s in sorted(gts)]
 
 
+#: ground-truth depth PNG conventions: units per metre, depth cap (m), Garg crop
+DEPTH_PROTOCOLS = {"kitti": (256.0, 80.0, True), "tum": (5000.0, 10.0, False)}
+
+
 def evaluate_depth_dirs(pred_dir: str | Path, gt_dir: str | Path, min_depth: float = MIN_DEPTH,
                         max_depth: float = MAX_DEPTH, crop: bool = True, median_scaling: bool = True,
-                        progress: bool = True) -> dict:
-    """Eigen-protocol metrics over a directory of predictions against a directory of GT PNGs."""
+                        progress: bool = True, gt_per_metre: float = 256.0) -> dict:
+    """Eigen-protocol metrics over a directory of predictions against a directory of GT PNGs.
+
+    ``gt_per_metre``: the ground truth's PNG units per metre (KITTI 256; TUM RGB-D's Kinect 5000)."""
     from tqdm import tqdm
 
     if not (max_depth > min_depth):
         raise InputError(f"--max-depth must exceed {min_depth}, got {max_depth}")
     pairs = match_depth_files(pred_dir, gt_dir)
     rows = []
+    if not (np.isfinite(gt_per_metre) and gt_per_metre > 0):
+        raise InputError(f"the ground truth's units per metre must be positive, got {gt_per_metre}")
     for pred_path, gt_path in tqdm(pairs, desc="depth", unit="img", disable=not progress, leave=False):
-        gt = read_depth_png(gt_path)
+        gt = read_depth_png(gt_path) * np.float32(256.0 / gt_per_metre)
         pred = read_prediction(pred_path)
         try:
             rows.append(image_depth_errors(gt, pred, min_depth, max_depth, crop, median_scaling))
