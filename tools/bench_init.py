@@ -16,7 +16,9 @@ Synthetic scenes (lvo.data.synthetic, rendered at --height x --width, which is a
 end's resolution): depth function = ground-truth depth by default (optionally scaled by
 ``--depth-scale`` and corrupted with multiplicative log-normal ``--depth-noise``), or the depth
 network with ``--checkpoint``.  kitti_mini (real KITTI frames, native 1226x370) has no
-ground-truth depth: depth-aided runs only with ``--checkpoint``.
+ground-truth depth: depth-aided runs only with ``--checkpoint``.  tum_mini (real TUM RGB-D
+freiburg1/rpy, 640x480): depth-aided with the Kinect's depth (``depth_aided_sensor``) and, with
+``--checkpoint``, the network's (``depth_aided_network``).
 """
 from __future__ import annotations
 
@@ -145,9 +147,40 @@ def kitti_scene(args, init_cfg, depth_fn_net) -> dict:
     return out
 
 
+def tum_scene(args, init_cfg, depth_fn_net) -> dict:
+    """The real TUM RGB-D sample (freiburg1/rpy, 640x480, undistorted): ORB-only against depth-aided with the
+    Kinect's depth and, with ``--checkpoint``, the network's."""
+    from lvo.data.source import open_input
+
+    root = Path(args.tum_mini)
+    if not root.is_dir():
+        return {"orb_only": None, "depth_aided": None, "note": f"tum_mini not found at {root}"}
+    seq = open_input(root, depth=True)
+    n = min(len(seq), (args.starts - 1) * args.start_step * 2 + args.budget)
+    frames = [seq[i] for i in range(n)]
+    starts = list(range(0, n - args.budget + 1, max(1, args.start_step * 2)))[:args.starts]
+    fe = FrontendConfig(size=None, n_features=args.features)
+    sensor = LookupDepth()
+    for f in frames:
+        sensor.add(f.image, f.depth)
+    out = summarize("orb_only", run_starts(frames.__getitem__, n, starts, args.budget, "orb_only", None, init_cfg, fe),
+                    args.budget)
+    sens = summarize("depth_aided", run_starts(frames.__getitem__, n, starts, args.budget, "depth_aided", sensor,
+                                               init_cfg, fe), args.budget)
+    out.update({"depth_aided_sensor" + k[len("depth_aided"):]: v for k, v in sens.items()})
+    if depth_fn_net is not None:
+        net = summarize("depth_aided", run_starts(frames.__getitem__, n, starts, args.budget, "depth_aided",
+                                                  depth_fn_net, init_cfg, fe), args.budget)
+        out.update({"depth_aided_network" + k[len("depth_aided"):]: v for k, v in net.items()})
+    out["starts"] = starts
+    out["resolution"] = [seq.intrinsics.height, seq.intrinsics.width]
+    return out
+
+
 def bench(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kitti-mini", default=str(REPO.parent / "shared" / "data" / "kitti_mini"))
+    ap.add_argument("--tum-mini", default=str(REPO.parent / "shared" / "data" / "tum_mini" / "rgbd_dataset_freiburg1_rpy"))
     ap.add_argument("--checkpoint", default=None, help="depth network checkpoint (default: ground-truth depth)")
     ap.add_argument("--height", type=int, default=256)
     ap.add_argument("--width", type=int, default=832)
@@ -161,14 +194,15 @@ def bench(argv=None) -> dict:
                     help="ORB features per frame (the README's table; lvo-run's front end uses 1000)")
     ap.add_argument("--depth-scale", type=float, default=1.0)
     ap.add_argument("--depth-noise", type=float, default=0.0)
-    ap.add_argument("--scenes", default="normal,weak_texture,strong_lighting,kitti_mini")
+    ap.add_argument("--scenes", default="normal,weak_texture,strong_lighting,kitti_mini,tum_mini")
     args = ap.parse_args(argv)
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():
         raise InputError("checkpoint not found", args.checkpoint)
     scenes = [s for s in args.scenes.split(",") if s]
     for s in scenes:
-        if s not in SCENES and s != "kitti_mini":
-            raise InputError(f"unknown scene {s!r} (normal, weak_texture, strong_lighting, kitti_mini)", "--scenes")
+        if s not in SCENES and s not in ("kitti_mini", "tum_mini"):
+            raise InputError(f"unknown scene {s!r} (normal, weak_texture, strong_lighting, kitti_mini, tum_mini)",
+                             "--scenes")
     if min(args.height, args.width, args.starts, args.budget, args.M, args.features) <= 0:
         raise InputError("sizes, --starts, --budget, --M and --features must be positive", "arguments")
     init_cfg = InitConfig(min_matches=args.M)
@@ -182,6 +216,8 @@ def bench(argv=None) -> dict:
                 out[s] = synthetic_scene(*SCENES[s], args, init_cfg, fe_cfg, depth_net, pbar)
     if "kitti_mini" in scenes:
         out["kitti_mini"] = kitti_scene(args, init_cfg, depth_net)
+    if "tum_mini" in scenes:
+        out["tum_mini"] = tum_scene(args, init_cfg, depth_net)
     out["settings"] = {"M": args.M, "synthetic_resolution": [args.height, args.width], "budget": args.budget,
                        "seq_index": args.seq_index, "depth_scale": args.depth_scale, "depth_noise": args.depth_noise,
                        "frames_used": "frames pushed from the start frame to the successful one, both included; "
