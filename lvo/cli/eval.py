@@ -19,6 +19,7 @@ from functools import partial
 from pathlib import Path
 
 from ..errors import InputError, cli_entry
+from .common import add_verbose, setup_logging
 
 logger = logging.getLogger(__name__)
 
@@ -28,6 +29,7 @@ KITTI_ALIGN_CHOICES = ("none", "se3", "sim3", "7dof", "6dof", "scale", "scale_7d
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lvo-eval", description="Evaluate trajectories (evo ATE, snippet ATE, "
                                 "KITTI t_err/r_err, RPE) and depth maps (Eigen protocol).")
+    add_verbose(p)
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("traj", help="trajectories against a reference",
@@ -213,6 +215,7 @@ def _depth(args) -> int:
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
     if args.command == "traj":
         return _traj(args)
     if args.command == "table":
