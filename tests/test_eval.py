@@ -30,7 +30,7 @@ def kitti00():
 
 @pytest.fixture(scope="module")
 def fr2desk():
-    return read_tum(DATA / "fr2_desk_groundtruth.txt"), read_tum(DATA / "fr2_desk_ORB.txt")
+    return read_tum(DATA / "fr2_desk_groundtruth.txt", duplicates="first"), read_tum(DATA / "fr2_desk_ORB.txt")
 
 
 @pytest.fixture(scope="module")

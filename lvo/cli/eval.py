@@ -120,7 +120,7 @@ def _read_reference(args):
     if args.fmt != "euroc":
         if args.camera_yaml is not None:
             raise InputError("--camera-yaml goes with --format euroc", args.camera_yaml)
-        return read_trajectory(args.ref, args.fmt)
+        return read_trajectory(args.ref, args.fmt, reference=True)
     if args.camera_yaml is None:
         raise InputError("--format euroc needs --camera-yaml (the camera's sensor.yaml with T_BS): EuRoC ground "
                          "truth is the body (IMU) frame", args.ref)

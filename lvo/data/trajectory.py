@@ -137,6 +137,7 @@ def read_kitti(path: str | Path, timestamps: np.ndarray | None = None) -> Trajec
         raise InputError("no poses in file", path)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :4] = np.array(rows).reshape(-1, 3, 4)
+    check_rotations(poses[:, :3, :3], path, [n for n, _ in _data_lines(path)])
     frame_ids = np.array(ids, dtype=np.int64) if ids else None
     if timestamps is not None:
         timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
@@ -149,15 +150,51 @@ def read_kitti(path: str | Path, timestamps: np.ndarray | None = None) -> Trajec
     return Trajectory(poses, timestamps, name=path.name, frame_ids=frame_ids)
 
 
-def read_tum(path: str | Path) -> Trajectory:
-    """Read a TUM trajectory (``timestamp tx ty tz qx qy qz qw`` per line)."""
+#: largest |R^T R - I| (Frobenius) of a rotation read from a file (files carry 6-9 digits)
+ROTATION_TOL = 1e-3
+
+
+def check_rotations(R: np.ndarray, path: Path, lines: list[int]) -> None:
+    """Refuse rotations that are not rotations: not orthonormal within :data:`ROTATION_TOL`, or a reflection."""
+    R = np.asarray(R, dtype=np.float64)
+    err = np.linalg.norm(np.swapaxes(R, 1, 2) @ R - np.eye(3), axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.flatnonzero(~(err <= ROTATION_TOL) | ~(det > 0))
+    if len(bad):
+        k = int(bad[0])
+        why = (f"determinant {det[k]:.4f} (a reflection, not a rotation)" if det[k] <= 0 else
+               f"|R^T R - I| = {err[k]:.2e} (not orthonormal within {ROTATION_TOL:g})")
+        raise InputError(f"rotation is not a rotation: {why}", path, lines[k] if k < len(lines) else None)
+
+
+def read_tum(path: str | Path, duplicates: str = "refuse") -> Trajectory:
+    """Read a TUM trajectory (``timestamp tx ty tz qx qy qz qw`` per line).
+
+    Timestamps must not decrease: a file out of time order would pair the wrong poses in the
+    relative metrics, so it is refused, naming both lines.  A repeated timestamp is refused too
+    (``duplicates="refuse"``: an estimate would count the frame twice), or, for a reference
+    (``"first"``), the later line is dropped with a warning: motion-capture files of the benchmark
+    itself repeat a millisecond stamp now and then (fr2/desk once)."""
+    if duplicates not in ("refuse", "first"):
+        raise ValueError(f"duplicates must be refuse or first, got {duplicates!r}")
     path = Path(path)
     rows = []
+    last = None  # (stamp, line)
     for n, s in _data_lines(path):
         vals = _numbers(path, n, s, (8,), "TUM trajectory")
         q = vals[4:8]
         if not np.isclose(np.linalg.norm(q), 1.0, atol=1e-3):
             raise InputError(f"quaternion is not unit length (norm {np.linalg.norm(q):.4f})", path, n)
+        if last is not None and vals[0] < last[0]:
+            raise InputError(f"timestamp out of order: {float(vals[0])!r} after {float(last[0])!r} on line {last[1]} "
+                             "(TUM files must be sorted by time)", path, n)
+        if last is not None and vals[0] == last[0]:
+            if duplicates == "refuse":
+                raise InputError(f"duplicate timestamp {float(vals[0])!r} (also on line {last[1]})", path, n)
+            logger.warning("%s:%d: duplicate timestamp %r (also on line %d): this line is left out", path, n,
+                           float(vals[0]), last[1])
+            continue
+        last = (vals[0], n)
         rows.append(vals)
     if not rows:
         raise InputError("no poses in file", path)
@@ -286,13 +323,15 @@ def camera_trajectory(body: Trajectory, T_BS: np.ndarray, name: str | None = Non
 FORMATS = ("kitti", "tum", "euroc")
 
 
-def read_trajectory(path: str | Path, fmt: str, timestamps: np.ndarray | None = None) -> Trajectory:
+def read_trajectory(path: str | Path, fmt: str, timestamps: np.ndarray | None = None,
+                    reference: bool = False) -> Trajectory:
     """Read a trajectory file: ``kitti`` (with or without a frame index), ``tum`` or ``euroc``
-    (EuRoC ground truth, body frame: see :func:`read_euroc_groundtruth`)."""
+    (EuRoC ground truth, body frame: see :func:`read_euroc_groundtruth`).  ``reference``: a ground
+    truth, whose repeated TUM timestamps are dropped (:func:`read_tum`) rather than refused."""
     if fmt == "kitti":
         return read_kitti(path, timestamps)
     if fmt == "tum":
-        return read_tum(path)
+        return read_tum(path, duplicates="first" if reference else "refuse")
     if fmt == "euroc":
         return read_euroc_groundtruth(path)
     raise InputError(f"unknown trajectory format {fmt!r} (kitti, tum or euroc)", path)

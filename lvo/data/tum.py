@@ -189,7 +189,7 @@ class TumRgbdSequence(CameraSource):
         gt_path = self.dir / "groundtruth.txt"
         self.groundtruth: Trajectory | None = None
         if gt_path.is_file():
-            self.groundtruth = read_tum(gt_path)
+            self.groundtruth = read_tum(gt_path, duplicates="first")
             check_increasing(self.groundtruth.timestamps, gt_path, _data_lines(gt_path), "ground-truth timestamps")
             self.groundtruth.name = "groundtruth"
         self.ground_truth_raw = self.groundtruth

@@ -190,7 +190,7 @@ def umeyama_fit(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndar
     except GeometryException as exc:
         if "Degenerate" not in str(exc):
             raise
-        logger.warning("collinear positions: least-squares alignment without evo's rank check")
+        logger.info("collinear positions: least-squares alignment without evo's rank check")
         return collinear_alignment(x, y, with_scale)
     return R, t, float(s)
 
@@ -215,6 +215,7 @@ def align_pair(pair: EvoPair, align: str = "sim3") -> tuple[PosePath3D, np.ndarr
     if pair.pairs < 2:
         raise InputError(f"cannot align the estimate ({align}): {pair.pairs} matched pose(s), need 2", name)
     only_scale = correct_scale and not do_align
+    check_reference_moves(pair, align)
     if correct_scale and np.allclose(pair.est.positions_xyz, pair.est.positions_xyz[0], atol=1e-12, rtol=0):
         raise InputError(f"cannot align the estimate ({align}): its positions do not change", name)
     try:
@@ -222,7 +223,7 @@ def align_pair(pair: EvoPair, align: str = "sim3") -> tuple[PosePath3D, np.ndarr
     except GeometryException as exc:
         if "Degenerate" not in str(exc):
             raise InputError(f"cannot align the estimate ({align}): {exc}", name) from None
-        logger.warning("%s: collinear positions, least-squares alignment without evo's rank check", name)
+        logger.info("%s: collinear positions, least-squares alignment without evo's rank check", name)
         r, t, s = collinear_alignment(pair.est.positions_xyz.T, pair.ref.positions_xyz.T, correct_scale)
         if correct_scale:
             est.scale(s)
@@ -231,6 +232,19 @@ def align_pair(pair: EvoPair, align: str = "sim3") -> tuple[PosePath3D, np.ndarr
     if only_scale:
         r, t = np.eye(3), np.zeros(3)
     return est, lie.sim3(r, t, s), float(s)
+
+
+def check_reference_moves(pair: EvoPair, align: str) -> None:
+    """Refuse to align to a reference that does not move: every estimate, shrunk onto its one point
+    (Sim(3)) or moved onto it (SE(3)), would score an ATE of nothing but its own spread, or zero."""
+    do_align, correct_scale = _align_flags(align)
+    if not (do_align or correct_scale) or pair.pairs < 2:
+        return
+    ref = pair.ref.positions_xyz
+    if np.allclose(ref, ref[0], atol=1e-9, rtol=0):
+        raise InputError(f"the reference does not move over the {pair.pairs} matched poses: an ATE after {align} "
+                         "alignment would mean nothing (use --align none to measure the estimate's motion)",
+                         pair.ref.name or "reference")
 
 
 def ape_result(pair: EvoPair, align: str = "sim3"):
@@ -247,6 +261,7 @@ def ape_result(pair: EvoPair, align: str = "sim3"):
         ref.name = f"reference:{ref.name}"
     if (do_align or correct_scale) and pair.pairs < 2:
         align_pair(pair, align)  # raises the InputError
+    check_reference_moves(pair, align)
     try:
         return ape(ref, est, PoseRelation.translation_part, align=do_align, correct_scale=correct_scale)
     except GeometryException as exc:
