@@ -1,5 +1,6 @@
 """lvo: gtsam factor-graph visual odometry with self-supervised learned depth and pose priors."""
-from importlib.metadata import PackageNotFoundError, version as _version
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 
 try:
     __version__ = _version("lvo")

@@ -8,6 +8,9 @@ import tempfile
 from pathlib import Path
 
 from ..errors import InputError, cli_entry
+
+#: exit status of a run that finished but whose result means nothing (see the README)
+EXIT_NOT_A_RESULT = 3
 from .common import add_verbose, setup_logging
 
 
@@ -124,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
         summary = _run(Path(args.root), args.sequence, args, config, out, outputs, pipeline)
     print(summary)
     print(f"outputs in {out}")
-    return 0
+    for seq, why in getattr(args, "not_results", []):
+        print(f"warning: {seq}: {why}: not a result (exit status {EXIT_NOT_A_RESULT})", file=sys.stderr)
+    return EXIT_NOT_A_RESULT if getattr(args, "not_results", []) else 0
 
 
 def _open_input(path: str, args):
@@ -144,16 +149,36 @@ def _run(root, sequences, args, config, out, outputs, pipeline) -> str:
     return _run_sequences(seqs, args, config, out, outputs, pipeline)
 
 
+def _check_before_running(seqs, args, predictor, compare, outputs) -> None:
+    """Everything about the inputs that can be checked before the first frame runs."""
+    import numpy as np
+
+    from ..data.trajectory import Trajectory
+
+    for seq in seqs:
+        n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
+        need = predictor.n_frames if predictor is not None else 2
+        if n < need:
+            what = f"the pose network's window needs {need}" if predictor is not None else "a run needs 2"
+            raise InputError(f"{n} frames to run, but {what}", seq.dir if args.max_frames is None else "--max-frames")
+        like = Trajectory(np.tile(np.eye(4), (n, 1, 1)), np.asarray(seq.times[:n], dtype=np.float64))
+        for path in compare.get(seq.name, []):
+            outputs.read_comparison(path, like)   # one pose per frame run (or frame-indexed within them)
+
+
 def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
     import dataclasses
 
     compare = _compare_map(args.compare, [s.name for s in seqs])
     predictor = None if args.geometry_only else pipeline.load_predictor(args.checkpoint)
+    _check_before_running(seqs, args, predictor, compare, outputs)
 
     def run_all(cfg):
-        return [pipeline.run_sequence(seq, predictor, cfg, max_frames=args.max_frames, progress=not args.no_progress,
-                                      depth_source=args.depth_source, camera_height=args.camera_height)
-                for seq in seqs]
+        results = [pipeline.run_sequence(seq, predictor, cfg, max_frames=args.max_frames,
+                                         progress=not args.no_progress, depth_source=args.depth_source,
+                                         camera_height=args.camera_height) for seq in seqs]
+        args.not_results = [(r.sequence, r.stats["verdict_reason"]) for r in results if r.stats["verdict"] != "ok"]
+        return results
 
     if args.runs == 1:
         return outputs.write_outputs(out, run_all(config), compare)

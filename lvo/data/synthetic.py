@@ -40,8 +40,19 @@ from ..geometry.camera import Intrinsics
 from .frames import Frame, check_size, encode_depth_png
 from .synth_path import StreetPath
 from .synth_texture import Texture, make_textures
-from .synth_world import (CENTRE_LINE, CURB_L, CURB_R, DASH_ON, DASH_PERIOD, EDGE_LINE_L, EDGE_LINE_R,
-                          GROUND_Y, LINE_W, SIDEWALK_W, StreetWorld)
+from .synth_world import (
+    CENTRE_LINE,
+    CURB_L,
+    CURB_R,
+    DASH_ON,
+    DASH_PERIOD,
+    EDGE_LINE_L,
+    EDGE_LINE_R,
+    GROUND_Y,
+    LINE_W,
+    SIDEWALK_W,
+    StreetWorld,
+)
 from .trajectory import Trajectory, write_kitti
 
 KITTI_INTRINSICS = Intrinsics(721.5377, 721.5377, 609.5593, 172.854, 1242, 375)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 from ..config import from_dict, load_config
 from ..errors import InputError
@@ -21,11 +21,11 @@ TEST_SEQUENCES = ("09", "10")  # KITTI odometry test sequences: never trained on
 @dataclass
 class DataConfig:
     kind: Literal["kitti_odometry", "kitti_raw"] = "kitti_odometry"
-    root: Optional[str] = None            # data root; --data overrides
+    root: str | None = None            # data root; --data overrides
     sequences: list[str] = field(default_factory=lambda: [f"{i:02d}" for i in range(9)])
-    camera: Optional[int] = None          # None: camera 2, falling back to 0
-    train_list: Optional[str] = None      # kitti_raw: frame list (relative to the root if not absolute)
-    val_list: Optional[str] = None
+    camera: int | None = None          # None: camera 2, falling back to 0
+    train_list: str | None = None      # kitti_raw: frame list (relative to the root if not absolute)
+    val_list: str | None = None
     height: int = 128
     width: int = 416
     holdout_fraction: float = 0.0         # kitti_odometry: last fraction of each sequence held out for validation
@@ -69,7 +69,7 @@ class OptimConfig:
     max_steps: int = 200000
     lr_decay_steps: list[int] = field(default_factory=list)   # multiply lr by lr_decay_factor at these steps
     lr_decay_factor: float = 0.1
-    grad_clip: Optional[float] = None
+    grad_clip: float | None = None
 
 
 @dataclass
@@ -77,7 +77,7 @@ class TrainConfig:
     log_every: int = 10
     checkpoint_every: int = 500
     consistency_every: int = 100          # gtsam window-consistency check interval (0 = off)
-    threads: Optional[int] = None         # torch threads per process (None: torch's default)
+    threads: int | None = None         # torch threads per process (None: torch's default)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     amp: bool = True                      # mixed precision on CUDA (ignored on CPU)
 

@@ -12,7 +12,7 @@ pose ``T_j->j+1`` comes from the window that covers it first.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

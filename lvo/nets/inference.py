@@ -74,7 +74,7 @@ class NetworkPredictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: str = "cpu",
-                        threads: int | None = None) -> "NetworkPredictor":
+                        threads: int | None = None) -> NetworkPredictor:
         """Load a checkpoint (None: the shipped demo model).  Bad file -> InputError naming it."""
         path = demo_checkpoint_path() if path is None else Path(path)
         ckpt = ckpt_mod.load(path)

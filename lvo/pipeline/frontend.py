@@ -48,6 +48,11 @@ class Tracking:
         self.tracked: dict[int, np.ndarray] = {}   # frame -> front-end (PnP) pose, map frame
         self.init_frames: list[int] = []            # frames each initialization consumed
         self.lost: list[int] = []                   # frames lost after the first initialization
+        self.min_flow_px = init.min_flow_px          # "no motion": the initializer's own criterion
+        self.static_frames: list[int] = []          # tracked frames whose features did not move
+        self.init_attempts = 0
+        self.init_no_motion = 0                     # initialization attempts that found no motion
+        self._last_uv: dict[int, np.ndarray] = {}   # landmark -> pixel in the previous tracked frame
 
     def step(self, t: int, frame, motion: np.ndarray | None,
              pose_of: Callable[[int], np.ndarray]) -> FrontendResult | None:
@@ -67,10 +72,25 @@ class Tracking:
             logger.debug("frame %d: tracking lost (%s)", t, res.reason)
             return None
         self.tracked[t] = res.T_w_c
-        return FrontendResult.from_track(res)
+        out = FrontendResult.from_track(res)
+        out.static = self._no_motion(out)
+        if out.static:
+            self.static_frames.append(t)
+        return out
+
+    def _no_motion(self, res: FrontendResult) -> bool:
+        """Whether the tracked features stayed put since the previous tracked frame: the median
+        displacement of at least 20 of them below the initializer's ``min_flow_px``."""
+        prev, self._last_uv = self._last_uv, {int(i): uv for i, uv in zip(res.landmark_ids, res.uv)}
+        d = [np.linalg.norm(uv - prev[int(i)]) for i, uv in zip(res.landmark_ids, res.uv) if int(i) in prev]
+        return len(d) >= 20 and float(np.median(d)) < self.min_flow_px
 
     def _initialize(self, t: int, frame, pose_of: Callable[[int], np.ndarray]) -> FrontendResult | None:
         init = self.initializer.push(frame)
+        att = self.initializer.last_attempt
+        if att is not None and att.stage == "attempt":
+            self.init_attempts += 1
+            self.init_no_motion += att.reason.startswith("no motion")
         if init is None:
             if self.initialized:
                 self.lost.append(t)
@@ -84,6 +104,7 @@ class Tracking:
         self.init_frames.append(int(init.frames_used))
         self.tracked[init.ref_index] = T_w_ref
         self.tracked[t] = T_w_ref @ init.T_ref_cur
+        self._last_uv = {int(i): uv for i, uv in zip(created.ids, created.uv)}
         logger.info("frame %d: map initialized from frames %d-%d (%d landmarks, %s)", t, init.ref_index,
                     init.cur_index, len(created), init.scale)
         return FrontendResult(FrameKind.INIT, self.tracked[t], init.intrinsics, created, created.ids, created.uv,

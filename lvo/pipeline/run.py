@@ -310,6 +310,10 @@ class Pipeline:
         else:
             est = se3.interpolate(times[known], np.array([final[i] for i in known]), times)
         est = se3.invert(est[0]) @ est   # first pose is the identity (KITTI convention)
+        verdict, why = self._verdict(n)
+        if verdict == "static":          # the images say the camera stood still, whatever the network chained
+            logger.warning("%s: %s; the optimized trajectory is the camera at rest", self.name, why)
+            est = np.tile(np.eye(4), (n, 1, 1))
         raw_poses = self.windows.raw_chain(n) if self.windows is not None else None
         if self.metric is not None:      # map (and network) units -> metres
             est = self.metric.apply(est, "map")
@@ -326,11 +330,30 @@ class Pipeline:
         return RunResult(self.name, raw, optimized, gt, self._stats(n, len(known), seconds, seconds_online),
                          evaluation, max_diff)
 
+    def _verdict(self, n: int) -> tuple[str, str]:
+        """Whether the run means anything: "ok", "static" (the camera did not move), "no_geometry" (no
+        initialization) or "few_estimated" (the front end estimated under :data:`MIN_ESTIMATED` of the frames)."""
+        tr = self.tracking
+        if not tr.init_frames:
+            if tr.init_attempts and tr.init_no_motion >= 0.9 * tr.init_attempts:
+                return "static", (f"the camera did not move: {tr.init_no_motion} of {tr.init_attempts} "
+                                  "initialization attempts found no motion")
+            return "no_geometry", f"the geometry never started: no initialization in {n} frames"
+        if tr.tracked and len(tr.static_frames) >= 0.9 * len(tr.tracked):
+            return "static", f"the camera did not move: {len(tr.static_frames)} of {len(tr.tracked)} frames static"
+        if len(tr.tracked) < MIN_ESTIMATED * n:
+            return "few_estimated", (f"the front end estimated {len(tr.tracked)} of {n} frames (under "
+                                     f"{MIN_ESTIMATED:.0%}); the rest are interpolated or guessed")
+        return "ok", ""
+
     def _stats(self, n: int, n_known: int, seconds: float, seconds_online: float) -> dict:
         assert self.mode is not None
         gs = self.graph.stats()
         tr = self.tracking
+        verdict, why = self._verdict(n)
         return {
+            "verdict": verdict,
+            "verdict_reason": why,
             "mode": self.mode.value,
             "frames": n,
             "seconds": seconds,
@@ -340,6 +363,8 @@ class Pipeline:
             "frames_lost": len(tr.lost),
             "lost_frames": tr.lost[:200],
             "frames_interpolated": int(n - n_known),
+            "frames_tracked": len(tr.tracked),
+            "frames_static": len(tr.static_frames),
             "init_frames": tr.init_frames,
             "initializations": len(tr.init_frames),
             "network_failures": self.windows.failures if self.windows is not None else 0,
@@ -358,6 +383,9 @@ class Pipeline:
             "peak_mb": peak_memory_mb(),
         }
 
+
+#: below this fraction of frames estimated by the front end a run is not reported as a result
+MIN_ESTIMATED = 0.5
 
 #: layouts whose ground truth is a motion-capture stream, evaluated by timestamp association
 TIMESTAMPED_LAYOUTS = ("tum", "euroc")
@@ -405,6 +433,8 @@ def open_sequence(root: str | Path, name: str, config: RunConfig | None = None, 
     frames ``start, start + stride, ...`` before ``end``."""
     from ..data.source import FrameSelection
 
+    if Path(name).name != name or name in ("", ".", ".."):
+        raise InputError("a sequence is a folder name under ROOT/sequences, not a path", f"--sequence {name}")
     camera = None if config is None else config.camera
     seq = KittiOdometrySequence(root, name, camera=camera, load_depth=depth, check_readable=True)
     if depth and not seq.has_depth:

@@ -70,6 +70,7 @@ class FrontendResult:
     T_ref_cur: np.ndarray | None = None
     n_two_view: int = 0
     init_depths: np.ndarray | None = None
+    static: bool = False   # the features did not move since the previous tracked frame
 
     @property
     def is_keyframe(self) -> bool:

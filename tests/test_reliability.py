@@ -1,0 +1,141 @@
+"""Issue 13 on the run and evaluation side: meaningless results refused or flagged, every bad input
+caught before the run, with the file named, exit status 2 (3 for a run whose result means nothing)
+and no traceback.  (The training, checkpoint and synthetic-writer cases: test_reliability_train.py.)"""
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from lvo.cli.eval import main as eval_main
+from lvo.cli.run import EXIT_NOT_A_RESULT
+from lvo.data.trajectory import Trajectory, read_kitti, write_kitti, write_tum
+
+
+def _cli(module, *args):
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True,
+                          timeout=300)
+
+
+def _refused(proc, *words):
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+    for w in words:
+        assert w in proc.stderr, (w, proc.stderr)
+
+
+def _kitti_copy(kitti_mini, root, frames, image_of):
+    """A KITTI-layout sequence ``root/sequences/s`` whose frame i is ``image_of(i)``, with seq1's calibration."""
+    src = kitti_mini / "sequences" / "seq1"
+    dst = root / "sequences" / "s"
+    (dst / "image_0").mkdir(parents=True)
+    shutil.copy(src / "calib.txt", dst / "calib.txt")
+    (dst / "times.txt").write_text("".join(f"{0.1 * i:e}\n" for i in range(frames)))
+    for i in range(frames):
+        cv2.imwrite(str(dst / "image_0" / f"{i:06d}.png"), image_of(i))
+    return root
+
+
+@pytest.mark.parametrize("kind, verdict", [("static", "static"), ("black", "no_geometry")])
+def test_a_run_that_means_nothing_says_so(kitti_mini, tmp_path, kind, verdict):
+    """Identical frames (a camera at rest) and black frames (no features) finish, report why the result
+    means nothing and exit with status 3; at rest the optimized trajectory stays at the origin."""
+    first = cv2.imread(str(kitti_mini / "sequences" / "seq1" / "image_0" / "000000.png"), cv2.IMREAD_GRAYSCALE)
+    image = first if kind == "static" else np.zeros_like(first)
+    root = _kitti_copy(kitti_mini, tmp_path / "data", 24, lambda i: image)
+    out = tmp_path / "out"
+    proc = _cli("lvo.cli.run", "--root", root, "--sequence", "s", "--out", out, "--no-progress")
+    assert proc.returncode == EXIT_NOT_A_RESULT, proc.stderr
+    assert "Traceback" not in proc.stderr and "not a result" in proc.stderr
+    md = (out / "report.md").read_text()
+    assert verdict in md
+    if kind == "static":
+        opt = read_kitti(out / "s_optimized.txt").poses
+        assert np.allclose(opt, np.eye(4))
+        assert "did not move" in proc.stderr
+
+
+def test_sequence_names_stay_under_the_root(kitti_mini, tmp_path):
+    for name in ("../poses", "/etc", ".."):
+        _refused(_cli("lvo.cli.run", "--root", kitti_mini, "--sequence", name, "--out", tmp_path / "o"),
+                 "not a path")
+    assert not (tmp_path / "o").exists()
+
+
+def test_too_few_frames_for_the_window_is_refused_before_running(kitti_mini, tmp_path):
+    _refused(_cli("lvo.cli.run", "--root", kitti_mini, "--sequence", "seq1", "--max-frames", "3",
+                  "--out", tmp_path / "o"), "--max-frames", "needs 5")
+
+
+def test_comparison_with_the_wrong_length_is_refused_before_running(kitti_mini, tmp_path):
+    gt = read_kitti(kitti_mini / "poses" / "seq1.txt")
+    short = tmp_path / "orb.txt"
+    write_kitti(short, Trajectory(gt.poses[:30]))
+    proc = _cli("lvo.cli.run", "--root", kitti_mini, "--sequence", "seq1", "--compare", short, "--out",
+                tmp_path / "o", "--no-progress")
+    _refused(proc, "orb.txt", "30 poses")
+    assert not (tmp_path / "o").exists()
+
+
+def _kitti_lines(poses):
+    return "".join(" ".join(repr(float(x)) for x in T[:3, :4].ravel()) + "\n" for T in poses)
+
+
+def test_eval_refuses_a_reference_that_does_not_move(tmp_path):
+    n = 30
+    ref, est = tmp_path / "gt.txt", tmp_path / "est.txt"
+    ref.write_text(_kitti_lines(np.tile(np.eye(4), (n, 1, 1))))
+    moving = np.tile(np.eye(4), (n, 1, 1))
+    moving[:, 2, 3] = np.linspace(0, 10, n)
+    est.write_text(_kitti_lines(moving))
+    _refused(_cli("lvo.cli.eval", "traj", "--ref", ref, "--est", est, "--format", "kitti", "--align", "sim3"),
+             "gt.txt", "does not move")
+    assert eval_main(["traj", "--ref", str(ref), "--est", str(est), "--format", "kitti", "--align", "none"]) == 0
+
+
+@pytest.mark.parametrize("case, words", [
+    ("reflection", ["est.txt:3", "reflection"]),
+    ("not_orthonormal", ["est.txt:2", "not orthonormal"]),
+    ("singular", ["est.txt:4", "rotation is not a rotation"]),
+])
+def test_eval_refuses_rotations_that_are_not_rotations(tmp_path, case, words):
+    n = 8
+    P = np.tile(np.eye(4), (n, 1, 1))
+    P[:, 0, 3] = np.arange(n)
+    ref = tmp_path / "gt.txt"
+    ref.write_text(_kitti_lines(P))
+    bad = P.copy()
+    if case == "reflection":
+        bad[2, :3, :3] = np.diag([1.0, 1.0, -1.0])
+    elif case == "not_orthonormal":
+        bad[1, :3, :3] *= 1.1
+    else:
+        bad[3, :3, :3] = 0.0
+    est = tmp_path / "est.txt"
+    est.write_text(_kitti_lines(bad))
+    _refused(_cli("lvo.cli.eval", "traj", "--ref", ref, "--est", est, "--format", "kitti"), *words)
+
+
+@pytest.mark.parametrize("case, words", [
+    ("unsorted", ["est.tum:4", "out of order"]),
+    ("duplicate", ["est.tum:4", "duplicate timestamp"]),
+])
+def test_eval_refuses_tum_estimates_out_of_time_order(tmp_path, case, words):
+    n = 20
+    t = np.arange(n) * 0.1
+    P = np.tile(np.eye(4), (n, 1, 1))
+    P[:, 0, 3] = np.sin(t)
+    P[:, 1, 3] = t
+    ref = tmp_path / "gt.tum"
+    write_tum(ref, Trajectory(P, t))
+    est = tmp_path / "est.tum"
+    write_tum(est, Trajectory(P, t))
+    lines = est.read_text().splitlines()
+    if case == "unsorted":
+        lines[2], lines[3] = lines[3], lines[2]
+    else:
+        lines[3] = lines[2].split(" ", 1)[0] + " " + lines[3].split(" ", 1)[1]
+    est.write_text("\n".join(lines) + "\n")
+    _refused(_cli("lvo.cli.eval", "traj", "--ref", ref, "--est", est, "--format", "tum"), *words)
