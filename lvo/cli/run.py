@@ -8,10 +8,10 @@ import tempfile
 from pathlib import Path
 
 from ..errors import InputError, cli_entry
+from .common import add_verbose, setup_logging
 
 #: exit status of a run that finished but whose result means nothing (see the README)
 EXIT_NOT_A_RESULT = 3
-from .common import add_verbose, setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
