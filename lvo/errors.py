@@ -8,6 +8,7 @@ status 2, without a traceback.
 from __future__ import annotations
 
 import functools
+import math
 import sys
 from pathlib import Path
 from typing import Callable
@@ -31,6 +32,42 @@ class InputError(Exception):
 
 
 EXIT_BAD_INPUT = 2
+
+
+def int_in_range(value, lo: int, hi: int, what: str, path: str | Path | None = None,
+                 line: int | None = None) -> int:
+    """``value`` (an int, or text / a float holding one) as an int in ``[lo, hi]``.
+
+    Anything else (a bool, a fraction, NaN, text that is not a number, a value out of range)
+    raises :class:`InputError` naming ``what`` (a flag or a key) and ``path``.
+    """
+    try:
+        if isinstance(value, bool):
+            raise ValueError
+        number = float(value)
+        if not math.isfinite(number) or number != int(number):
+            raise ValueError
+        result = int(number) if not isinstance(value, int) else value
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{what} must be an integer in [{lo}, {hi}], got {value!r}", path, line) from None
+    if not lo <= result <= hi:
+        raise InputError(f"{what} must be an integer in [{lo}, {hi}], got {value!r}", path, line)
+    return result
+
+
+def float_in_range(value, lo: float, hi: float, what: str, path: str | Path | None = None,
+                   line: int | None = None, lo_open: bool = False) -> float:
+    """``value`` as a finite float in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``); else InputError."""
+    interval = f"{'(' if lo_open else '['}{lo}, {hi}]"
+    try:
+        if isinstance(value, bool):
+            raise ValueError
+        number = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{what} must be a number in {interval}, got {value!r}", path, line) from None
+    if not (math.isfinite(number) and (lo < number if lo_open else lo <= number) and number <= hi):
+        raise InputError(f"{what} must be a number in {interval}, got {value!r}", path, line)
+    return number
 
 
 def cli_entry(fn: Callable[..., int | None]) -> Callable[..., int]:

@@ -94,7 +94,7 @@ def main() -> int:
         if not a.eval_only:
             if not dataset_complete(data, all_names, a.frames):
                 t0 = time.perf_counter()
-                write_synthetic_dataset(data, list(range(11)), a.frames, 128, 416, seed=a.seed)
+                write_synthetic_dataset(data, list(range(11)), a.frames, 128, 416, seed=a.seed, overwrite=True)
                 timing["render_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             summary = train(cfg, train_dir, data, a.max_steps, resume=a.resume)

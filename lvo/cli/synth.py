@@ -1,9 +1,13 @@
 """``lvo-synth``: render the synthetic street world into a KITTI-odometry-style dataset.
 
     lvo-synth OUT --sequences 00-10 --frames 200 --height 128 --width 416 \\
-              --texture normal|weak --lighting normal|strong --seed 0
+              --texture normal|weak --lighting normal|strong --seed 0 [--overwrite]
 
-All arguments are validated before OUT is created; bad input exits with status 2 and one line.
+All arguments (sizes bounded, see :data:`lvo.data.synthetic.MAX_SIDE`) and OUT are validated
+before anything is rendered; bad input exits with status 2 and one line.  A non-empty OUT is
+refused unless ``--overwrite``.  The dataset is written into a hidden staging folder beside OUT
+and moved into place when complete: OUT is never partial or mixed, and with ``--overwrite`` the
+old dataset is replaced only once the new one is complete.
 """
 from __future__ import annotations
 
@@ -11,7 +15,8 @@ import argparse
 from pathlib import Path
 
 from ..data.synthetic import LIGHTINGS, TEXTURES, parse_sequences, validate_options, write_synthetic_dataset
-from ..errors import InputError, cli_entry
+from ..errors import cli_entry
+from ..outdir import check_output_folder
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--texture", default="normal", help=f"{'|'.join(TEXTURES)} (default normal)")
     ap.add_argument("--lighting", default="normal", help=f"{'|'.join(LIGHTINGS)} (default normal)")
     ap.add_argument("--seed", default="0", help="world seed, a non-negative integer (default 0)")
+    ap.add_argument("--overwrite", action="store_true", help="replace OUT if it holds something (the old "
+                    "dataset is replaced only once the new one is complete)")
     ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return ap
 
@@ -36,10 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     frames, height, width, seed = validate_options(args.frames, args.height, args.width, args.texture,
                                                    args.lighting, args.seed)
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError("output exists and is not a folder", out)
+    check_output_folder(out, args.overwrite)
     folders = write_synthetic_dataset(out, seqs, frames, height, width, args.texture, args.lighting, seed,
-                                      progress=not args.no_progress)
+                                      progress=not args.no_progress, overwrite=args.overwrite)
     print(f"wrote {len(folders)} sequence(s) x {frames} frames at {height}x{width} to {out}")
     return 0
 

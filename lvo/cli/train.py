@@ -1,11 +1,17 @@
 """``lvo-train``: self-supervised depth and pose training.  Thin over :func:`lvo.learn.trainer.train`.
 
-    lvo-train --config configs/NAME.yaml [--data ROOT] [--out DIR] [--max-steps N] [--resume]
+    lvo-train --config configs/NAME.yaml [--data ROOT] [--out DIR] [--max-steps N] [--resume | --overwrite]
 
 Data-parallel: ``torchrun --nproc_per_node=2 -m lvo.cli.train --config ...`` (gloo on CPU,
-nccl on GPU).  Bad input (config, data root, checkpoint) gives one line
-``error: FILE[:LINE]: message`` on stderr and exit status 2; a NaN/inf loss exits with status 3
-naming the step, leaving the last good checkpoint.
+nccl on GPU).  Bad input (config, data root, checkpoint, output folder, ``--max-steps`` < 1)
+gives one line ``error: FILE[:LINE]: message`` on stderr and exit status 2; a NaN/inf loss exits
+with status 3 naming the step, leaving the last good checkpoint.  Ctrl-C (SIGINT) finishes the
+step in progress, writes a checkpoint and exits with status 130.
+
+A fresh run into a non-empty ``--out`` is refused unless ``--overwrite`` (the old folder is then
+replaced at the new run's first checkpoint; until then it stays as it was).  ``--resume``
+continues from ``OUT/checkpoint.pt``, or from ``OUT/checkpoint.prev.pt`` when the newest one is
+unloadable, and repairs a truncated last line of ``OUT/log.jsonl``.
 """
 from __future__ import annotations
 
@@ -29,8 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, help="data root (overrides data.root): a KITTI odometry layout "
                                              "(sequences/, poses/) or a KITTI raw root for data.kind kitti_raw")
     p.add_argument("--out", type=Path, help="output folder (default runs/<config name>)")
-    p.add_argument("--max-steps", type=int, help="total optimizer steps (overrides optim.max_steps)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--max-steps", type=int, help="total optimizer steps, >= 1 (overrides optim.max_steps)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt (or "
+                   "OUT/checkpoint.prev.pt when the newest is unloadable)")
+    p.add_argument("--overwrite", action="store_true", help="a fresh run may replace a non-empty OUT (replaced "
+                   "at the new run's first checkpoint)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -44,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_train_config(args.config)
     out = args.out if args.out is not None else Path("runs") / cfg.name
     try:
-        summary = train(cfg, out, args.data, args.max_steps, args.resume, progress=not args.no_progress)
+        summary = train(cfg, out, args.data, args.max_steps, args.resume, progress=not args.no_progress,
+                        overwrite=args.overwrite)
     except TrainingDiverged as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3

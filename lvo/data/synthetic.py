@@ -34,8 +34,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, int_in_range
 from ..fileio import atomic_write_png, atomic_write_text
+from ..outdir import StagedFolder, check_output_folder
 from ..geometry.camera import Intrinsics
 from .frames import Frame, check_size, encode_depth_png
 from .synth_path import StreetPath
@@ -52,6 +53,10 @@ LIGHTINGS = ("normal", "strong")
 CULL_DISTANCE = 100.0  # objects farther than this (m) are not drawn
 GROUND_DISTANCE = 120.0  # the ground ends (sky) beyond this depth (m)
 MAX_SEQUENCE = 99
+# Bounds checked before anything is allocated.  The renderer holds about 300 bytes per pixel
+# (measured at 512x1664), so a 4096x4096 frame needs about 5 GB; 4096 is 3.3x KITTI's width.
+MAX_SIDE = 4096
+MAX_FRAMES = 100_000
 _PATH_REACH = 14.0  # beyond this lateral distance the ground is verge whichever piece is nearest
 
 _SUN = np.array([-0.35, -0.85, 0.40]) / np.linalg.norm([-0.35, -0.85, 0.40])
@@ -65,14 +70,9 @@ def validate_options(frames, height, width, texture: str, lighting: str, seed=0)
     Raises InputError naming the bad option.
     """
     h, w = check_size(height, width)
-    try:
-        n = int(frames)
-        if n != float(frames):
-            raise ValueError
-    except (TypeError, ValueError):
-        raise InputError(f"frames must be a positive integer, got {frames!r}", "--frames") from None
-    if n < 1:
-        raise InputError(f"frames must be a positive integer, got {frames!r}", "--frames")
+    h = int_in_range(h, 1, MAX_SIDE, "height", "--height")
+    w = int_in_range(w, 1, MAX_SIDE, "width", "--width")
+    n = int_in_range(frames, 1, MAX_FRAMES, "frames", "--frames")
     if texture not in TEXTURES:
         raise InputError(f"unknown texture {texture!r} (choose from {', '.join(TEXTURES)})", "--texture")
     if lighting not in LIGHTINGS:
@@ -628,10 +628,14 @@ def calib_text(intr: Intrinsics, baseline: float = STEREO_BASELINE) -> str:
 
 def write_synthetic_dataset(out: str | Path, sequences: list[int], frames: int, height: int = 128,
                             width: int = 416, texture: str = "normal", lighting: str = "normal",
-                            seed: int = 0, progress: bool = True) -> list[Path]:
+                            seed: int = 0, progress: bool = True, overwrite: bool = False) -> list[Path]:
     """Render sequences into ``out`` in KITTI odometry layout; returns the sequence folders.
 
-    All options are validated before anything is written; every file is written atomically.
+    All options and the output folder are checked before anything is written: a non-empty
+    ``out`` is refused unless ``overwrite``.  The dataset is written into a staging folder
+    beside ``out`` and moved into place when complete (:class:`lvo.outdir.StagedFolder`), so
+    ``out`` is never partial nor mixed with an older dataset; with ``overwrite`` the old one is
+    replaced only once the new one is complete.
     """
     frames, height, width, seed = validate_options(frames, height, width, texture, lighting, seed)
     seqs = [int(q) for q in sequences]
@@ -640,9 +644,15 @@ def write_synthetic_dataset(out: str | Path, sequences: list[int], frames: int, 
     for q in seqs:
         if not 0 <= q <= MAX_SEQUENCE:
             raise InputError(f"sequence index {q} out of range 0..{MAX_SEQUENCE}", "--sequences")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError("output exists and is not a folder", out)
+    check_output_folder(out, overwrite)
+    with StagedFolder(out, overwrite) as staging:
+        rel = _write_dataset(staging, seqs, frames, height, width, texture, lighting, seed, progress)
+    return [Path(out) / r for r in rel]
+
+
+def _write_dataset(out: Path, seqs: list[int], frames: int, height: int, width: int, texture: str,
+                   lighting: str, seed: int, progress: bool) -> list[Path]:
+    """Render into ``out`` (an empty folder); returns the sequence folders relative to ``out``."""
     from tqdm import tqdm
 
     bar = tqdm(total=len(seqs) * frames, desc="lvo-synth", unit="frame", disable=not progress)
@@ -674,7 +684,7 @@ def write_synthetic_dataset(out: str | Path, sequences: list[int], frames: int, 
                 atomic_write_text(folder / "calib.txt", calib_text(seq.intrinsics))
                 atomic_write_text(folder / "times.txt", "".join(f"{t:.6e}\n" for t in seq.times))
                 write_kitti(out / "poses" / f"{seq.name}.txt", seq.trajectory)
-                folders.append(folder)
+                folders.append(folder.relative_to(out))
         finally:
             bar.close()
     return folders

@@ -14,6 +14,7 @@ from typing import Literal, Optional
 
 from ..config import from_dict, load_config
 from ..errors import InputError
+from ..nets.checkpoint import MAX_INPUT_SIDE, MAX_N_FRAMES, MAX_WIDTH, MIN_INPUT_SIDE
 
 TEST_SEQUENCES = ("09", "10")  # KITTI odometry test sequences: never trained on
 
@@ -112,22 +113,23 @@ def _check_values(cfg: Config, where: str) -> Config:
         raise InputError(msg, where)
 
     m, d, o = cfg.model, cfg.data, cfg.optim
-    if m.n_frames < 2:
-        bad(f"model.n_frames: a window needs at least 2 frames, got {m.n_frames}")
-    if not (0 < m.depth_width <= 4 and 0 < m.pose_width <= 4):
-        bad("model.depth_width / model.pose_width must be in (0, 4]")
+    if not 2 <= m.n_frames <= MAX_N_FRAMES:
+        bad(f"model.n_frames: a window needs 2..{MAX_N_FRAMES} frames, got {m.n_frames}")
+    if not (0 < m.depth_width <= MAX_WIDTH and 0 < m.pose_width <= MAX_WIDTH):
+        bad(f"model.depth_width / model.pose_width must be in (0, {MAX_WIDTH:g}]")
     if not (0 < m.min_depth < m.max_depth):
         bad("model.min_depth must be positive and below model.max_depth")
-    if d.height < 8 or d.width < 8:
-        bad(f"data.height/width too small ({d.height}x{d.width})")
+    if not (MIN_INPUT_SIDE <= d.height <= MAX_INPUT_SIDE and MIN_INPUT_SIDE <= d.width <= MAX_INPUT_SIDE):
+        bad(f"data.height/width must be in [{MIN_INPUT_SIDE}, {MAX_INPUT_SIDE}] each, got {d.height}x{d.width}")
     if d.scale_max < 1.0:
         bad("data.scale_max must be >= 1")
     if not 0.0 <= d.holdout_fraction < 1.0:
         bad("data.holdout_fraction must be in [0, 1)")
     if d.stride < 1 or d.workers < 0:
         bad("data.stride must be >= 1 and data.workers >= 0")
-    if o.batch_size < 1 or o.max_steps < 0 or o.lr <= 0:
-        bad("optim.batch_size must be >= 1, optim.max_steps >= 0, optim.lr > 0")
+    if o.batch_size < 1 or o.max_steps < 1 or not o.lr > 0:
+        bad("optim.batch_size must be >= 1, optim.max_steps >= 1 (0 steps would write an untrained model), "
+            "optim.lr > 0")
     if not 1 <= cfg.loss.num_scales <= 4:
         bad("loss.num_scales must be 1..4")
     if d.kind == "kitti_odometry":

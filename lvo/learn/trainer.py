@@ -18,11 +18,31 @@ validation loss), the gtsam window-consistency check every ``train.consistency_e
 and atomic checkpoints ``out/checkpoint.pt`` every ``train.checkpoint_every`` steps and at the
 end, plus ``out/model.pt`` (inference only) at the end.  ``resume=True`` restores model,
 optimizer, step and RNG states from ``out/checkpoint.pt`` and continues as if uninterrupted.
+
+Nothing is lost and nothing is mixed:
+
+* A fresh run refuses a non-empty ``out`` unless ``overwrite``; it writes into a hidden staging
+  folder beside ``out`` (:class:`lvo.outdir.StagedFolder`) that is moved into place at the first
+  checkpoint, so ``out`` is absent (or, with ``overwrite``, still the old run) until there is
+  something to resume, and from then on always holds a checkpoint.
+* Each checkpoint is written atomically and the one before it is kept as
+  ``checkpoint.prev.pt``; ``resume`` falls back to it when ``checkpoint.pt`` is empty, truncated
+  or otherwise unloadable (the bad file is kept as ``checkpoint.bad.pt``).
+* On resume a truncated last line of ``log.jsonl`` (a write cut short by a kill) is dropped and
+  the log rewritten; any other malformed line is refused naming the file and line.
+* SIGINT (Ctrl-C) during the loop finishes the step in progress, writes a checkpoint and then
+  raises KeyboardInterrupt (exit 130 in ``lvo-train``); a second SIGINT interrupts at once.
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
+import shutil
+import signal
+import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -37,6 +57,7 @@ from tqdm import tqdm
 from .. import __version__
 from ..data.windows import WindowBatchSampler, WindowDataset, odometry_sources, raw_list_sources
 from ..errors import InputError
+from ..outdir import StagedFolder, check_output_folder
 from ..eval.snippet import mean_motion
 from ..fileio import atomic_write_text
 from ..geometry import se3_torch
@@ -47,7 +68,11 @@ from .config import Config, config_to_dict
 from .losses import LossOptions, window_loss
 from .validate import evaluate_depth, evaluate_snippets, evenly_spaced
 
+logger = logging.getLogger(__name__)
+
 CHECKPOINT_NAME = "checkpoint.pt"
+PREV_CHECKPOINT_NAME = "checkpoint.prev.pt"    # the checkpoint before checkpoint.pt
+BAD_CHECKPOINT_NAME = "checkpoint.bad.pt"      # an unloadable checkpoint.pt set aside on resume
 MODEL_NAME = "model.pt"
 LOG_NAME = "log.jsonl"
 
@@ -173,8 +198,35 @@ def build_datasets(cfg: Config, root: Path) -> tuple[WindowDataset, WindowDatase
 
 
 # ----------------------------------------------------------------------------- logging
+def read_log(path: Path) -> tuple[list[dict], bool]:
+    """Parse a training log: (records, whether a truncated last line was dropped).
+
+    Every non-empty line must be a JSON object with a numeric ``step`` (when present); only the
+    last line may be cut short (a write interrupted by a kill), and is then dropped.  Any other
+    bad line raises InputError naming the file and the line.
+    """
+    lines = path.read_bytes().decode("utf-8", errors="replace").split("\n")
+    numbered = [(i, ln) for i, ln in enumerate(lines, 1) if ln.strip()]
+    records, dropped = [], False
+    for j, (i, ln) in enumerate(numbered):
+        try:
+            rec = json.loads(ln)
+            ok = isinstance(rec, dict) and isinstance(rec.get("step", 0), (int, float))
+        except json.JSONDecodeError:
+            ok = False
+        if ok:
+            records.append(rec)
+        elif j == len(numbered) - 1:
+            dropped = True
+        else:
+            raise InputError("not a JSON object with a numeric step: the log was edited or damaged (only a "
+                             "truncated last line is repaired); fix or remove the line", path, i)
+    return records, dropped
+
+
 class JsonlLog:
-    """Append-only JSONL log (flushed per line); on resume, entries after the checkpoint are dropped."""
+    """Append-only JSONL log (flushed per line); on resume, entries after the checkpoint are dropped
+    and a truncated last line (a write cut short) is repaired (see :func:`read_log`)."""
 
     def __init__(self, path: Path, enabled: bool, keep_until_step: int | None):
         self.path = path
@@ -183,9 +235,11 @@ class JsonlLog:
         if not enabled:
             return
         if keep_until_step is not None and path.is_file():
-            kept = [ln for ln in path.read_text().splitlines()
-                    if ln.strip() and json.loads(ln).get("step", 0) <= keep_until_step]
-            atomic_write_text(path, "".join(ln + "\n" for ln in kept))
+            records, dropped = read_log(path)
+            if dropped:
+                logger.warning("%s: dropped a truncated last line (a write cut short); the log is repaired", path)
+            kept = [r for r in records if r.get("step", 0) <= keep_until_step]
+            atomic_write_text(path, "".join(json.dumps(r, default=float) + "\n" for r in kept))
         elif path.exists():
             path.unlink()
         self.fh = open(path, "a")
@@ -269,9 +323,30 @@ def _payload(cfg: Config, step: int, nets: Networks, optimizer: torch.optim.Opti
     }
 
 
-def load_training_checkpoint(path: Path, cfg: Config, nets: Networks, optimizer) -> int:
-    """Restore nets, optimizer and RNG states from a training checkpoint; returns its step."""
-    ckpt = ckpt_mod.load(path)
+def find_resume_checkpoint(out: Path) -> tuple[Path, dict, list[str]]:
+    """The newest loadable checkpoint in ``out``: ``checkpoint.pt``, else ``checkpoint.prev.pt``.
+
+    Returns (its path, the loaded checkpoint, why newer ones were skipped).  Only files that do
+    not load fall back (empty, truncated, not an lvo checkpoint); none left -> InputError.
+    """
+    present = [p for p in (out / CHECKPOINT_NAME, out / PREV_CHECKPOINT_NAME) if p.exists()]
+    if not present:
+        raise InputError("--resume: no checkpoint to resume from", out / CHECKPOINT_NAME)
+    skipped: list[str] = []
+    for path in present:
+        try:
+            return path, ckpt_mod.load(path), skipped
+        except InputError as exc:
+            skipped.append(str(exc))
+    if len(present) == 1:
+        skipped.append(f"no {PREV_CHECKPOINT_NAME} to fall back to")
+    raise InputError("--resume: no usable checkpoint (" + "; ".join(skipped) + ")", present[0])
+
+
+def load_training_checkpoint(path: Path, cfg: Config, nets: Networks, optimizer, ckpt: dict | None = None) -> int:
+    """Restore nets, optimizer and RNG states from a training checkpoint (``ckpt``: already loaded
+    from ``path``); returns its step."""
+    ckpt = ckpt_mod.load(path) if ckpt is None else ckpt
     if ckpt.get("format") != ckpt_mod.TRAIN_FORMAT:
         raise InputError("not a training checkpoint (cannot resume from an inference model)", path)
     arch, size = ckpt_mod.checkpoint_architecture(ckpt, path)
@@ -279,11 +354,73 @@ def load_training_checkpoint(path: Path, cfg: Config, nets: Networks, optimizer)
     ckpt_mod.load_weights(nets.depth, ckpt.get("depth"), path, "depth")
     ckpt_mod.load_weights(nets.pose, ckpt.get("pose"), path, "pose")
     try:
+        step = int(ckpt["step"])
         optimizer.load_state_dict(ckpt["optimizer"])
         ckpt_mod.set_rng_state(ckpt["rng"])
-        return int(ckpt["step"])
-    except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+    except (KeyError, ValueError, TypeError, RuntimeError, IndexError, AttributeError) as exc:
         raise InputError(f"checkpoint optimizer/RNG state does not fit ({exc.__class__.__name__}: {exc})", path) from None
+    if step < 0:
+        raise InputError(f"checkpoint key step must be >= 0, got {step}", path)
+    for group in optimizer.param_groups:
+        for param in group["params"]:
+            for key, value in optimizer.state.get(param, {}).items():
+                if key in ("exp_avg", "exp_avg_sq") and tuple(value.shape) != tuple(param.shape):
+                    raise InputError(f"checkpoint key optimizer.state: {key} has shape {tuple(value.shape)}, "
+                                     f"its parameter {tuple(param.shape)}", path)
+    return step
+
+
+def save_training_checkpoint(folder: Path, payload: dict) -> Path:
+    """Write ``folder/checkpoint.pt`` atomically, keeping the one it replaces as
+    ``checkpoint.prev.pt`` (a hard link renamed into place, so both names always hold a whole
+    checkpoint); returns the path."""
+    path, prev = folder / CHECKPOINT_NAME, folder / PREV_CHECKPOINT_NAME
+    if path.is_file():
+        tmp = folder / f".{PREV_CHECKPOINT_NAME}.{os.getpid()}.tmp"
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        try:
+            os.link(path, tmp)
+        except OSError:
+            shutil.copyfile(path, tmp)
+        os.replace(tmp, prev)
+    ckpt_mod.save(path, payload)
+    return path
+
+
+def _remove_temporaries(folder: Path) -> None:
+    """Remove temporary files of atomic writes in ``folder`` cut short by a kill (``.NAME.*.tmp``)."""
+    for entry in folder.glob(".*.tmp"):
+        with contextlib.suppress(OSError):
+            entry.unlink()
+
+
+class _StopRequest:
+    """SIGINT during the training loop: the first asks the loop to stop after the step in progress
+    (a checkpoint is written, then KeyboardInterrupt); a second interrupts at once.  Installed only
+    in the main thread, and not where SIGINT is ignored (a background job)."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __enter__(self) -> "_StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            current = signal.getsignal(signal.SIGINT)
+            if current is not signal.SIG_IGN:
+                self._previous = current if current is not None else signal.SIG_DFL
+                signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
 
 
 def _lr_at(cfg: Config, step: int) -> float:
@@ -293,20 +430,27 @@ def _lr_at(cfg: Config, step: int) -> float:
 
 # ----------------------------------------------------------------------------- the loop
 def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None, max_steps: int | None = None,
-          resume: bool = False, progress: bool = True, return_networks: bool = False):
+          resume: bool = False, progress: bool = True, return_networks: bool = False, overwrite: bool = False):
     """Train ``cfg``; returns a summary dict (``step``, last ``loss``, ``checkpoint``, ``validation``,
     ``model``), or ``(summary, networks)`` with ``return_networks`` (this process's :class:`Networks`).
 
-    ``data_root`` overrides ``cfg.data.root``; ``max_steps`` overrides ``cfg.optim.max_steps``.
-    Bad input (no usable sequences, a window longer than every sequence, an unusable
-    checkpoint) raises InputError before any output is written; a NaN/inf loss raises
-    :class:`TrainingDiverged`.
+    ``data_root`` overrides ``cfg.data.root``; ``max_steps`` (>= 1) overrides ``cfg.optim.max_steps``.
+    A fresh run refuses a non-empty ``out_dir`` unless ``overwrite`` (the old folder is replaced
+    at the first checkpoint of the new run); ``resume`` continues the run in ``out_dir`` from its
+    newest loadable checkpoint.  Bad input (no usable sequences, a window longer than every
+    sequence, an unusable checkpoint or output folder) raises InputError before any output is
+    written; a NaN/inf loss raises :class:`TrainingDiverged`; SIGINT writes a checkpoint and
+    raises KeyboardInterrupt.
     """
     rank, world, local_rank = dist_info()
     if max_steps is not None:
-        if max_steps < 0:
-            raise InputError(f"--max-steps must be >= 0, got {max_steps}")
+        if isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1:
+            raise InputError(f"--max-steps must be >= 1 (0 steps would write an untrained model), got {max_steps}",
+                             "--max-steps")
         cfg = replace(cfg, optim=replace(cfg.optim, max_steps=int(max_steps)))
+    if cfg.optim.max_steps < 1:
+        raise InputError(f"optim.max_steps must be >= 1 (0 steps would write an untrained model), "
+                         f"got {cfg.optim.max_steps}", "optim.max_steps")
     root = data_root if data_root is not None else cfg.data.root
     if root is None:
         raise InputError("no data root: pass --data ROOT or set data.root in the config")
@@ -316,10 +460,20 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
         raise InputError(f"optim.batch_size {cfg.optim.batch_size} is not divisible by {world} processes")
     out = Path(out_dir)
     ckpt_path = out / CHECKPOINT_NAME
-    if resume and not ckpt_path.is_file():
-        raise InputError("--resume: no checkpoint to resume from", ckpt_path)
-    if not resume and ckpt_path.is_file():
-        raise InputError("output folder already holds a checkpoint; pass --resume or choose another --out", ckpt_path)
+    resume_from, resume_ckpt = None, None
+    if resume:
+        if overwrite:
+            raise InputError("--resume continues the run in this folder and --overwrite replaces it: give one", out)
+        if out.exists() and not out.is_dir():
+            raise InputError("output exists and is not a folder", out)
+        resume_from, resume_ckpt, skipped = find_resume_checkpoint(out)
+        for why in skipped:
+            logger.warning("%s; resuming from %s", why, resume_from)
+    else:
+        if ckpt_path.is_file() and not overwrite:
+            raise InputError("output folder already holds a checkpoint; pass --resume to continue it, --overwrite "
+                             "to replace it, or choose another --out", ckpt_path)
+        check_output_folder(out, overwrite)
 
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
@@ -337,95 +491,140 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
     depth, pose = ckpt_mod.build_networks(ckpt_mod.architecture(cfg.model))
     nets = Networks(depth, pose, cfg.target_index).to(device)
     optimizer = torch.optim.Adam(nets.parameters(), lr=cfg.optim.lr, betas=(cfg.optim.beta1, cfg.optim.beta2))
+    total = cfg.optim.max_steps
     start = 0
     if resume:
-        start = load_training_checkpoint(ckpt_path, cfg, nets, optimizer)
+        start = load_training_checkpoint(resume_from, cfg, nets, optimizer, resume_ckpt)
+        if start > total:
+            raise InputError(f"checkpoint is at step {start}, beyond the {total} steps asked for "
+                             "(--max-steps / optim.max_steps)", resume_from)
     opts = loss_options(cfg)
     unused = cfg.model.direct and opts.direct_weight == 0.0
     model = nn.parallel.DistributedDataParallel(nets, find_unused_parameters=unused) if distributed else nets
     is_main = rank == 0
+    stage = None  # a fresh run: the staging folder, moved into place at the first checkpoint
+    run_dir = out
     if is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
-    log = JsonlLog(out / LOG_NAME, is_main, start if resume else None)
+        if resume:
+            _remove_temporaries(out)
+            if resume_from.name != CHECKPOINT_NAME and ckpt_path.exists():
+                os.replace(ckpt_path, out / BAD_CHECKPOINT_NAME)  # keep the bad file; never rotate it into prev
+                logger.warning("kept the unloadable %s as %s", ckpt_path, out / BAD_CHECKPOINT_NAME)
+        else:
+            stage = StagedFolder(out, overwrite)
+            run_dir = stage.path
+        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    log = JsonlLog(run_dir / LOG_NAME, is_main, start if resume else None)
 
-    total = cfg.optim.max_steps
     sampler = WindowBatchSampler(len(dataset), cfg.optim.batch_size, cfg.seed, start, rank, world)
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=sampler, num_workers=cfg.data.workers, pin_memory=device.type == "cuda",
         persistent_workers=False, prefetch_factor=4 if cfg.data.workers > 0 else None,
         worker_init_fn=_worker_init)
-    summary: dict = {"step": start, "loss": None, "checkpoint": str(ckpt_path) if resume else None,
+    summary: dict = {"step": start, "loss": None, "checkpoint": str(resume_from) if resume else None,
                      "validation": None}
     last_ckpt_step = start if resume else None
     bar = tqdm(total=total, initial=start, disable=not (progress and is_main), desc=cfg.name,
                dynamic_ncols=True, mininterval=1.0)
     t_last, n_last = time.perf_counter(), start
     rate = 0.0
+
+    def checkpoint(done: int) -> None:
+        """Write the checkpoint of ``done`` steps (rank 0) and publish a fresh run's folder."""
+        nonlocal run_dir, last_ckpt_step
+        if is_main:
+            save_training_checkpoint(run_dir, _payload(cfg, done, nets, optimizer))
+            if stage is not None and not stage.published:
+                run_dir = stage.publish()
+        if distributed:
+            dist.barrier()
+        last_ckpt_step = done
+        summary["checkpoint"] = str(out / CHECKPOINT_NAME)
+
+    def interrupted(done: int):
+        if last_ckpt_step != done and done > 0:
+            checkpoint(done)
+        if is_main:
+            bar.write(f"interrupted after step {done}; " + (
+                f"checkpoint {out / CHECKPOINT_NAME} (step {last_ckpt_step}): continue with --resume"
+                if last_ckpt_step is not None else "no step completed, nothing written"), file=sys.stderr)
+        return KeyboardInterrupt()
+
     nets.train()
     try:
-        it = iter(loader) if start < total else None
-        for step in range(start, total):
-            batch = next(it)
-            for g in optimizer.param_groups:
-                g["lr"] = _lr_at(cfg, step)
-            terms, adjacent, direct = compute_loss(model, batch, cfg, opts, device, amp)
-            loss = terms["loss"]
-            bad = torch.tensor([0.0 if torch.isfinite(loss.detach()) else 1.0], device=device)
-            if distributed:
-                dist.all_reduce(bad, op=dist.ReduceOp.MAX)
-            if bad.item() > 0:
-                raise TrainingDiverged(step + 1, float(loss.detach()),
-                                       ckpt_path if last_ckpt_step is not None else None, last_ckpt_step)
-            optimizer.zero_grad(set_to_none=True)
-            if scaler is not None:  # float16 autocast: scaled gradients
-                scaler.scale(loss).backward()
-                scaler.unscale_(optimizer)
-            else:
-                loss.backward()
-            if cfg.optim.grad_clip:
-                torch.nn.utils.clip_grad_norm_(nets.parameters(), cfg.optim.grad_clip)
-            if scaler is not None:
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                optimizer.step()
-            done = step + 1
-            summary["step"], summary["loss"] = done, float(loss.detach())
-            now = time.perf_counter()
-            if now - t_last > 2.0:
-                rate = (done - n_last) / (now - t_last)
-                t_last, n_last = now, done
-            bar.update(1)
-            bar.set_postfix(loss=f"{summary['loss']:.4f}", steps_s=f"{rate:.2f}", refresh=False)
-            if cfg.train.log_every and (done % cfg.train.log_every == 0 or done == total):
-                log.write({"event": "train", "step": done, "lr": optimizer.param_groups[0]["lr"],
-                           "steps_per_s": rate, **_scalars(terms)})
-            if is_main and cfg.train.consistency_every and done % cfg.train.consistency_every == 0:
-                check = consistency.window_check(adjacent, cfg.target_index, direct)
-                log.write({"event": "consistency", "step": done, **check})
-            if cfg.validation.every and done % cfg.validation.every == 0 and (val or val_ds is not None):
-                if is_main:
-                    summary["validation"] = run_validation(nets, cfg, val, trajs, device, val_ds)
-                    log.write({"event": "validation", "step": done, **summary["validation"]})
-                    bar.write(f"step {done}: " + ", ".join(f"{k} {v:.4f}" for k, v in summary["validation"].items()))
+        with _StopRequest() as stop:
+            it = iter(loader) if start < total else None
+            for step in range(start, total):
+                try:
+                    batch = next(it)
+                except Exception:
+                    if stop.requested:  # loader workers stopped by the same Ctrl-C
+                        raise interrupted(step) from None
+                    raise
+                for g in optimizer.param_groups:
+                    g["lr"] = _lr_at(cfg, step)
+                terms, adjacent, direct = compute_loss(model, batch, cfg, opts, device, amp)
+                loss = terms["loss"]
+                bad = torch.tensor([0.0 if torch.isfinite(loss.detach()) else 1.0], device=device)
                 if distributed:
-                    dist.barrier()
-            if (cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0) or done == total:
-                if is_main:
-                    ckpt_mod.save(ckpt_path, _payload(cfg, done, nets, optimizer))
-                if distributed:
-                    dist.barrier()
-                last_ckpt_step = done
-                summary["checkpoint"] = str(ckpt_path)
+                    dist.all_reduce(bad, op=dist.ReduceOp.MAX)
+                if bad.item() > 0:
+                    raise TrainingDiverged(step + 1, float(loss.detach()),
+                                           out / CHECKPOINT_NAME if last_ckpt_step is not None else None,
+                                           last_ckpt_step)
+                optimizer.zero_grad(set_to_none=True)
+                if scaler is not None:  # float16 autocast: scaled gradients
+                    scaler.scale(loss).backward()
+                    scaler.unscale_(optimizer)
+                else:
+                    loss.backward()
+                if cfg.optim.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(nets.parameters(), cfg.optim.grad_clip)
+                if scaler is not None:
+                    scaler.step(optimizer)
+                    scaler.update()
+                else:
+                    optimizer.step()
+                done = step + 1
+                summary["step"], summary["loss"] = done, float(loss.detach())
+                now = time.perf_counter()
+                if now - t_last > 2.0:
+                    rate = (done - n_last) / (now - t_last)
+                    t_last, n_last = now, done
+                bar.update(1)
+                bar.set_postfix(loss=f"{summary['loss']:.4f}", steps_s=f"{rate:.2f}", refresh=False)
+                if cfg.train.log_every and (done % cfg.train.log_every == 0 or done == total):
+                    log.write({"event": "train", "step": done, "lr": optimizer.param_groups[0]["lr"],
+                               "steps_per_s": rate, **_scalars(terms)})
+                if is_main and cfg.train.consistency_every and done % cfg.train.consistency_every == 0:
+                    check = consistency.window_check(adjacent, cfg.target_index, direct)
+                    log.write({"event": "consistency", "step": done, **check})
+                if cfg.validation.every and done % cfg.validation.every == 0 and (val or val_ds is not None):
+                    if is_main:
+                        summary["validation"] = run_validation(nets, cfg, val, trajs, device, val_ds)
+                        log.write({"event": "validation", "step": done, **summary["validation"]})
+                        bar.write(f"step {done}: " + ", ".join(f"{k} {v:.4f}" for k, v in summary["validation"].items()))
+                    if distributed:
+                        dist.barrier()
+                if (cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0) or done == total:
+                    checkpoint(done)
+                stopping = stop.requested
+                if distributed:  # every rank stops after the same step
+                    flag = torch.tensor([1.0 if stopping else 0.0], device=device)
+                    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                    stopping = flag.item() > 0
+                if stopping and done < total:
+                    raise interrupted(done)
         if is_main and summary["step"] >= total:
-            ckpt_mod.save(out / MODEL_NAME, ckpt_mod.model_payload(
+            ckpt_mod.save(run_dir / MODEL_NAME, ckpt_mod.model_payload(
                 ckpt_mod.architecture(cfg.model), (cfg.data.height, cfg.data.width), nets.depth, nets.pose))
             summary["model"] = str(out / MODEL_NAME)
     finally:
         bar.close()
         log.close()
         del loader
+        if stage is not None:
+            stage.discard()  # nothing happens once published
         if own_group:
             dist.destroy_process_group()
     return (summary, nets) if return_networks else summary

@@ -75,10 +75,12 @@ class NetworkPredictor:
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: str = "cpu",
                         threads: int | None = None) -> "NetworkPredictor":
-        """Load a checkpoint (None: the shipped demo model).  Bad file -> InputError naming it."""
+        """Load a checkpoint (None: the shipped demo model).  Bad file -> InputError naming it
+        (and the key); the sizes it holds are bounded before any network is allocated."""
         path = demo_checkpoint_path() if path is None else Path(path)
         ckpt = ckpt_mod.load(path)
-        arch, (h, w) = ckpt_mod.checkpoint_architecture(ckpt, path)
+        arch, (h, w) = ckpt_mod.checkpoint_architecture(ckpt, path)  # bounded sizes
+        ckpt_mod.check_weights(ckpt, arch, path)  # before allocating: shapes fit the architecture
         try:
             depth, pose = ckpt_mod.build_networks(arch)
         except (ValueError, TypeError, KeyError) as exc:
