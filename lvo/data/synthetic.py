@@ -645,8 +645,12 @@ def write_synthetic_dataset(out: str | Path, sequences: list[int], frames: int, 
         if not 0 <= q <= MAX_SEQUENCE:
             raise InputError(f"sequence index {q} out of range 0..{MAX_SEQUENCE}", "--sequences")
     check_output_folder(out, overwrite)
-    with StagedFolder(out, overwrite) as staging:
-        rel = _write_dataset(staging, seqs, frames, height, width, texture, lighting, seed, progress)
+    try:
+        with StagedFolder(out, overwrite) as staging:
+            rel = _write_dataset(staging, seqs, frames, height, width, texture, lighting, seed, progress)
+    except OSError as exc:  # a full disk, a folder made read-only meanwhile: nothing partial is left
+        raise InputError(f"could not write the dataset ({exc.strerror or exc}); the output folder is left as it "
+                         "was", out) from None
     return [Path(out) / r for r in rel]
 
 
