@@ -6,6 +6,9 @@ Two pieces, for every command that writes a folder (``lvo-synth OUT``, ``lvo-tra
 * :func:`check_output_folder` (before any work): refuses a target that is a file, lies below a
   file, cannot be created, or is a non-empty folder while ``overwrite`` is off, with an
   :class:`lvo.errors.InputError` naming the folder (the CLIs turn it into one line and exit 2).
+  Since ``overwrite`` removes the old folder, it replaces only what the command recognises as
+  its own output (``own_names``: the top-level names it writes) and never the folder holding
+  the current directory: a mistyped ``--out ~`` is refused, not deleted.
 * :class:`StagedFolder`: the output is written into a hidden staging folder beside the target,
   ``.<name>.partial-<pid>-<random>`` (same file system, so moving it into place is a rename),
   and :meth:`StagedFolder.publish` moves it into place once it is complete.  Used as a context
@@ -37,6 +40,7 @@ import re
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Collection
 
 from .errors import InputError
 
@@ -62,13 +66,22 @@ def folder_is_empty(folder: str | Path) -> bool:
     return not folder.exists() or (folder.is_dir() and not _entries(folder, 1))
 
 
-def check_output_folder(out: str | Path, overwrite: bool = False, flag: str = "--overwrite") -> bool:
+def foreign_entries(folder: str | Path, own_names: Collection[str]) -> list[str]:
+    """Top-level entries of ``folder`` that are not in ``own_names`` (hidden ``.*.tmp`` files of
+    interrupted atomic writes count as own)."""
+    return sorted(e.name for e in Path(folder).iterdir()
+                  if e.name not in own_names and not (e.name.startswith(".") and e.name.endswith(".tmp")))
+
+
+def check_output_folder(out: str | Path, overwrite: bool = False, flag: str = "--overwrite",
+                        own_names: Collection[str] | None = None) -> bool:
     """Refuse an output folder that cannot or must not be written; returns True when it holds
     something (and ``overwrite`` allows replacing it).
 
     Refused (InputError naming the folder): a path that exists and is not a folder; a path
     below a file or in a folder without write permission; a non-empty folder unless
-    ``overwrite`` (the message names ``flag``, the option that allows it).
+    ``overwrite`` (the message names ``flag``, the option that allows it); with ``overwrite``, a
+    folder holding the current directory, or holding entries outside ``own_names`` (when given).
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -81,6 +94,15 @@ def check_output_folder(out: str | Path, overwrite: bool = False, flag: str = "-
             shown = ", ".join(names) + (", ..." if len(names) == 3 else "")
             raise InputError(f"output folder is not empty (holds {shown}); pass {flag} to replace it, "
                              "or choose another folder", out)
+        if names:
+            here, target = Path.cwd().resolve(), out.resolve()
+            if here == target or target in here.parents:
+                raise InputError(f"{flag} would replace the folder holding the current directory", out)
+            foreign = foreign_entries(out, own_names) if own_names is not None else []
+            if foreign:
+                shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+                raise InputError(f"{flag} replaces only an earlier output of this command, and this folder also "
+                                 f"holds {shown}; remove those yourself or choose another folder", out)
         return bool(names)
     ancestor = out.absolute().parent
     while not ancestor.exists():
@@ -166,16 +188,18 @@ class StagedFolder:
     """A folder written in a hidden staging folder beside ``target`` and moved into place whole.
 
     ``path`` is where to write: the staging folder until :meth:`publish`, ``target`` after it.
-    Creating one checks the target (:func:`check_output_folder`), removes stale staging folders
-    of killed processes, and creates the staging folder (an OSError there -> InputError).
+    Creating one checks the target (:func:`check_output_folder`, with ``flag`` and
+    ``own_names``), removes stale staging folders of killed processes, and creates the staging
+    folder (an OSError there -> InputError).
     """
 
-    def __init__(self, target: str | Path, overwrite: bool = False, flag: str = "--overwrite"):
+    def __init__(self, target: str | Path, overwrite: bool = False, flag: str = "--overwrite",
+                 own_names: Collection[str] | None = None):
         self.target = Path(os.path.abspath(target))
         self.overwrite = overwrite
         self.flag = flag
         self.published = False
-        check_output_folder(self.target, overwrite, flag)
+        check_output_folder(self.target, overwrite, flag, own_names)
         parent = self.target.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)

@@ -348,7 +348,7 @@ def test_sigint_during_training_writes_a_checkpoint_then_exits_130(synth_root, t
 SYNTH = ["--sequences", "0", "--height", "32", "--width", "96", "--no-progress"]
 
 
-def test_synth_refuses_a_non_empty_folder_and_overwrite_replaces_it_whole(tmp_path, capsys):
+def test_synth_refuses_a_non_empty_folder_and_overwrite_replaces_it_whole(tmp_path, capsys, monkeypatch):
     old = tmp_path / "old"
     assert synth_main([str(old), "--frames", "6", *SYNTH]) == 0
     before = tree_digest(old)
@@ -361,6 +361,17 @@ def test_synth_refuses_a_non_empty_folder_and_overwrite_replaces_it_whole(tmp_pa
     assert synth_main([str(fresh), "--frames", "3", *SYNTH]) == 0
     assert tree_digest(old) == tree_digest(fresh)  # nothing of the 6-frame dataset is left
     assert not staging_folders(old) and not staging_folders(fresh)
+    # --overwrite replaces only a dataset: not a folder holding other things, nor the current one
+    (fresh / "notes.txt").write_text("mine")
+    with pytest.raises(SystemExit) as exc:
+        synth_main([str(fresh), "--frames", "3", "--overwrite", *SYNTH])
+    assert_refused(exc, capsys, fresh, "notes.txt")
+    kept = tree_digest(old)
+    monkeypatch.chdir(old / "sequences")
+    with pytest.raises(SystemExit) as exc:
+        synth_main([str(old), "--frames", "3", "--overwrite", *SYNTH])
+    assert_refused(exc, capsys, old, "current directory")
+    assert (fresh / "notes.txt").read_text() == "mine" and tree_digest(old) == kept
 
 
 @pytest.mark.parametrize("existing", [False, True])
@@ -428,22 +439,29 @@ def test_staged_folder_replaces_only_when_complete(tmp_path):
 # ----------------------------------------------------------------------------- lvo-train --out
 def test_fresh_training_refuses_a_non_empty_folder_unless_overwrite(synth_root, tmp_path, capsys):
     cfg = tiny_yaml(tmp_path / "tiny.yaml")
-    out = tmp_path / "run"
-    out.mkdir()
-    (out / "notes.txt").write_text("mine")
-    args = ["--config", str(cfg), "--data", str(synth_root), "--out", str(out), "--no-progress"]
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    args = ["--config", str(cfg), "--data", str(synth_root), "--no-progress", "--out"]
     with pytest.raises(SystemExit) as exc:
-        train_main(args)
-    assert_refused(exc, capsys, out, "--overwrite")
-    assert (out / "notes.txt").read_text() == "mine"
+        train_main(args + [str(mine)])
+    assert_refused(exc, capsys, mine, "--overwrite")
+    # --overwrite replaces only an earlier run folder, never a folder holding anything else
     with pytest.raises(SystemExit) as exc:
-        train_main(args + ["--resume", "--overwrite"])
-    assert_refused(exc, capsys, out)
-    assert train_main(args + ["--overwrite"]) == 0
+        train_main(args + [str(mine), "--overwrite"])
+    assert_refused(exc, capsys, mine, "notes.txt")
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"] and not staging_folders(mine)
+    run = tmp_path / "run"
+    trainer.train(tiny_config(optim={"max_steps": 1}), run, synth_root, progress=False)
+    with pytest.raises(SystemExit) as exc:
+        train_main(args + [str(run), "--resume", "--overwrite"])
+    assert_refused(exc, capsys, run)
+    assert train_main(args + [str(run), "--overwrite"]) == 0
     capsys.readouterr()
-    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.prev.pt", "checkpoint.pt", "config.yaml",
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.prev.pt", "checkpoint.pt", "config.yaml",
                                                      "log.jsonl", "model.pt"]
-    assert log_steps(out / "log.jsonl") == [1, 2, 3, 4]
+    assert log_steps(run / "log.jsonl") == [1, 2, 3, 4]
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
 
 
 def test_overwrite_keeps_the_old_run_until_the_new_one_has_a_checkpoint(synth_root, tmp_path, monkeypatch):
@@ -475,3 +493,58 @@ def test_an_output_that_cannot_be_a_folder_is_refused_before_training(synth_root
         train_main(["--config", str(cfg), "--data", str(synth_root), "--out", str(out), "--no-progress"])
     assert_refused(exc, capsys, out)
     assert a_file.read_text() == "x"
+
+
+# ----------------------------------------------------------------------------- tools/fault_inject.py
+def _fault_inject():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fault_inject", REPO / "tools" / "fault_inject.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["fault_inject"] = mod  # its dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fault_inject_checkers_tell_corrupt_from_complete(tmp_path):
+    import shutil
+
+    fi = _fault_inject()
+    synth = fi.SynthCommand()
+    synth.prepare(tmp_path / "s")
+    ref_a, ref_b = tmp_path / "s" / "reference_a", tmp_path / "s" / "reference_b"
+    out = tmp_path / "s" / "x"
+    trial = fi.Trial([], out, {"keys": {"a"}, "new": "a"})
+    assert synth.check(trial).kind == fi.ABSENT
+    shutil.copytree(ref_a, out)
+    assert synth.check(trial).kind == fi.COMPLETE
+    next((out / "sequences" / "01" / "depth").iterdir()).unlink()  # one frame missing
+    assert synth.check(trial).kind == fi.CORRUPT
+    shutil.rmtree(out)
+    shutil.copytree(ref_a, out)
+    shutil.copytree(ref_b, out, dirs_exist_ok=True)  # b written over a: mixed
+    assert synth.check(fi.Trial([], out, {"keys": {"a", "b"}, "new": "b", "old": "a"})).kind == fi.CORRUPT
+
+    train = fi.TrainCommand()
+    train.prepare(tmp_path / "t")
+    run = tmp_path / "t" / "run"
+    trainer.train(load_train_config(train.config), run, train.data, progress=False)
+    assert train.check(fi.Trial([], run)).kind == fi.COMPLETE
+    damaged = {}
+    for what in ("truncated_checkpoint", "no_model", "log_gap", "prev_newer"):
+        d = tmp_path / "t" / what
+        shutil.copytree(run, d)
+        damaged[what] = d
+    ck = damaged["truncated_checkpoint"] / "checkpoint.pt"
+    ck.write_bytes(ck.read_bytes()[:5000])
+    (damaged["no_model"] / "model.pt").unlink()
+    log = damaged["log_gap"] / "log.jsonl"
+    lines = log.read_text().splitlines()
+    log.write_text("\n".join(lines[:5] + lines[6:]) + "\n")
+    shutil.copyfile(run / "checkpoint.pt", damaged["prev_newer"] / "checkpoint.prev.pt")
+    ckpt_mod.save(damaged["prev_newer"] / "checkpoint.pt",
+                  {**torch.load(run / "checkpoint.prev.pt", weights_only=True)})
+    assert train.check(fi.Trial([], damaged["truncated_checkpoint"])).kind == fi.CORRUPT
+    assert train.check(fi.Trial([], damaged["no_model"])).kind == fi.RESUMABLE
+    assert train.check(fi.Trial([], damaged["log_gap"])).kind == fi.CORRUPT
+    assert train.check(fi.Trial([], damaged["prev_newer"])).kind == fi.CORRUPT

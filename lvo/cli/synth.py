@@ -5,7 +5,8 @@
 
 All arguments (sizes bounded, see :data:`lvo.data.synthetic.MAX_SIDE`) and OUT are validated
 before anything is rendered; bad input exits with status 2 and one line.  A non-empty OUT is
-refused unless ``--overwrite``.  The dataset is written into a hidden staging folder beside OUT
+refused unless ``--overwrite``, which replaces only an earlier dataset (a folder holding just
+``sequences/`` and ``poses/``).  The dataset is written into a hidden staging folder beside OUT
 and moved into place when complete: OUT is never partial or mixed, and with ``--overwrite`` the
 old dataset is replaced only once the new one is complete.
 """
@@ -14,7 +15,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..data.synthetic import LIGHTINGS, TEXTURES, parse_sequences, validate_options, write_synthetic_dataset
+from ..data.synthetic import (DATASET_NAMES, LIGHTINGS, TEXTURES, parse_sequences, validate_options,
+                              write_synthetic_dataset)
 from ..errors import cli_entry
 from ..outdir import check_output_folder
 
@@ -43,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     frames, height, width, seed = validate_options(args.frames, args.height, args.width, args.texture,
                                                    args.lighting, args.seed)
     out = Path(args.out)
-    check_output_folder(out, args.overwrite)
+    check_output_folder(out, args.overwrite, own_names=DATASET_NAMES)
     folders = write_synthetic_dataset(out, seqs, frames, height, width, args.texture, args.lighting, seed,
                                       progress=not args.no_progress, overwrite=args.overwrite)
     print(f"wrote {len(folders)} sequence(s) x {frames} frames at {height}x{width} to {out}")

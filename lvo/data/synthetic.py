@@ -57,6 +57,7 @@ MAX_SEQUENCE = 99
 # (measured at 512x1664), so a 4096x4096 frame needs about 5 GB; 4096 is 3.3x KITTI's width.
 MAX_SIDE = 4096
 MAX_FRAMES = 100_000
+DATASET_NAMES = ("sequences", "poses")  # the top level of a dataset: what --overwrite may replace
 _PATH_REACH = 14.0  # beyond this lateral distance the ground is verge whichever piece is nearest
 
 _SUN = np.array([-0.35, -0.85, 0.40]) / np.linalg.norm([-0.35, -0.85, 0.40])
@@ -644,9 +645,9 @@ def write_synthetic_dataset(out: str | Path, sequences: list[int], frames: int, 
     for q in seqs:
         if not 0 <= q <= MAX_SEQUENCE:
             raise InputError(f"sequence index {q} out of range 0..{MAX_SEQUENCE}", "--sequences")
-    check_output_folder(out, overwrite)
+    check_output_folder(out, overwrite, own_names=DATASET_NAMES)
     try:
-        with StagedFolder(out, overwrite) as staging:
+        with StagedFolder(out, overwrite, own_names=DATASET_NAMES) as staging:
             rel = _write_dataset(staging, seqs, frames, height, width, texture, lighting, seed, progress)
     except OSError as exc:  # a full disk, a folder made read-only meanwhile: nothing partial is left
         raise InputError(f"could not write the dataset ({exc.strerror or exc}); the output folder is left as it "

@@ -21,7 +21,8 @@ optimizer, step and RNG states from ``out/checkpoint.pt`` and continues as if un
 
 Nothing is lost and nothing is mixed:
 
-* A fresh run refuses a non-empty ``out`` unless ``overwrite``; it writes into a hidden staging
+* A fresh run refuses a non-empty ``out`` unless ``overwrite`` (which replaces only an earlier
+  run folder, holding nothing but :data:`RUN_NAMES`); it writes into a hidden staging
   folder beside ``out`` (:class:`lvo.outdir.StagedFolder`) that is moved into place at the first
   checkpoint, so ``out`` is absent (or, with ``overwrite``, still the old run) until there is
   something to resume, and from then on always holds a checkpoint.
@@ -73,8 +74,11 @@ logger = logging.getLogger(__name__)
 CHECKPOINT_NAME = "checkpoint.pt"
 PREV_CHECKPOINT_NAME = "checkpoint.prev.pt"    # the checkpoint before checkpoint.pt
 BAD_CHECKPOINT_NAME = "checkpoint.bad.pt"      # an unloadable checkpoint.pt set aside on resume
+CONFIG_NAME = "config.yaml"
 MODEL_NAME = "model.pt"
 LOG_NAME = "log.jsonl"
+# everything a run folder holds: what --overwrite may replace
+RUN_NAMES = (CHECKPOINT_NAME, PREV_CHECKPOINT_NAME, BAD_CHECKPOINT_NAME, MODEL_NAME, LOG_NAME, CONFIG_NAME)
 
 
 class TrainingDiverged(RuntimeError):
@@ -473,7 +477,7 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
         if ckpt_path.is_file() and not overwrite:
             raise InputError("output folder already holds a checkpoint; pass --resume to continue it, --overwrite "
                              "to replace it, or choose another --out", ckpt_path)
-        check_output_folder(out, overwrite)
+        check_output_folder(out, overwrite, own_names=RUN_NAMES)
 
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
@@ -511,9 +515,9 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
                 os.replace(ckpt_path, out / BAD_CHECKPOINT_NAME)  # keep the bad file; never rotate it into prev
                 logger.warning("kept the unloadable %s as %s", ckpt_path, out / BAD_CHECKPOINT_NAME)
         else:
-            stage = StagedFolder(out, overwrite)
+            stage = StagedFolder(out, overwrite, own_names=RUN_NAMES)
             run_dir = stage.path
-        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+        atomic_write_text(run_dir / CONFIG_NAME, yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
     log = JsonlLog(run_dir / LOG_NAME, is_main, start if resume else None)
 
     sampler = WindowBatchSampler(len(dataset), cfg.optim.batch_size, cfg.seed, start, rank, world)
