@@ -15,8 +15,9 @@ Two pieces, for every command that writes a folder (``lvo-synth OUT``, ``lvo-tra
   manager it publishes on a clean exit and removes the staging folder on any exception
   (Ctrl-C included)::
 
-      check_output_folder(out, overwrite)          # early, before the expensive part
-      with StagedFolder(out, overwrite) as tmp:    # tmp: the staging folder
+      OWN = ("report.txt", "trajectories")                     # what the command writes
+      check_output_folder(out, overwrite, own_names=OWN)       # early, before the expensive part
+      with StagedFolder(out, overwrite, own_names=OWN) as tmp: # tmp: the staging folder
           write everything under tmp
       # here ``out`` is the complete new folder; after an exception it is untouched
 

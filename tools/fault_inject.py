@@ -15,7 +15,8 @@ the command's output folder is classified by the command's checker:
 
 Kill delays are drawn uniformly between 0.8x the time the command took to write its first file
 and 1.05x its whole run, both measured by one unkilled calibration run per command (whose output
-must itself check complete), so most kills land while the command is writing.
+must itself check complete) or, where a command's trials differ in length, by its own reference
+runs (:meth:`Command.kill_window`), so most kills land while the command is writing.
 
 Prints one JSON object: ``{"seed", "kills", COMMAND: {"runs", "kills", "kills_while_writing"
 (after the calibration run's first file), "finished_before_kill",
@@ -89,6 +90,10 @@ class Command:
         """The trial that completes a RESUMABLE output (None: the command cannot resume)."""
         return None
 
+    def kill_window(self, trial: Trial) -> tuple[float, float] | None:
+        """(earliest, latest) kill delay in seconds for ``trial``; None: the calibration run's."""
+        return None
+
 
 def tree_digest(root: Path) -> str:
     """sha256 over every file's relative path and bytes (hidden temporaries included)."""
@@ -103,23 +108,29 @@ def tree_digest(root: Path) -> str:
 class SynthCommand(Command):
     """``lvo-synth``: fresh datasets and ``--overwrite`` of earlier ones, with two parameter sets.
 
-    Complete = byte-identical to a reference dataset of the same parameters written unkilled
-    (rendering is deterministic); with ``--overwrite`` the old or the new reference.
+    Complete = byte-identical to a reference dataset of the same parameters written unkilled by
+    the same command (rendering is deterministic); with ``--overwrite`` the old or the new
+    reference.  The reference runs also time each parameter set for its kill window.
     """
 
     name = "lvo-synth"
-    PARAMS = {"a": ["--sequences", "0-1", "--frames", "6"], "b": ["--sequences", "1", "--frames", "4"]}
+    PARAMS = {"a": ["--sequences", "0-1", "--frames", "16"], "b": ["--sequences", "1", "--frames", "10"]}
     SIZE = ["--height", "64", "--width", "208", "--no-progress"]
 
     def prepare(self, work: Path) -> None:
-        from lvo.data.synthetic import parse_sequences, write_synthetic_dataset
-
         self.work = work
-        self.reference = {}
+        self.reference, self.windows = {}, {}
         for key, args in self.PARAMS.items():
             ref = work / f"reference_{key}"
-            write_synthetic_dataset(ref, parse_sequences(args[1]), int(args[3]), 64, 208, progress=False)
+            proc = start(Trial(["lvo.cli.synth", str(ref), *args, *self.SIZE], ref), work, 1000 + len(self.reference))
+            t_first, t_all = first_output_time(proc, ref)
+            if proc.returncode != 0:
+                raise RuntimeError(f"reference dataset {key} failed (exit {proc.returncode}), see {work}")
             self.reference[key] = tree_digest(ref)
+            self.windows[key] = (0.8 * t_first, 1.05 * t_all)
+
+    def kill_window(self, trial):
+        return self.windows[trial.expect["new"]]
 
     def trial(self, k, rng, history):
         key = rng.choice(sorted(self.PARAMS))
@@ -316,21 +327,22 @@ def inject(command: Command, kills: int, rng: random.Random, work: Path) -> dict
         counts["corrupt_details"].append(f"calibration run exit {proc.returncode}: {verdict.kind} {verdict.why}")
     history.append((cal, verdict))
     lo, hi = 0.8 * t_first, 1.05 * t_all
-    counts["kill_window_s"] = [round(lo, 2), round(hi, 2)]
+    counts["kill_window_s"] = [round(lo, 2), round(hi, 2)]  # the calibration run's
 
     k = 0
     while counts["kills"] < kills and k < 4 * kills:  # until `kills` runs were really killed
         k += 1
         trial = command.trial(k, rng, history)
         proc = start(trial, logs, k)
-        delay = rng.uniform(lo, hi)
+        t_lo, t_hi = command.kill_window(trial) or (lo, hi)
+        delay = rng.uniform(t_lo, t_hi)
         try:
             proc.wait(timeout=delay)
             counts["finished_before_kill"] += 1
         except subprocess.TimeoutExpired:
             kill_group(proc)
             counts["kills"] += 1
-            counts["kills_while_writing"] += int(delay >= t_first)
+            counts["kills_while_writing"] += int(delay >= t_lo / 0.8)
         verdict = command.check(trial)
         counts["runs"] += 1
         counts[verdict.kind] += 1

@@ -8,8 +8,9 @@ gives one line ``error: FILE[:LINE]: message`` on stderr and exit status 2; a Na
 with status 3 naming the step, leaving the last good checkpoint.  Ctrl-C (SIGINT) finishes the
 step in progress, writes a checkpoint and exits with status 130.
 
-A fresh run into a non-empty ``--out`` is refused unless ``--overwrite`` (the old folder is then
-replaced at the new run's first checkpoint; until then it stays as it was).  ``--resume``
+A fresh run into a non-empty ``--out`` is refused unless ``--overwrite``, which replaces only an
+earlier run folder (holding nothing but lvo-train's own files), and only at the new run's first
+checkpoint: until then the old folder stays as it was.  ``--resume``
 continues from ``OUT/checkpoint.pt``, or from ``OUT/checkpoint.prev.pt`` when the newest one is
 unloadable, and repairs a truncated last line of ``OUT/log.jsonl``.
 """

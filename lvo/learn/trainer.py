@@ -355,6 +355,7 @@ def load_training_checkpoint(path: Path, cfg: Config, nets: Networks, optimizer,
         raise InputError("not a training checkpoint (cannot resume from an inference model)", path)
     arch, size = ckpt_mod.checkpoint_architecture(ckpt, path)
     ckpt_mod.check_architecture(arch, ckpt_mod.architecture(cfg.model), path)
+    ckpt_mod.check_weights(ckpt, arch, path)
     ckpt_mod.load_weights(nets.depth, ckpt.get("depth"), path, "depth")
     ckpt_mod.load_weights(nets.pose, ckpt.get("pose"), path, "pose")
     try:

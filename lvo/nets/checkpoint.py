@@ -198,9 +198,8 @@ def load_weights(net: torch.nn.Module, state: dict, path: str | Path, what: str)
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as exc:
-        first = str(exc).splitlines()
-        detail = " ".join(s.strip() for s in first[:3])[:300]
-        raise InputError(f"{what} network in the checkpoint does not match the architecture: {detail}", path) from None
+        raise InputError(f"{what} network in the checkpoint does not match the architecture: {_one_line(exc)}",
+                         path) from None
 
 
 def check_architecture(stored: dict, expected: dict, path: str | Path) -> None:
