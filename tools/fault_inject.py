@@ -118,6 +118,7 @@ class SynthCommand(Command):
     SIZE = ["--height", "64", "--width", "208", "--no-progress"]
 
     def prepare(self, work: Path) -> None:
+        work.mkdir(parents=True, exist_ok=True)
         self.work = work
         self.reference, self.windows = {}, {}
         for key, args in self.PARAMS.items():
@@ -185,6 +186,7 @@ class TrainCommand(Command):
     def prepare(self, work: Path) -> None:
         from lvo.data.synthetic import write_synthetic_dataset
 
+        work.mkdir(parents=True, exist_ok=True)
         self.work = work
         self.data = work / "train_data"
         write_synthetic_dataset(self.data, [0, 1], frames=10, height=64, width=208, seed=2, progress=False)
