@@ -139,3 +139,25 @@ def test_eval_refuses_tum_estimates_out_of_time_order(tmp_path, case, words):
         lines[3] = lines[2].split(" ", 1)[0] + " " + lines[3].split(" ", 1)[1]
     est.write_text("\n".join(lines) + "\n")
     _refused(_cli("lvo.cli.eval", "traj", "--ref", ref, "--est", est, "--format", "tum"), *words)
+
+
+def test_run_output_folder_is_protected_and_written_as_a_set(kitti_mini, tmp_path):
+    """A second run into the same --out is refused (its files untouched), --overwrite replaces only an
+    earlier lvo-run output, and a folder that cannot be written is refused before the run."""
+    base = ["lvo.cli.run", "--root", kitti_mini, "--sequence", "seq1", "--geometry-only", "--max-frames", "12",
+            "--no-progress", "--out"]
+    out = tmp_path / "out"
+    assert _cli(*base, out).returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    _refused(_cli(*base, out), str(out), "--overwrite")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    (out / "notes.txt").write_text("mine")
+    _refused(_cli(*base, out, "--overwrite"), "notes.txt")
+    (out / "notes.txt").unlink()
+    assert _cli(*base, out, "--overwrite").returncode == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(before)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]   # no staging folder left
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    _refused(_cli(*base, a_file), "a_file", "not a folder")
+    _refused(_cli(*base, a_file / "below"), "a_file")

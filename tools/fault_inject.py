@@ -269,7 +269,76 @@ class TrainCommand(Command):
         return Verdict(RESUMABLE, f"step {step} of {total}")
 
 
-COMMANDS: dict[str, type[Command]] = {"lvo-train": TrainCommand, "lvo-synth": SynthCommand}
+# ----------------------------------------------------------------------------- lvo-run
+class RunCommand(Command):
+    """``lvo-run``: fresh runs and ``--overwrite`` of earlier ones on a small synthetic sequence, with two
+    settings (geometry only, and the demo model's networks).
+
+    Complete = the same set of files as the unkilled reference run of the same setting, with
+    byte-identical trajectories (runs are deterministic) and a report.json that parses; with
+    ``--overwrite``, the old setting's or the new one's.  Anything else in the folder is corrupt.
+    """
+
+    name = "lvo-run"
+    PARAMS = {"geometry": ["--geometry-only"], "network": []}
+    TRAJ = ("00_optimized.txt", "00_optimized.tum", "00_raw.txt", "00_raw.tum")
+
+    def prepare(self, work: Path) -> None:
+        from lvo.data.synthetic import write_synthetic_dataset
+
+        work.mkdir(parents=True, exist_ok=True)
+        self.work = work
+        self.data = work / "run_data"
+        write_synthetic_dataset(self.data, [0], frames=30, height=128, width=416, seed=4, progress=False)
+        self.reference, self.windows = {}, {}
+        for key in self.PARAMS:
+            ref = work / f"reference_run_{key}"
+            proc = start(Trial(self._argv(ref, key), ref), work, 2000 + len(self.reference))
+            t_first, t_all = first_output_time(proc, ref)
+            if proc.returncode != 0:
+                raise RuntimeError(f"reference run {key} failed (exit {proc.returncode}), see {work}")
+            self.reference[key] = self._digest(ref)
+            self.windows[key] = (0.3 * t_all, 1.05 * t_all)
+
+    def _argv(self, out: Path, key: str, *extra: str) -> list[str]:
+        return ["lvo.cli.run", "--root", str(self.data), "--sequence", "00", "--out", str(out), "--no-progress",
+                *self.PARAMS[key], *extra]
+
+    def _digest(self, out: Path) -> tuple:
+        files = tuple(sorted(p.name for p in out.iterdir()))
+        trajs = tuple(hashlib.sha256((out / n).read_bytes()).hexdigest() for n in self.TRAJ if (out / n).exists())
+        return files, trajs
+
+    def kill_window(self, trial):
+        return self.windows[trial.expect["new"]]
+
+    def trial(self, k, rng, history):
+        key = rng.choice(sorted(self.PARAMS))
+        done = [t for t, v in history if v.kind == COMPLETE and t.out.exists()]
+        if done and rng.random() < 0.5:
+            old = rng.choice(done)
+            return Trial(self._argv(old.out, key, "--overwrite"), old.out,
+                         {"keys": {old.expect["now"], key}, "new": key, "old": old.expect["now"]})
+        out = self.work / f"run_{k:03d}"
+        return Trial(self._argv(out, key), out, {"keys": {key}, "new": key})
+
+    def check(self, trial):
+        out = trial.out
+        if not out.exists():
+            return Verdict(CORRUPT, "the run being overwritten is gone") if "old" in trial.expect else Verdict(ABSENT)
+        try:
+            json.loads((out / "report.json").read_text())
+        except (OSError, ValueError) as exc:
+            return Verdict(CORRUPT, f"report.json: {exc.__class__.__name__}: {exc}")
+        digest = self._digest(out)
+        for key in trial.expect["keys"]:
+            if digest == self.reference[key]:
+                trial.expect["now"] = key
+                return Verdict(COMPLETE, key)
+        return Verdict(CORRUPT, f"{out} matches neither reference run {sorted(trial.expect['keys'])}")
+
+
+COMMANDS: dict[str, type[Command]] = {"lvo-train": TrainCommand, "lvo-synth": SynthCommand, "lvo-run": RunCommand}
 
 
 # ----------------------------------------------------------------------------- the loop

@@ -3,15 +3,37 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import re
 import sys
 import tempfile
 from pathlib import Path
 
 from ..errors import InputError, cli_entry
+from ..outdir import StagedFolder, check_output_folder
 from .common import add_verbose, setup_logging
 
 #: exit status of a run that finished but whose result means nothing (see the README)
 EXIT_NOT_A_RESULT = 3
+
+
+class RunOutputNames:
+    """The top-level names an ``lvo-run`` output folder holds (what ``--overwrite`` may replace):
+    trajectories, report, table, evo archives, plots and images, per-run folders."""
+
+    PATTERN = re.compile(r"(.+_(raw|optimized)\.(txt|tum)|report\.(json|md|html)|table\.(md|csv)|.+_ape\.zip"
+                         r"|.+\.png|run-\d+)")
+
+    def __contains__(self, name: object) -> bool:
+        return isinstance(name, str) and self.PATTERN.fullmatch(name) is not None
+
+    def __iter__(self):
+        return iter(())
+
+    def __len__(self) -> int:
+        return 0
+
+
+RUN_OUTPUTS = RunOutputNames()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=1,
                    help="run every sequence N times with seeds SEED, SEED+1, ... into OUT/run-<seed>/ and write "
                         "OUT/table.md and table.csv (mean, std, max over the runs)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier lvo-run output in --out (refused otherwise; other files are never removed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbose(p)
     return p
@@ -109,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.root or args.sequence or args.input:
             raise InputError("--demo takes no --root/--sequence/--input", "--demo")
         out = Path(args.out) if args.out else Path("runs") / f"demo-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        check_output_folder(out, args.overwrite, own_names=RUN_OUTPUTS)
         with tempfile.TemporaryDirectory(prefix="lvo-demo-") as tmp:
             root, sequences = pipeline.render_demo_sequence(Path(tmp), progress=not args.no_progress)
             summary = _run(root, sequences, args, config, out, outputs, pipeline)
@@ -118,12 +143,14 @@ def main(argv: list[str] | None = None) -> int:
         seqs = [_open_input(path, args) for path in args.input]
         out = Path(args.out) if args.out else \
             Path("runs") / f"{'-'.join(s.name for s in seqs)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        check_output_folder(out, args.overwrite, own_names=RUN_OUTPUTS)
         summary = _run_sequences(seqs, args, config, out, outputs, pipeline)
     else:
         if not args.root or not args.sequence:
             raise InputError("give --input PATH, or --root and --sequence (or --demo)", "lvo-run")
         out = Path(args.out) if args.out else \
             Path("runs") / f"{'-'.join(args.sequence)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        check_output_folder(out, args.overwrite, own_names=RUN_OUTPUTS)
         summary = _run(Path(args.root), args.sequence, args, config, out, outputs, pipeline)
     print(summary)
     print(f"outputs in {out}")
@@ -181,19 +208,22 @@ def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
         return results
 
     if args.runs == 1:
-        return outputs.write_outputs(out, run_all(config), compare)
+        results = run_all(config)
+        with StagedFolder(out, args.overwrite, own_names=RUN_OUTPUTS) as tmp:  # the whole set, or nothing
+            return outputs.write_outputs(tmp, results, compare)
     from ..eval.table import write_run_table
 
     first = config.frontend.ransac_seed
-    run_dirs, refs = [], {}
-    for seed in range(first, first + args.runs):
-        cfg = dataclasses.replace(config, frontend=dataclasses.replace(config.frontend, ransac_seed=seed))
-        run_dirs.append(out / f"run-{seed}")
-        results = run_all(cfg)
-        outputs.write_outputs(run_dirs[-1], results, compare)
-        refs.update({r.sequence: r.ground_truth for r in results if r.ground_truth is not None})
-    paths = write_run_table(out, run_dirs, references=refs)
-    return paths["table.md"].read_text().rstrip()
+    with StagedFolder(out, args.overwrite, own_names=RUN_OUTPUTS) as tmp:
+        run_dirs, refs = [], {}
+        for seed in range(first, first + args.runs):
+            cfg = dataclasses.replace(config, frontend=dataclasses.replace(config.frontend, ransac_seed=seed))
+            run_dirs.append(tmp / f"run-{seed}")
+            results = run_all(cfg)
+            outputs.write_outputs(run_dirs[-1], results, compare)
+            refs.update({r.sequence: r.ground_truth for r in results if r.ground_truth is not None})
+        paths = write_run_table(tmp, run_dirs, references=refs)
+        return paths["table.md"].read_text().rstrip()
 
 
 if __name__ == "__main__":
