@@ -207,6 +207,15 @@ def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
         args.not_results = [(r.sequence, r.stats["verdict_reason"]) for r in results if r.stats["verdict"] != "ok"]
         return results
 
+    try:
+        return _write(args, config, out, outputs, run_all, compare)
+    except OSError as exc:   # a full disk, say: the staged outputs are gone, an earlier output is untouched
+        raise InputError(f"writing the outputs failed ({exc.strerror or exc}); nothing was written", out) from None
+
+
+def _write(args, config, out, outputs, run_all, compare) -> str:
+    import dataclasses
+
     if args.runs == 1:
         results = run_all(config)
         with StagedFolder(out, args.overwrite, own_names=RUN_OUTPUTS) as tmp:  # the whole set, or nothing
