@@ -194,7 +194,6 @@ def _check_before_running(seqs, args, predictor, compare, outputs) -> None:
 
 
 def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
-    import dataclasses
 
     compare = _compare_map(args.compare, [s.name for s in seqs])
     predictor = None if args.geometry_only else pipeline.load_predictor(args.checkpoint)
