@@ -161,3 +161,27 @@ def test_run_output_folder_is_protected_and_written_as_a_set(kitti_mini, tmp_pat
     a_file.write_text("x")
     _refused(_cli(*base, a_file), "a_file", "not a folder")
     _refused(_cli(*base, a_file / "below"), "a_file")
+
+
+@pytest.mark.parametrize("focal", ["nan", "inf", "0.0", "-718.856"])
+def test_bad_calibration_is_refused_before_any_frame(kitti_mini, tmp_path, focal):
+    """lvo-run and lvo-train refuse a calib.txt with a NaN, infinite, zero or negative focal length,
+    naming the file, before any frame is processed."""
+    root = tmp_path / "data"
+    src = kitti_mini / "sequences" / "seq1"
+    dst = root / "sequences" / "00"
+    shutil.copytree(src, dst)
+    lines = (src / "calib.txt").read_text().splitlines()
+    fields = lines[0].split()
+    fields[1] = focal                     # P0: fx
+    lines[0] = " ".join(fields)
+    (dst / "calib.txt").write_text("\n".join(lines) + "\n")
+    _refused(_cli("lvo.cli.run", "--root", root, "--sequence", "00", "--out", tmp_path / "o", "--no-progress"),
+             "calib.txt")
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("data: {sequences: ['00'], height: 32, width: 96, workers: 0}\n"
+                   "model: {n_frames: 3, depth_width: 0.125, pose_width: 0.125}\n"
+                   "optim: {batch_size: 2, max_steps: 2}\nvalidation: {every: 0}\n")
+    _refused(_cli("lvo.cli.train", "--config", cfg, "--data", root, "--out", tmp_path / "t", "--no-progress"),
+             "calib.txt")
+    assert not (tmp_path / "o").exists() and not (tmp_path / "t").exists()
