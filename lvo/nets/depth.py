@@ -48,8 +48,8 @@ def init_weights(module: nn.Module) -> None:
 
     PyTorch's default initialisation shrinks the activations layer by layer through this deep,
     normalisation-free ReLU stack: the initial disparity map is then almost constant and the depth
-    network barely learns (measured: coefficient of variation of the initial depth 0.013 with the
-    default, 0.14 with Xavier), so it stays a flat plane while the pose network absorbs the loss.
+    network barely learns (docs/experiments.md), so it stays a flat plane while the pose network
+    absorbs the loss.
     """
     for m in module.modules():
         if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):

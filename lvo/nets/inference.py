@@ -53,9 +53,8 @@ class NetworkPredictor:
     ``target`` (the training target index), ``architecture`` (dict), ``device``.
 
     ``threads``: torch intra-op threads for the process.  None on CPU means 1: these nets are
-    small, and on a shared 2-core machine two spinning OpenMP threads were measured 10-50x slower
-    than one (demo model, 128x416 input: depth 7.6 ms with 1 thread, 680 ms with 2 while other
-    jobs ran).  0 leaves torch's setting alone.
+    small, and spinning OpenMP threads slow down badly on a shared machine (docs/experiments.md).
+    0 leaves torch's setting alone.
     """
 
     def __init__(self, depth_net: torch.nn.Module, pose_net: torch.nn.Module, height: int, width: int,
