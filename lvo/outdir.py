@@ -130,7 +130,7 @@ def _pid_alive(pid: int) -> bool:
 def remove_stale_staging(target: str | Path) -> list[Path]:
     """Remove staging folders beside ``target`` left by processes that no longer run; returns them."""
     target = Path(os.path.abspath(target))
-    removed = []
+    removed: list[Path] = []
     if not target.parent.is_dir():
         return removed
     for entry in target.parent.iterdir():

@@ -108,11 +108,11 @@ def parse_sequences(spec: str) -> list[int]:
         for part in text.split(","):
             part = part.strip()
             if "-" in part:
-                a, b = part.split("-")
-                a, b = int(a), int(b)
-                if b < a:
+                lo_text, hi_text = part.split("-")
+                lo, hi = int(lo_text), int(hi_text)
+                if hi < lo:
                     raise ValueError
-                out.extend(range(a, b + 1))
+                out.extend(range(lo, hi + 1))
             else:
                 out.append(int(part))
     except ValueError:
