@@ -79,10 +79,10 @@ def cli_entry(fn: Callable[..., int | None]) -> Callable[..., int]:
             rc = fn(*args, **kwargs)
         except InputError as exc:
             print(f"error: {exc}", file=sys.stderr)
-            raise SystemExit(EXIT_BAD_INPUT)
+            raise SystemExit(EXIT_BAD_INPUT) from None
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
-            raise SystemExit(130)
+            raise SystemExit(130) from None
         return 0 if rc is None else int(rc)
 
     return wrapper

@@ -40,8 +40,8 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Collection
 from pathlib import Path
-from typing import Collection
 
 from .errors import InputError
 

@@ -15,8 +15,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..data.synthetic import (DATASET_NAMES, LIGHTINGS, TEXTURES, parse_sequences, validate_options,
-                              write_synthetic_dataset)
+from ..data.synthetic import (
+    DATASET_NAMES,
+    LIGHTINGS,
+    TEXTURES,
+    parse_sequences,
+    validate_options,
+    write_synthetic_dataset,
+)
 from ..errors import cli_entry
 from ..outdir import check_output_folder
 

@@ -36,8 +36,8 @@ import numpy as np
 
 from ..errors import InputError, int_in_range
 from ..fileio import atomic_write_png, atomic_write_text
-from ..outdir import StagedFolder, check_output_folder
 from ..geometry.camera import Intrinsics
+from ..outdir import StagedFolder, check_output_folder
 from .frames import Frame, check_size, encode_depth_png
 from .synth_path import StreetPath
 from .synth_texture import Texture, make_textures
