@@ -544,3 +544,20 @@ def _kitti_camera_index(camera_name, where) -> int | None:
     if s not in ("0", "1", "2", "3"):
         raise InputError(f"KITTI camera must be 0, 1, 2 or 3, got {camera_name!r}", where)
     return int(s)
+
+
+#: layouts whose ground truth is a motion-capture stream, evaluated by timestamp association
+TIMESTAMPED_LAYOUTS = ("tum", "euroc")
+
+
+def evaluation_reference(seq) -> tuple[Trajectory | None, str, float]:
+    """How a run over ``seq`` meets its ground truth: ``(reference, "frames" | "timestamps", max_diff)``.
+
+    KITTI-style layouts give one pose per frame; TUM RGB-D and EuRoC give the motion-capture stream
+    itself (``ground_truth_raw``), associated with the estimate by timestamp within the source's
+    ``max_diff``, as their benchmarks do.  Readers without those extras are frame-indexed."""
+    if getattr(seq, "layout", "") in TIMESTAMPED_LAYOUTS:
+        raw = getattr(seq, "ground_truth_raw", None)
+        return (raw if raw is not None else seq.ground_truth), "timestamps", float(getattr(seq, "max_diff", 0.02))
+    return seq.ground_truth, "frames", 0.02
+

@@ -40,6 +40,7 @@ import numpy as np
 from ..config import validate
 from ..data.frames import Frame
 from ..data.kitti import KittiOdometrySequence
+from ..data.source import evaluation_reference
 from ..data.trajectory import Trajectory
 from ..errors import InputError
 from ..frontend.depth import sanitize_depth
@@ -387,10 +388,6 @@ class Pipeline:
 #: below this fraction of frames estimated by the front end a run is not reported as a result
 MIN_ESTIMATED = 0.5
 
-#: layouts whose ground truth is a motion-capture stream, evaluated by timestamp association
-TIMESTAMPED_LAYOUTS = ("tum", "euroc")
-
-
 def run_sequence(seq: Sequence, predictor: Predictor | None, config: RunConfig | None = None,
                  max_frames: int | None = None, progress: bool = True, depth_source: str = "network",
                  camera_height: float | None = None) -> RunResult:
@@ -419,10 +416,7 @@ def run_sequence(seq: Sequence, predictor: Predictor | None, config: RunConfig |
                 bar.set_postfix(kf=len(set(pipe.keyframes)), lost=len(pipe.tracking.lost))
     if bar is not None:
         bar.close()
-    if getattr(seq, "layout", "") in TIMESTAMPED_LAYOUTS:   # motion capture: associate by time
-        return pipe.finish(getattr(seq, "ground_truth_raw", None) or seq.ground_truth, "timestamps",
-                           float(getattr(seq, "max_diff", 0.02)))
-    return pipe.finish(seq.ground_truth)
+    return pipe.finish(*evaluation_reference(seq))
 
 
 # --------------------------------------------------------------------------- inputs
