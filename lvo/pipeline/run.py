@@ -100,7 +100,6 @@ class Pipeline:
         self._held: list[Frame] = []
         self.times: list[float] = []
         self._t0: float | None = None
-        self._seconds_online = 0.0
         self._reported: dict[int, np.ndarray] = {}
         self._last_estimate: PoseEstimate | None = None
         if mode is not None:
@@ -127,8 +126,10 @@ class Pipeline:
         elif mode is Mode.FULL and self.predictor is not None:
             self.depth_fn = DepthCache(self.predictor)
         # the metric scale reads depth even where the run does not use it (geometry first)
-        self.metric_depth = self.depth_fn if self.depth_fn is not None or self.predictor is None \
-            else DepthCache(self.predictor)
+        self.metric_depth: DepthCache | SensorDepth | None = None
+        if self.metric is not None:
+            self.metric_depth = self.depth_fn if self.depth_fn is not None or self.predictor is None \
+                else DepthCache(self.predictor)
         self.windows = PoseWindows(self.predictor) if self.predictor is not None else None
         self.n_win = self.predictor.n_frames if self.predictor is not None else 0
         self.tracking = Tracking(cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on,
@@ -167,7 +168,6 @@ class Pipeline:
         if self.mode is None:
             self._held.append(frame)
             if len(self._held) < self._check_frames:
-                self._seconds_online = time.perf_counter() - self._t0
                 return PoseEstimate(t, frame.timestamp, np.eye(4), False, "held")
             self._decide_mode()
             assert self._last_estimate is not None
@@ -176,7 +176,6 @@ class Pipeline:
             estimate = self._step(frame)
         if self.report_updates:
             estimate.updated = self._updates(t)
-        self._seconds_online = time.perf_counter() - self._t0
         return estimate
 
     def _step(self, frame: Frame) -> PoseEstimate:
