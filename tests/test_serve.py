@@ -311,25 +311,28 @@ def test_stream_without_server_is_a_clean_error(synth_09, tmp_path):
 
 
 # --------------------------------------------------------------------------- streaming against offline
-def test_stream_kitti_mini_equals_offline(server, predictor, kitti_mini, tmp_path):
-    """lvo-stream of kitti_mini seq1 through lvo-serve: the same trajectories, bit for bit, and the
-    same report as lvo-run's writer gives for the offline run."""
-    from lvo.outputs import write_outputs
+@pytest.mark.slow
+def test_stream_kitti_mini_equals_lvo_run(server, kitti_mini, tmp_path):
+    """lvo-stream of kitti_mini seq1 through lvo-serve: the trajectories of lvo-run on the same
+    frames, bit for bit, and the same report figures."""
+    from lvo.cli.run import main as lvo_run
 
     seq_dir = kitti_mini / "sequences" / "seq1"
     out = tmp_path / "stream"
     r = stream_cli(server, "--input", str(seq_dir), "--rate", "max", "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert "0 dropped" in r.stdout
+    assert lvo_run(["--root", str(kitti_mini), "--sequence", "seq1", "--out", str(tmp_path / "offline"),
+                    "--no-progress"]) == 0
     seq = open_input(seq_dir)
-    ref = offline(seq, predictor)
-    write_outputs(tmp_path / "offline", [ref], {})
-    for kind, traj in (("optimized", ref.optimized), ("raw", ref.raw)):
+    for kind in ("optimized", "raw"):
         got = read_kitti(out / f"seq1_{kind}.txt")
+        ref = read_kitti(tmp_path / "offline" / f"seq1_{kind}.txt")
         assert got.poses.shape == (51, 4, 4)
-        assert np.array_equal(got.poses, traj.poses), kind
+        assert np.array_equal(got.poses, ref.poses), kind
         tum = read_tum(out / f"seq1_{kind}.tum")
         assert np.array_equal(tum.timestamps, seq.times)
+        assert np.array_equal(tum.poses, read_tum(tmp_path / "offline" / f"seq1_{kind}.tum").poses)
     mine = json.loads((out / "report.json").read_text())
     theirs = json.loads((tmp_path / "offline" / "report.json").read_text())
     assert mine["estimates"] == theirs["estimates"]
@@ -545,6 +548,59 @@ def test_token_required(geo_server, synth_09, tmp_path):
     assert r.returncode == 2 and "token" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_a_run_that_fails_ends_its_session_only(geo_server, synth_09):
+    """One frame cannot make a run: finish gets a fatal error and the session closes; the server goes on."""
+    src = open_input(synth_09)
+
+    async def go():
+        http, ws = await ws_connect(geo_server)
+        async with http:
+            await ws.send_str(open_message(src[0], "one-frame"))
+            assert (await reply(ws))["type"] == "ready"
+            await ws.send_bytes(frame_message(src[0]))
+            assert (await reply(ws))["type"] == "pose"
+            await ws.send_str(P.dumps({"type": "finish"}))
+            err = await reply(ws)
+            msg = await ws.receive(timeout=10)
+            return err, msg.type.name, ws.close_code
+
+    err, kind, code = run(go(), 60)
+    assert err["code"] == P.E_RUN_FAILED and err["fatal"] and "at least 2 frames" in err["message"]
+    assert kind == "CLOSE" and code == P.CLOSE_POLICY
+    assert geo_server.session(next(s["id"] for s in geo_server.sessions() if s["name"] == "one-frame"))["state"] \
+        == "failed"
+    assert geo_server.health()["ok"]
+
+
+def test_sessions_are_bounded(geo_server):
+    """With --max-sessions 4 (the default) a fifth connection is refused (503) until one closes."""
+    import aiohttp
+
+    async def go():
+        async with aiohttp.ClientSession() as http:
+            headers = {"Authorization": f"Bearer {TOKEN}"}
+            url = geo_server.url + P.SESSION_PATH
+            open_ws = [await http.ws_connect(url, headers=headers) for _ in range(4)]
+            with pytest.raises(aiohttp.WSServerHandshakeError) as e:
+                await http.ws_connect(url, headers=headers)
+            full = e.value.status
+            await open_ws.pop().close()
+            for _ in range(50):   # the server frees the slot once it has seen the close
+                try:
+                    ws = await http.ws_connect(url, headers=headers)
+                    break
+                except aiohttp.WSServerHandshakeError:
+                    await asyncio.sleep(0.1)
+            else:
+                raise AssertionError("the slot was not freed")
+            for w in [*open_ws, ws]:
+                await w.close()
+            return full
+
+    assert run(go(), 60) == 503
+    assert geo_server.wait_for(lambda: geo_server.health()["connections"] == 0 or None, 20, "no connection")
+
+
 def test_drop_oldest_reports_drops_and_runs_the_rest(geo_server, synth_09, tmp_path):
     """Frames sent faster than the server runs them: the oldest waiting ones are dropped and said
     so; the trajectory is the pipeline's over exactly the frames kept."""
@@ -600,6 +656,7 @@ def test_report_with_frames_missing(geo_server, synth_09, tmp_path):
 
 
 # --------------------------------------------------------------------------- SIGTERM
+@pytest.mark.slow
 def test_sigterm_with_open_sessions(tmp_path, synth_09):
     """SIGTERM while two clients stream: both get a result for the frames sent so far, the server
     exits 0 and stops listening."""
@@ -664,7 +721,9 @@ class _Dom(HTMLParser):
             self._text.append(data)
 
 
-def _chromium() -> str:
+@pytest.fixture(scope="session")
+def chromium() -> str:
+    """The browser, or a skip (a failure with LVO_REQUIRE_BROWSER=1) before any server starts."""
     exe = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
     if exe is None:
         if os.environ.get("LVO_REQUIRE_BROWSER") == "1":
@@ -679,8 +738,9 @@ def _browser(exe: str, *args: str, timeout: float = 90) -> subprocess.CompletedP
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
-def test_live_view_in_headless_chromium(server, synth_09, tmp_path):
-    exe = _chromium()
+@pytest.mark.slow
+def test_live_view_in_headless_chromium(chromium, server, synth_09, tmp_path):
+    exe = chromium
     from lvo.serve.client import StreamOptions, stream
     from lvo.serve.view import FEATURE_COLOUR, TRACK_COLOUR
 

@@ -211,7 +211,7 @@ class LvoServer:
 
     def _health(self) -> dict:
         shared = self.predictor.stats() if self.predictor is not None else None
-        return {"ok": not self.stopping, "sessions": len(self.sessions),
+        return {"ok": not self.stopping, "sessions": len(self.sessions), "connections": self._slots,
                 "max_sessions": self.options.limits.max_sessions, "backpressure": self.options.backpressure,
                 "networks": shared, "protocol": P.PROTOCOL}
 

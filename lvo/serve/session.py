@@ -170,6 +170,7 @@ class Session:
 
     async def _fail(self, message: str) -> None:
         self.state = "failed"
+        await self.queue.stop_frames()   # a receive loop waiting for room goes on (and sees the close)
         await self.send(P.ProtocolError(P.E_RUN_FAILED, message, fatal=True).to_message())
         if self._close is not None:
             await self._close()

@@ -86,7 +86,8 @@ section.session h2 { font-size: 1.05em; margin: 0 0 0.5em 0; }
 .state { font-size: 0.8em; padding: 0.1em 0.5em; border-radius: 3px; margin-left: 0.5em; background: #1565c0;
          color: #fff; }
 .state.finished { background: #2e7d32; } .state.disconnected, .state.failed, .state.closed { background: #757575; }
-.panels { display: flex; gap: 1em; flex-wrap: wrap; align-items: flex-start; }
+.panels { display: grid; grid-template-columns: 322px minmax(0, 1fr); gap: 1em; align-items: start; }
+.right { display: flex; flex-wrap: wrap; gap: 1em; align-items: flex-start; }
 svg.top-view { width: 320px; height: 320px; background: #fafafa; border: 1px solid #ddd; }
 svg.top-view polyline.track { fill: none; stroke: """ + TRACK_COLOUR + """; stroke-width: 2.5;
   vector-effect: non-scaling-stroke; stroke-linejoin: round; }
@@ -138,7 +139,9 @@ function makeCard(s) {
   const img = el("img", {"class": "frame", "alt": "current frame of " + s.name});
   fr.append(img, el("figcaption", {"class": "frame-caption"}, "current frame, ORB keypoints"));
   const table = el("table", {"class": "figures"});
-  panels.append(tv, fr, table);
+  const right = el("div", {"class": "right"});
+  right.append(fr, table);
+  panels.append(tv, right);
   sec.append(h2, panels);
   return {sec, h2, svg, ax, az, track, cur, img, table, frameShown: -1};
 }
