@@ -94,8 +94,8 @@ def test_runs_table_has_spread_across_seeds(synth_root, tmp_path):
     out = tmp_path / "out"
     assert main(["--root", str(synth_root), "--sequence", "09", "--max-frames", "40", "--runs", "3",
                  "--out", str(out), "--no-progress"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["09_runs_top_view.png", "run-0", "run-1", "run-2",
-                                                     "table.csv", "table.md"]
+    assert sorted(p.name for p in out.iterdir()) == ["09_runs_top_view.png", "report.html", "report.md", "run-0",
+                                                     "run-1", "run-2", "table.csv", "table.md"]
     rows = {r["method"]: r for r in csv.DictReader((out / "table.csv").open())}
     assert rows["optimized"]["runs"] == "3" and float(rows["optimized"]["ate_rmse_std"]) > 0
     assert float(rows["raw"]["ate_rmse_std"]) == 0

@@ -56,6 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run every sequence N times with seeds SEED, SEED+1, ... into OUT/run-<seed>/ and write "
                         "OUT/table.md and table.csv (mean, std, max over the runs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--open", action="store_true", help="open OUT/report.html in the default web browser at the end")
     add_verbose(p)
     return p
 
@@ -124,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
         summary = _run(Path(args.root), args.sequence, args, config, out, outputs, pipeline)
     print(summary)
     print(f"outputs in {out}")
+    print(f"report: {out / 'report.html'}")
+    if args.open:
+        outputs.open_report(out / "report.html")
     return 0
 
 
@@ -155,8 +159,9 @@ def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
                                       depth_source=args.depth_source, camera_height=args.camera_height)
                 for seq in seqs]
 
+    visuals = {"sequences": seqs, "predictor": predictor, "frontend": config.frontend}  # the report's images
     if args.runs == 1:
-        return outputs.write_outputs(out, run_all(config), compare)
+        return outputs.write_outputs(out, run_all(config), compare, **visuals)
     from ..eval.table import write_run_table
 
     first = config.frontend.ransac_seed
@@ -165,9 +170,10 @@ def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
         cfg = dataclasses.replace(config, frontend=dataclasses.replace(config.frontend, ransac_seed=seed))
         run_dirs.append(out / f"run-{seed}")
         results = run_all(cfg)
-        outputs.write_outputs(run_dirs[-1], results, compare)
+        outputs.write_outputs(run_dirs[-1], results, compare, **visuals)
         refs.update({r.sequence: r.ground_truth for r in results if r.ground_truth is not None})
     paths = write_run_table(out, run_dirs, references=refs)
+    outputs.write_runs_report(out, run_dirs)
     return paths["table.md"].read_text().rstrip()
 
 

@@ -222,18 +222,332 @@ def _sections(figures: dict, run_info: dict | None) -> list[tuple[str | None, di
     return [(seq, figs, (run_info.get(seq, {}) if per_seq_info else run_info)) for seq, figs in figures.items()]
 
 
-def _run_rows(info: dict) -> list[str]:
-    lines = ["| | |", "|---|---|"]
+#: one line on what each run statistic means (lvo.pipeline's RunResult.stats, and report.json's run info)
+STAT_MEANINGS = {
+    "mode": "how the networks took part: full, geometry_first (network failed the start-up check), "
+            "geometry_only (no network) or rgbd (sensor depth)",
+    "frames": "frames the run processed",
+    "seconds": "wall time of the whole run, the final graph pass included",
+    "fps": "frames per second over the whole run",
+    "fps_online": "frames per second while frames were streamed in (without the final graph pass)",
+    "keyframes": "frames that became keyframes (reprojection factors and depth priors)",
+    "keyframes_list": "the keyframes' frame indices",
+    "frames_lost": "frames after the first initialization that the front end could not localize",
+    "lost_frames": "indices of the lost frames (the first 200)",
+    "frames_interpolated": "frames no graph factor reached: their poses are interpolated in time",
+    "init_frames": "the frame each initialization (the paper's Algorithm 1) produced its map at",
+    "initializations": "how often the map was (re)built",
+    "network_failures": "pose-network windows with a non-finite output (skipped)",
+    "network_scale": "scale applied to the pose network's translations to meet the map's unit",
+    "network_scale_measured": "the map-to-network scale measured from the geometry (median over tracked pairs)",
+    "network_sigma_multiplier": "how much the network's between factors were loosened for their "
+                                "disagreement with the geometry (1: as configured)",
+    "domain_check": "the start-up check of the networks against two-view geometry on the first frames",
+    "domain_check.in_domain": "both networks passed the check (network priors on)",
+    "domain_check.pose_in_domain": "the pose network's rotation and direction agreed with the geometry",
+    "domain_check.depth_in_domain": "enough depth-seeded matches were consistent with PnP",
+    "domain_check.rot_deg": "median rotation disagreement of network and geometry, degrees",
+    "domain_check.dir_deg": "median translation-direction disagreement, degrees",
+    "domain_check.depth_inlier_fraction": "PnP-consistent fraction of the depth-seeded matches",
+    "domain_check.pairs": "frame pairs the pose check compared",
+    "depth_calls": "times the depth network (or the sensor's depth) was read",
+    "landmarks": "3-D points in the graph",
+    "rejected_factors": "graph factors refused as outliers",
+    "graph_segments": "graph segments the run was optimized in (graph.segment_frames)",
+    "failed_updates": "iSAM2 updates that failed and were recovered",
+    "network_poses": "pose-network between factors were in the graph",
+    "depth_source": "where depth came from: the network, the sensor, or none",
+    "camera_height_m": "camera height above the ground used to make the trajectory metric",
+    "metric_keyframes": "keyframes whose ground plane gave a scale",
+    "metric_attempts": "keyframes on which the ground plane was sought",
+    "metric_scale": "metres per map unit (median of the per-keyframe ground-plane scales)",
+    "metric_scale_spread": "90th over 10th percentile of the per-keyframe scales (1: consistent)",
+    "peak_mb": "peak resident memory of the process",
+    "alignment": "how the estimates were aligned to the ground truth before the figures",
+}
+
+
+def stat_meaning(key: str) -> str:
+    """The one-line meaning of a run statistic ('' for one not described)."""
+    return STAT_MEANINGS.get(key, "")
+
+
+def stat_value(v) -> str:
+    """A run statistic as text: floats to 4 significant places, long lists shortened."""
+    if isinstance(v, bool) or v is None:
+        return str(v)
+    if isinstance(v, float):
+        return _num(v, 4)
+    if isinstance(v, (list, tuple)):
+        items = [stat_value(x) for x in v[:20]]
+        return "[" + ", ".join(items) + (f", ... ({len(v)} in all)" if len(v) > 20 else "") + "]"
+    return str(v)
+
+
+def stat_rows(info: dict) -> list[tuple[str, str, str, str]]:
+    """(key, label, value, meaning) of every run statistic: the labelled ones first, a nested dict
+    (the domain check) flattened to ``parent.key``."""
+    out = []
     shown = set()
     for key, label in _RUN_ROWS:
         if key in info:
             v = info[key]
-            lines.append(f"| {label} | {_num(v, 2) if isinstance(v, float) else v} |")
+            out.append((key, label, _num(v, 2) if isinstance(v, float) else stat_value(v), stat_meaning(key)))
             shown.add(key)
     for key, v in info.items():
-        if key not in shown and (v is None or isinstance(v, (str, int, float, bool))):
-            lines.append(f"| {key} | {_num(v, 4) if isinstance(v, float) else v} |")
+        if key in shown:
+            continue
+        if isinstance(v, dict):
+            out.append((key, key, "", stat_meaning(key)))
+            for k2, v2 in v.items():
+                out.append((f"{key}.{k2}", f"{key}.{k2}", stat_value(v2), stat_meaning(f"{key}.{k2}")))
+        else:
+            out.append((key, key, stat_value(v), stat_meaning(key)))
+    return out
+
+
+def _run_rows(info: dict) -> list[str]:
+    lines = ["| statistic | value | meaning |", "|---|---|---|"]
+    for _, label, value, meaning in stat_rows(info):
+        lines.append(f"| {label} | {value} | {meaning} |")
     return lines
+
+
+# --- the verdict: each estimate's main figures, the better value marked --------------------------
+
+# (key, label, lower is better, digits)
+VERDICT_COLUMNS = (
+    ("ate", "ATE rmse [m]", True, 4),
+    ("snippet_ate", "snippet ATE [m]", True, 4),
+    ("t_err", "t_err [%]", True, 3),
+    ("r_err", "r_err [deg/100 m]", True, 3),
+    ("fps", "frames/s", False, 2),
+    ("frames_lost", "frames lost", True, 0),
+    ("unestimated", "frames unestimated", True, 0),
+)
+
+#: methods whose trajectory the run itself made (frames/s and frames lost are theirs)
+RUN_METHODS = ("optimized",)
+
+
+@dataclass
+class VerdictRow:
+    """One estimate of a verdict: its name, a label for people, the values (None: none) and the
+    columns where it has the better value."""
+
+    name: str
+    method: str
+    label: str
+    values: dict
+    best: set
+
+
+@dataclass
+class Verdict:
+    """The small table a report opens with, and a sentence that reads it."""
+
+    columns: list[tuple[str, str, bool, int]]
+    rows: list[VerdictRow]
+    sentence: str
+
+    @property
+    def notes(self) -> list[str]:
+        """What an empty cell means, where the table has one."""
+        out = []
+        keys = {c[0] for c in self.columns}
+        if {"t_err", "r_err"} & keys and all(r.values.get("t_err") is None for r in self.rows):
+            out.append("t_err/r_err: none, the path is shorter than the KITTI devkit's 100 m segments")
+        return out
+
+    def cell(self, row: VerdictRow, key: str) -> str:
+        digits = next(c[3] for c in self.columns if c[0] == key)
+        v = row.values.get(key)
+        if v is None:
+            return "–"
+        return str(int(v)) if digits == 0 else _num(float(v), digits)
+
+
+def method_of(name: str, sequence: str | None) -> str:
+    """``09_optimized`` -> ``optimized`` (the estimate's name without its sequence prefix)."""
+    return name[len(sequence) + 1:] if sequence is not None and name.startswith(f"{sequence}_") else name
+
+
+def method_label(method: str, mode: str | None = None) -> str:
+    """What a person calls the estimate: 'optimized (full)', 'raw network', 'geometry only', a file stem."""
+    if method == "optimized":
+        return "optimized" + {"full": "", "geometry_first": " (geometry only: network out of domain)",
+                              "geometry_only": " (geometry only)", "rgbd": " (RGB-D)"}.get(mode or "", "")
+    if method == "raw":
+        return "raw network"
+    if method in ("geometry", "geometry_only"):
+        return "geometry only"
+    return method
+
+
+def _method_order(method: str) -> int:
+    return {"optimized": 0, "raw": 1, "geometry": 2, "geometry_only": 2}.get(method, 3)
+
+
+def _compared(a: float, b: float, whose: str) -> str:
+    """'42% lower than the raw network's 2.583 m' / 'equal to orb's 0.500 m'."""
+    if b == 0:
+        return f"equal to {whose} 0 m" if a == 0 else f"higher than {whose} 0 m"
+    d = 100.0 * (a - b) / b
+    if abs(d) < 0.5:
+        return f"equal to {whose} {_num(b, 3)} m"
+    return f"{abs(d):.0f}% {'lower' if d < 0 else 'higher'} than {whose} {_num(b, 3)} m"
+
+
+def verdict(figures: dict, info: dict | None = None, sequence: str | None = None,
+            extra: dict | None = None) -> Verdict:
+    """The verdict of one sequence: ``figures`` {name: figures}, ``info`` the run statistics,
+    ``extra`` {name: {"frames_unestimated": k, "fps": f, "frames_lost": n}} for values the figures
+    do not hold (the frames a ``--compare`` file lacks; the figures of another run, such as a
+    geometry-only one); names only in ``extra`` are estimates without figures (no ground truth).
+    frames/s, frames lost and unestimated are otherwise the run's, on the trajectory it made."""
+    info = info or {}
+    extra = extra or {}
+    names = list(dict.fromkeys([*figures, *extra]))
+    names.sort(key=lambda n: _method_order(method_of(n, sequence)))
+    rows = []
+    for name in names:
+        f = figures.get(name, {})
+        method = method_of(name, sequence)
+        own = method in RUN_METHODS
+        vals = {"ate": (f.get("ate") or {}).get("rmse"),
+                "snippet_ate": (f.get("snippet_ate") or {}).get("mean"),
+                "t_err": (f.get("kitti") or {}).get("t_err_percent"),
+                "r_err": (f.get("kitti") or {}).get("r_err_deg_per_100m"),
+                "fps": info.get("fps") if own else None,
+                "frames_lost": info.get("frames_lost") if own else None,
+                "unestimated": info.get("frames_interpolated") if own else None}
+        for key, col in (("fps", "fps"), ("frames_lost", "frames_lost"), ("frames_unestimated", "unestimated")):
+            if key in extra.get(name, {}):
+                vals[col] = extra[name][key]
+        vals = {k: (None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v)
+                for k, v in vals.items()}
+        rows.append(VerdictRow(name, method, method_label(method, info.get("mode")), vals, set()))
+    kitti = any(f.get("kitti") is not None for f in figures.values())  # KITTI figures computed (maybe none)
+    columns = [c for c in VERDICT_COLUMNS if any(r.values[c[0]] is not None for r in rows)
+               or (kitti and c[0] in ("t_err", "r_err"))]
+    for key, _, lower, _ in columns:
+        have = [r for r in rows if r.values[key] is not None]
+        if len(have) < 2:
+            continue
+        best = (min if lower else max)(float(r.values[key]) for r in have)
+        if all(float(r.values[key]) == best for r in have):
+            continue  # a tie everywhere marks nothing
+        for r in have:
+            if float(r.values[key]) == best:
+                r.best.add(key)
+    return Verdict(columns, rows, _sentence(rows, info))
+
+
+def _sentence(rows: list[VerdictRow], info: dict) -> str:
+    opt = next((r for r in rows if r.method == "optimized"), None)
+    run = []
+    if info.get("frames") is not None:
+        run.append(f"{info['frames']} frames")
+    if info.get("fps") is not None:
+        run.append(f"{info['fps']:.1f} frames/s")
+    if info.get("frames_lost") is not None:
+        run.append(f"{info['frames_lost']} lost")
+    tail = (" (" + ", ".join(run) + ")") if run else ""
+    if opt is None or opt.values.get("ate") is None:
+        return ("No ground truth: no trajectory figures" if not any(r.values.get("ate") is not None for r in rows)
+                else "No optimized trajectory figures") + tail + "."
+    a = float(opt.values["ate"])
+    parts = []
+    for r in rows:
+        if r is opt or r.values.get("ate") is None:
+            continue
+        parts.append(_compared(a, float(r.values["ate"]), f"the {r.label}'s" if r.method == "raw" else f"{r.label}'s"))
+    s = f"The optimized trajectory's ATE is {_num(a, 3)} m"
+    return s + (": " + "; ".join(parts) if parts else "") + tail + "."
+
+
+def _verdict_md(v: Verdict) -> list[str]:
+    lines = [v.sentence, "", "| estimate | " + " | ".join(c[1] for c in v.columns) + " |",
+             "|---|" + "---:|" * len(v.columns)]
+    for r in v.rows:
+        cells = [(f"**{v.cell(r, c[0])}**" if c[0] in r.best else v.cell(r, c[0])) for c in v.columns]
+        lines.append(f"| {r.label} | " + " | ".join(cells) + " |")
+    lines += ["", "_Bold: the better value of a column (lower; frames/s higher)."
+              + "".join(f" {n[0].upper()}{n[1:]}." for n in v.notes) + "_"]
+    return lines
+
+
+# --- the table across sequences (and runs) -------------------------------------------------------
+
+def across_table(rows: list) -> tuple[list[str], list[tuple[str, str, int, list[str], list[bool]]]]:
+    """The table across sequences from :func:`lvo.eval.table.gather_runs` rows: (column labels,
+    [(sequence, method label, runs, cells, best flags)]); cells ``mean ± std (max)`` where a row
+    has several runs, else the value; the better mean of each column marked within a sequence."""
+    from .table import METRICS
+
+    several = any(len(r.runs) > 1 for r in rows)
+    labels = [m[1] for m in METRICS]
+    out = []
+    for seq in dict.fromkeys(r.sequence for r in rows):
+        group = [r for r in rows if r.sequence == seq]
+        means = {m[0]: [r.stats(m[0])["mean"] for r in group] for m in METRICS}
+        best = {}
+        for key, vals in means.items():
+            have = [v for v in vals if v is not None]
+            target = (max if key == "fps" else min)(have) if len(have) >= 2 else None
+            best[key] = None if target is None or all(v == target for v in have) else target
+        for i, r in enumerate(group):
+            cells, flags = [], []
+            for key, *_ in METRICS:
+                st = r.stats(key)
+                d = 2 if key in ("fps", "frames_lost_percent") else 4
+                if st["mean"] is None:
+                    cells.append("–")
+                elif several:
+                    cells.append(f"{st['mean']:.{d}f} ± {st['std']:.{d}f} ({st['max']:.{d}f})")
+                else:
+                    cells.append(f"{st['mean']:.{d}f}")
+                flags.append(best[key] is not None and means[key][i] == best[key])
+            preset = "" if r.preset in ("full", "run") and not several else f"{r.preset}/"
+            out.append((seq, preset + method_label(r.method), len(r.runs), cells, flags))
+    return labels, out
+
+
+def _across_md(rows: list) -> list[str]:
+    labels, table = across_table(rows)
+    several = any(n > 1 for _, _, n, _, _ in table)
+    head = "| sequence | estimate | " + ("runs | " if several else "") + " | ".join(labels) + " |"
+    lines = [head, "|---|---|" + ("---:|" if several else "") + "---:|" * len(labels)]
+    for seq, label, n, cells, flags in table:
+        cs = [f"**{c}**" if b else c for c, b in zip(cells, flags)]
+        lines.append(f"| {seq} | {label} | " + (f"{n} | " if several else "") + " | ".join(cs) + " |")
+    if several:
+        lines += ["", "_Cells: mean ± std (max) over the runs (std: population, ddof 0). "
+                      "Bold: the better mean within a sequence._"]
+    else:
+        lines += ["", "_Bold: the better value within a sequence._"]
+    return lines
+
+
+@dataclass
+class ReportImage:
+    """An image of a report: its kind (top_view, error_over_distance, depth, features, runs_top_view),
+    its path relative to the report, a caption, and its PNG bytes (embedded in the HTML page)."""
+
+    kind: str
+    path: str
+    caption: str
+    png: bytes | None = None
+
+
+#: headings of the image kinds, in the order a section shows them
+IMAGE_KINDS = {
+    "runs_top_view": "All runs",
+    "top_view": "Trajectory",
+    "error_over_distance": "Trajectory",
+    "depth": "What the depth network sees",
+    "features": "Features",
+}
 
 
 def _figure_rows(figures: dict) -> list[str]:
@@ -265,22 +579,47 @@ def _figure_rows(figures: dict) -> list[str]:
     return lines
 
 
-def render_report_md(figures: dict, run_info: dict | None = None, title: str = "lvo report") -> str:
-    """A markdown report: run information rows, then one column per estimate with every figure.
+def render_report_md(figures: dict, run_info: dict | None = None, title: str = "lvo report", *,
+                     images: dict | None = None, notes: dict | None = None, extra: dict | None = None,
+                     across: list | None = None, links: dict | None = None) -> str:
+    """A markdown report, verdict first: per sequence the verdict table (:func:`verdict`), the plots
+    and images, every trajectory figure (one column per estimate), and the run statistics last.
 
     ``figures``: name -> figures as :func:`evaluate` returns, or sequence -> such a dict (one
-    section per sequence); ``run_info``: any of fps, frames, keyframes, frames_lost, init_frames,
-    peak_mb, seconds (shown with labels) and other scalar keys (shown as they are), or sequence ->
-    such a dict.
+    section per sequence); ``run_info``: the run statistics (fps, frames, keyframes, frames_lost,
+    init_frames, peak_mb, seconds shown with labels, other scalars and dicts as they are, each with
+    its meaning), or sequence -> such a dict.  Keyword-only, all optional: ``images`` {sequence (None
+    for a flat report): [ReportImage]} linked by relative path; ``notes`` {sequence: [str]} (why an
+    image is missing); ``extra`` {sequence: {name: values}} for :func:`verdict`; ``across``: rows
+    of :func:`lvo.eval.table.gather_runs`, the table across sequences that opens the report;
+    ``links`` {sequence: [(text, relative path)]} (each run's own report).
     """
+    images, notes, extra, links = images or {}, notes or {}, extra or {}, links or {}
     lines = [f"# {title}", ""]
+    if across:
+        lines += ["## Across sequences", ""] + _across_md(across) + [""]
     for seq, figs, info in _sections(figures, run_info):
         h = "##" if seq is None else "###"
         if seq is not None:
             lines += [f"## Sequence {seq}", ""]
+        v = verdict(figs, info, seq, extra.get(seq))
+        if v.rows:
+            lines += _verdict_md(v) + [""]
+        shown = set()
+        for img in images.get(seq, []):
+            head = IMAGE_KINDS.get(img.kind, img.kind)
+            if head not in shown:
+                lines += [f"{h} {head}", ""]
+                shown.add(head)
+            lines += [f"![{img.kind.replace('_', ' ')}]({img.path})", "", f"_{img.caption}._", ""]
+        for note in notes.get(seq, []):
+            lines += [f"_{note}._", ""]
+        if links.get(seq):
+            lines += [f"- [{text}]({href})" for text, href in links[seq]] + [""]
+        if figs or info:
+            lines += [f"{h} Trajectory figures", ""] + _figure_rows(figs) + [""]
         if info:
-            lines += [f"{h} Run", ""] + _run_rows(info) + [""]
-        lines += [f"{h} Trajectory figures", ""] + _figure_rows(figs) + [""]
+            lines += [f"{h} Run statistics", ""] + _run_rows(info) + [""]
     return "\n".join(lines)
 
 
@@ -345,11 +684,12 @@ def write_json(path: str | Path, obj) -> Path:
 
 
 def write_report(out_dir: str | Path, figures: dict, run_info: dict | None = None,
-                 title: str = "lvo report") -> tuple[Path, Path]:
+                 title: str = "lvo report", **md_options) -> tuple[Path, Path]:
     """Write ``report.json`` ({"run": run_info, "estimates": figures}, as given: flat or per
-    sequence) and ``report.md`` (:func:`render_report_md`) atomically."""
+    sequence) and ``report.md`` (:func:`render_report_md`, with ``md_options``: images, notes,
+    extra, across) atomically."""
     out_dir = Path(out_dir)
-    md = render_report_md(figures, run_info, title)
+    md = render_report_md(figures, run_info, title, **md_options)
     text = to_json({"run": run_info or {}, "estimates": figures})
     jpath, mpath = out_dir / "report.json", out_dir / "report.md"
     atomic_write_text(jpath, text)
