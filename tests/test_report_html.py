@@ -112,12 +112,14 @@ def short_run(synth_root, tmp_path_factory):
     return out, buf.getvalue()
 
 
+@pytest.mark.slow
 def test_cli_last_line_names_the_report(short_run):
     out, printed = short_run
     assert printed.rstrip("\n").splitlines()[-1] == f"report: {out / 'report.html'}"
     assert (out / "report.html").is_file()
 
 
+@pytest.mark.slow
 def test_html_is_self_contained_and_embeds_the_pngs_beside_it(short_run):
     out, _ = short_run
     text = (out / "report.html").read_text()
@@ -144,6 +146,7 @@ def _verdict_cells(text: str, seq: str) -> tuple[list[str], dict[str, list[tuple
     return heads, rows
 
 
+@pytest.mark.slow
 def test_html_order_and_verdict_against_report_json(short_run):
     out, _ = short_run
     text = (out / "report.html").read_text()
@@ -173,6 +176,7 @@ def test_html_order_and_verdict_against_report_json(short_run):
     assert rows["09_raw"][1 + col["frames/s"]][0] == "–"
 
 
+@pytest.mark.slow
 def test_run_statistics_each_have_a_meaning(short_run):
     out, _ = short_run
     run = json.loads((out / "report.json").read_text())["run"]["09"]
@@ -183,6 +187,7 @@ def test_run_statistics_each_have_a_meaning(short_run):
     assert set(run) <= set(keys)
 
 
+@pytest.mark.slow
 def test_markdown_in_the_same_order_with_relative_image_links(short_run):
     out, _ = short_run
     md = (out / "report.md").read_text()
@@ -456,6 +461,7 @@ def browser() -> str:
     return _chromium()
 
 
+@pytest.mark.slow
 def test_report_in_headless_chromium(browser, short_run, tmp_path):
     out, _ = short_run
     page = out / "report.html"
