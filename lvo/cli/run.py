@@ -83,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="replace an earlier lvo-run output in --out (refused otherwise; other files are never removed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--open", action="store_true", help="open OUT/report.html in the default web browser at the end")
     add_verbose(p)
     return p
 
@@ -154,6 +155,9 @@ def main(argv: list[str] | None = None) -> int:
         summary = _run(Path(args.root), args.sequence, args, config, out, outputs, pipeline)
     print(summary)
     print(f"outputs in {out}")
+    print(f"report: {out / 'report.html'}")
+    if args.open:
+        outputs.open_report(out / "report.html")
     for seq, why in getattr(args, "not_results", []):
         print(f"warning: {seq}: {why}: not a result (exit status {EXIT_NOT_A_RESULT})", file=sys.stderr)
     return EXIT_NOT_A_RESULT if getattr(args, "not_results", []) else 0
@@ -206,19 +210,20 @@ def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
         args.not_results = [(r.sequence, r.stats["verdict_reason"]) for r in results if r.stats["verdict"] != "ok"]
         return results
 
+    visuals = {"sequences": seqs, "predictor": predictor, "frontend": config.frontend}  # the report's images
     try:
-        return _write(args, config, out, outputs, run_all, compare)
+        return _write(args, config, out, outputs, run_all, compare, visuals)
     except OSError as exc:   # a full disk, say: the staged outputs are gone, an earlier output is untouched
         raise InputError(f"writing the outputs failed ({exc.strerror or exc}); nothing was written", out) from None
 
 
-def _write(args, config, out, outputs, run_all, compare) -> str:
+def _write(args, config, out, outputs, run_all, compare, visuals) -> str:
     import dataclasses
 
     if args.runs == 1:
         results = run_all(config)
         with StagedFolder(out, args.overwrite, own_names=RUN_OUTPUTS) as tmp:  # the whole set, or nothing
-            return outputs.write_outputs(tmp, results, compare)
+            return outputs.write_outputs(tmp, results, compare, **visuals)
     from ..eval.table import write_run_table
 
     first = config.frontend.ransac_seed
@@ -228,9 +233,10 @@ def _write(args, config, out, outputs, run_all, compare) -> str:
             cfg = dataclasses.replace(config, frontend=dataclasses.replace(config.frontend, ransac_seed=seed))
             run_dirs.append(tmp / f"run-{seed}")
             results = run_all(cfg)
-            outputs.write_outputs(run_dirs[-1], results, compare)
+            outputs.write_outputs(run_dirs[-1], results, compare, **visuals)
             refs.update({r.sequence: r.ground_truth for r in results if r.ground_truth is not None})
         paths = write_run_table(tmp, run_dirs, references=refs)
+        outputs.write_runs_report(tmp, run_dirs)
         return paths["table.md"].read_text().rstrip()
 
 
