@@ -181,6 +181,8 @@ def render_report_html(figures: dict, run_info: dict | None = None, title: str =
         sub = _subtitle(info)
         if sub:
             body.append(f'<p class="sub">{_e(sub)}</p>')
+        if info and info.get("verdict", "ok") != "ok":   # the run itself says its result means nothing
+            body.append(f'<p class="sentence"><strong>Not a result</strong>: {_e(info.get("verdict_reason", ""))}.</p>')
         v = rep.verdict(figs, info, seq, extra.get(seq))
         if v.rows:
             body += _verdict_html(v, slug)

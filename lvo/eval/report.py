@@ -224,6 +224,11 @@ def _sections(figures: dict, run_info: dict | None) -> list[tuple[str | None, di
 
 #: one line on what each run statistic means (lvo.pipeline's RunResult.stats, and report.json's run info)
 STAT_MEANINGS = {
+    "verdict": "whether the run is a result: ok, static (the camera did not move), no_geometry (no "
+               "initialization) or few_estimated (the front end estimated under half the frames)",
+    "verdict_reason": "why the run is not a result, in words",
+    "frames_tracked": "frames the front end localized (initializations included)",
+    "frames_static": "tracked frames whose features did not move since the previous one",
     "mode": "how the networks took part: full, geometry_first (network failed the start-up check), "
             "geometry_only (no network) or rgbd (sensor depth)",
     "frames": "frames the run processed",
@@ -602,6 +607,8 @@ def render_report_md(figures: dict, run_info: dict | None = None, title: str = "
         h = "##" if seq is None else "###"
         if seq is not None:
             lines += [f"## Sequence {seq}", ""]
+        if info and info.get("verdict", "ok") != "ok":   # the run itself says its result means nothing
+            lines += [f"**Not a result**: {info.get('verdict_reason', '')}.", ""]
         v = verdict(figs, info, seq, extra.get(seq))
         if v.rows:
             lines += _verdict_md(v) + [""]

@@ -360,6 +360,7 @@ class Pipeline:
             "fps": n / seconds if seconds > 0 else None,
             "fps_online": n / seconds_online if seconds_online > 0 else None,
             "keyframes": len(set(self.keyframes)),
+            "keyframes_list": sorted(set(self.keyframes)),
             "frames_lost": len(tr.lost),
             "lost_frames": tr.lost[:200],
             "frames_interpolated": int(n - n_known),
