@@ -173,6 +173,11 @@ def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]
 
         across = gather_runs([RunFolder(out, None, figures, run_info)])
     options: dict[str, Any] = {"images": images, "notes": notes, "extra": extra, "across": across}
+    from .pipeline.run import peak_memory_mb
+
+    peak = peak_memory_mb()   # the process's peak so far: the evaluation and the plots included
+    for info in run_info.values():
+        info["peak_mb"] = max(float(info.get("peak_mb") or 0.0), peak)
     rep.write_report(out, figures, run_info, **options)
     html.write_report_html(out / "report.html", figures, run_info, **options)
     return rep.console_table(figures, run_info)

@@ -267,7 +267,7 @@ STAT_MEANINGS = {
     "metric_attempts": "keyframes on which the ground plane was sought",
     "metric_scale": "metres per map unit (median of the per-keyframe ground-plane scales)",
     "metric_scale_spread": "90th over 10th percentile of the per-keyframe scales (1: consistent)",
-    "peak_mb": "peak resident memory of the process",
+    "peak_mb": "peak resident memory of the process up to the report (the run, the evaluation and the plots)",
     "alignment": "how the estimates were aligned to the ground truth before the figures",
 }
 
