@@ -1,4 +1,5 @@
 """lvo: gtsam factor-graph visual odometry with self-supervised learned depth and pose priors."""
+
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _version
 

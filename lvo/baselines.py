@@ -5,6 +5,7 @@ and the unit-length translations chained (so the result is up to an unknown, dri
 evaluate it Sim(3)-aligned).  Frames where the essential matrix cannot be estimated repeat
 the previous motion.  No map, no optimisation, no learning.
 """
+
 from __future__ import annotations
 
 import logging

@@ -225,8 +225,7 @@ def to_yaml(obj, header: str = "") -> str:
         cls = type(o)
         scalars = [f for f in dataclasses.fields(o) if not dataclasses.is_dataclass(getattr(o, f.name))]
         sections = [f for f in dataclasses.fields(o) if dataclasses.is_dataclass(getattr(o, f.name))]
-        width = max((len(indent) + len(f.name) + 2 + len(_yaml_scalar(getattr(o, f.name))) for f in scalars),
-                    default=0)
+        width = max((len(indent) + len(f.name) + 2 + len(_yaml_scalar(getattr(o, f.name))) for f in scalars), default=0)
         for f in scalars:
             text = f"{indent}{f.name}: {_yaml_scalar(getattr(o, f.name))}"
             note = _field_doc(cls, f.name)

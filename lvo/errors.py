@@ -5,6 +5,7 @@ Every piece of bad input (a malformed file, a missing sequence, a bad flag value
 body in :func:`cli_entry`, which prints the message on one line to stderr and exits with
 status 2, without a traceback.
 """
+
 from __future__ import annotations
 
 import functools
@@ -34,8 +35,7 @@ class InputError(Exception):
 EXIT_BAD_INPUT = 2
 
 
-def int_in_range(value, lo: int, hi: int, what: str, path: str | Path | None = None,
-                 line: int | None = None) -> int:
+def int_in_range(value, lo: int, hi: int, what: str, path: str | Path | None = None, line: int | None = None) -> int:
     """``value`` (an int, or text / a float holding one) as an int in ``[lo, hi]``.
 
     Anything else (a bool, a fraction, NaN, text that is not a number, a value out of range)
@@ -55,8 +55,15 @@ def int_in_range(value, lo: int, hi: int, what: str, path: str | Path | None = N
     return result
 
 
-def float_in_range(value, lo: float, hi: float, what: str, path: str | Path | None = None,
-                   line: int | None = None, lo_open: bool = False) -> float:
+def float_in_range(
+    value,
+    lo: float,
+    hi: float,
+    what: str,
+    path: str | Path | None = None,
+    line: int | None = None,
+    lo_open: bool = False,
+) -> float:
     """``value`` as a finite float in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``); else InputError."""
     interval = f"{'(' if lo_open else '['}{lo}, {hi}]"
     try:

@@ -2,6 +2,7 @@
 
 A reader (or a crash) never sees a half-written file: either the old file or the new one.
 """
+
 from __future__ import annotations
 
 import contextlib

@@ -30,6 +30,7 @@ A process killed with SIGKILL while writing leaves only its hidden staging folde
 exchange, the old folder under that name); the next :class:`StagedFolder` for the same target
 removes those whose process is gone (:func:`remove_stale_staging`).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -70,12 +71,16 @@ def folder_is_empty(folder: str | Path) -> bool:
 def foreign_entries(folder: str | Path, own_names: Collection[str]) -> list[str]:
     """Top-level entries of ``folder`` that are not in ``own_names`` (hidden ``.*.tmp`` files of
     interrupted atomic writes count as own)."""
-    return sorted(e.name for e in Path(folder).iterdir()
-                  if e.name not in own_names and not (e.name.startswith(".") and e.name.endswith(".tmp")))
+    return sorted(
+        e.name
+        for e in Path(folder).iterdir()
+        if e.name not in own_names and not (e.name.startswith(".") and e.name.endswith(".tmp"))
+    )
 
 
-def check_output_folder(out: str | Path, overwrite: bool = False, flag: str = "--overwrite",
-                        own_names: Collection[str] | None = None) -> bool:
+def check_output_folder(
+    out: str | Path, overwrite: bool = False, flag: str = "--overwrite", own_names: Collection[str] | None = None
+) -> bool:
     """Refuse an output folder that cannot or must not be written; returns True when it holds
     something (and ``overwrite`` allows replacing it).
 
@@ -93,8 +98,9 @@ def check_output_folder(out: str | Path, overwrite: bool = False, flag: str = "-
         names = _entries(out)
         if names and not overwrite:
             shown = ", ".join(names) + (", ..." if len(names) == 3 else "")
-            raise InputError(f"output folder is not empty (holds {shown}); pass {flag} to replace it, "
-                             "or choose another folder", out)
+            raise InputError(
+                f"output folder is not empty (holds {shown}); pass {flag} to replace it, or choose another folder", out
+            )
         if names:
             here, target = Path.cwd().resolve(), out.resolve()
             if here == target or target in here.parents:
@@ -102,8 +108,11 @@ def check_output_folder(out: str | Path, overwrite: bool = False, flag: str = "-
             foreign = foreign_entries(out, own_names) if own_names is not None else []
             if foreign:
                 shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
-                raise InputError(f"{flag} replaces only an earlier output of this command, and this folder also "
-                                 f"holds {shown}; remove those yourself or choose another folder", out)
+                raise InputError(
+                    f"{flag} replaces only an earlier output of this command, and this folder also "
+                    f"holds {shown}; remove those yourself or choose another folder",
+                    out,
+                )
         return bool(names)
     ancestor = out.absolute().parent
     while not ancestor.exists():
@@ -150,8 +159,9 @@ def staging_folders(target: str | Path) -> list[Path]:
     target = Path(os.path.abspath(target))
     if not target.parent.is_dir():
         return []
-    return sorted(e for e in target.parent.iterdir()
-                  if (m := _STAGING_RE.match(e.name)) and m.group("name") == target.name)
+    return sorted(
+        e for e in target.parent.iterdir() if (m := _STAGING_RE.match(e.name)) and m.group("name") == target.name
+    )
 
 
 def _exchange(a: Path, b: Path) -> bool:
@@ -194,8 +204,13 @@ class StagedFolder:
     folder (an OSError there -> InputError).
     """
 
-    def __init__(self, target: str | Path, overwrite: bool = False, flag: str = "--overwrite",
-                 own_names: Collection[str] | None = None):
+    def __init__(
+        self,
+        target: str | Path,
+        overwrite: bool = False,
+        flag: str = "--overwrite",
+        own_names: Collection[str] | None = None,
+    ):
         self.target = Path(os.path.abspath(target))
         self.overwrite = overwrite
         self.flag = flag
@@ -222,8 +237,11 @@ class StagedFolder:
         target = self.target
         if target.is_dir() and not folder_is_empty(target):
             if not self.overwrite:
-                raise InputError(f"output folder was filled by another process while this one was writing; "
-                                 f"the new output is left in {self.staging}", target)
+                raise InputError(
+                    f"output folder was filled by another process while this one was writing; "
+                    f"the new output is left in {self.staging}",
+                    target,
+                )
             if _exchange(self.staging, target):
                 old = self.staging  # now holds the old folder
             else:
@@ -238,8 +256,11 @@ class StagedFolder:
                 os.rename(self.staging, target)  # replaces an empty folder
             except OSError as exc:
                 if exc.errno in (errno.ENOTEMPTY, errno.EEXIST):
-                    raise InputError("output folder was filled by another process while this one was "
-                                     f"writing; the new output is left in {self.staging}", target) from None
+                    raise InputError(
+                        "output folder was filled by another process while this one was "
+                        f"writing; the new output is left in {self.staging}",
+                        target,
+                    ) from None
                 raise
             self.published = True
             _fsync_dir(target.parent)

@@ -5,6 +5,7 @@ strip and the feature frames, :mod:`lvo.eval.visuals`).
 Everything is computed first and written afterwards, each file atomically, so a failure never
 leaves a half-written file behind.
 """
+
 from __future__ import annotations
 
 import logging
@@ -28,8 +29,11 @@ def read_comparison(path: Path, like: Trajectory) -> Trajectory:
     frame index (13 numbers a line; frames may be missing and are then left out of its figures)."""
     traj = read_kitti(path)
     if traj.frame_ids is None and len(traj) != len(like):
-        raise InputError(f"{len(traj)} poses, but the run has {len(like)} frames (KITTI files need one pose "
-                         "per frame, or a frame index on each line)", path)
+        raise InputError(
+            f"{len(traj)} poses, but the run has {len(like)} frames (KITTI files need one pose "
+            "per frame, or a frame index on each line)",
+            path,
+        )
     if traj.frame_ids is not None and traj.frame_ids[-1] >= len(like):
         raise InputError(f"frame index {traj.frame_ids[-1]}, but the run has {len(like)} frames", path)
     stamps = like.timestamps if like.timestamps is not None else np.arange(len(like), dtype=np.float64)
@@ -70,8 +74,9 @@ def _sequence_map(sequences) -> dict:
     return {str(s.name): s for s in sequences}
 
 
-def _report_images(seq: str, res, estimates: dict[str, Trajectory], source, predictor, frontend,
-                   notes: list[str]) -> list[rep.ReportImage]:
+def _report_images(
+    seq: str, res, estimates: dict[str, Trajectory], source, predictor, frontend, notes: list[str]
+) -> list[rep.ReportImage]:
     """The plots and, where the sequence is given, the depth strip and the features of one
     sequence, rendered to PNG bytes (nothing written yet)."""
     import dataclasses
@@ -86,14 +91,23 @@ def _report_images(seq: str, res, estimates: dict[str, Trajectory], source, pred
     fmt = "tum" if res.evaluation == "timestamps" else "kitti"
     kw = {"fmt": fmt, "max_diff": res.max_diff}
     aligned = "Sim(3)-aligned to the ground truth" if gt is not None else "as estimated (no ground truth)"
-    images = [rep.ReportImage("top_view", f"{seq}_top_view.png",
-                              f"Top view (x-z) of every trajectory, {aligned}; circle: start, square: end",
-                              plots.figure_png(plots.top_view_figure(gt, estimates, **kw)))]
+    images = [
+        rep.ReportImage(
+            "top_view",
+            f"{seq}_top_view.png",
+            f"Top view (x-z) of every trajectory, {aligned}; circle: start, square: end",
+            plots.figure_png(plots.top_view_figure(gt, estimates, **kw)),
+        )
+    ]
     if gt is not None:
-        images.append(rep.ReportImage("error_over_distance", f"{seq}_error_over_distance.png",
-                                      "Translation error of each pose (after the same alignment as the ATE) "
-                                      "against the distance travelled",
-                                      plots.figure_png(plots.error_over_distance_figure(gt, estimates, **kw))))
+        images.append(
+            rep.ReportImage(
+                "error_over_distance",
+                f"{seq}_error_over_distance.png",
+                "Translation error of each pose (after the same alignment as the ATE) against the distance travelled",
+                plots.figure_png(plots.error_over_distance_figure(gt, estimates, **kw)),
+            )
+        )
     if source is None:
         notes.append("the sequence was not handed to the report: no depth maps or feature frames")
         return images
@@ -101,21 +115,31 @@ def _report_images(seq: str, res, estimates: dict[str, Trajectory], source, pred
     notes += vis.notes
     which = "keyframes" if vis.keyframes_known else "evenly spaced frames (the run's statistics list no keyframes)"
     if vis.depth:
-        images.append(rep.ReportImage(
-            "depth", f"{seq}_depth.png",
-            f"Predicted depth at {which}: {', '.join(str(v.index) for v in vis.depth)}; one logarithmic colour "
-            "scale for the strip, near bright, far dark", plots.figure_png(visuals.depth_strip_figure(vis.depth))))
+        images.append(
+            rep.ReportImage(
+                "depth",
+                f"{seq}_depth.png",
+                f"Predicted depth at {which}: {', '.join(str(v.index) for v in vis.depth)}; one logarithmic colour "
+                "scale for the strip, near bright, far dark",
+                plots.figure_png(visuals.depth_strip_figure(vis.depth)),
+            )
+        )
     if vis.features:
-        images.append(rep.ReportImage(
-            "features", f"{seq}_features.png",
-            "ORB features as the front end detects them (dots) and their descriptor matches into the next frame "
-            "(lines: green consistent with the epipolar geometry, red not)",
-            plots.figure_png(visuals.features_figure(vis.features))))
+        images.append(
+            rep.ReportImage(
+                "features",
+                f"{seq}_features.png",
+                "ORB features as the front end detects them (dots) and their descriptor matches into the next frame "
+                "(lines: green consistent with the epipolar geometry, red not)",
+                plots.figure_png(visuals.features_figure(vis.features)),
+            )
+        )
     return images
 
 
-def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]], sequences=None,
-                  predictor=None, frontend=None) -> str:
+def write_outputs(
+    out: str | Path, results: list, compare: dict[str, list[Path]], sequences=None, predictor=None, frontend=None
+) -> str:
     """Write every sequence's trajectories, one combined report and the plots; return the console table.
 
     The report is ``report.md``, ``report.json`` and ``report.html`` (one self-contained page,
@@ -145,8 +169,12 @@ def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]
         if res.ground_truth is not None:
             figures[seq], evs = evaluate_run(res, estimates)
             evaluations.update(evs)
-        run_info[seq] = {**res.stats, "alignment": "sim3 (ATE, RPE and KITTI t_err/r_err)" if
-                         res.evaluation == "frames" else "sim3 (ATE; RPE per second, TUM protocol)"}
+        run_info[seq] = {
+            **res.stats,
+            "alignment": "sim3 (ATE, RPE and KITTI t_err/r_err)"
+            if res.evaluation == "frames"
+            else "sim3 (ATE; RPE per second, TUM protocol)",
+        }
         plots.append((seq, res, estimates))
     sources = _sequence_map(sequences)
     images: dict[str, list[rep.ReportImage]] = {}
@@ -175,7 +203,7 @@ def write_outputs(out: str | Path, results: list, compare: dict[str, list[Path]]
     options: dict[str, Any] = {"images": images, "notes": notes, "extra": extra, "across": across}
     from .pipeline.run import peak_memory_mb
 
-    peak = peak_memory_mb()   # the process's peak so far: the evaluation and the plots included
+    peak = peak_memory_mb()  # the process's peak so far: the evaluation and the plots included
     for info in run_info.values():
         info["peak_mb"] = max(float(info.get("peak_mb") or 0.0), peak)
     rep.write_report(out, figures, run_info, **options)
@@ -200,10 +228,19 @@ def write_runs_report(out: str | Path, run_dirs: list[str | Path], title: str = 
     for seq in sequences:
         png = out / f"{seq}_runs_top_view.png"
         if png.is_file():
-            images[seq] = [rep.ReportImage("runs_top_view", png.name, "Every run's trajectories in one top view "
-                                           "(one colour per preset and method)", png.read_bytes())]
-        links[seq] = [(f"{Path(f.path).name}: its report", _relative(f.path, out)) for f in folders
-                      if seq in f.figures or seq in f.run_info]
+            images[seq] = [
+                rep.ReportImage(
+                    "runs_top_view",
+                    png.name,
+                    "Every run's trajectories in one top view (one colour per preset and method)",
+                    png.read_bytes(),
+                )
+            ]
+        links[seq] = [
+            (f"{Path(f.path).name}: its report", _relative(f.path, out))
+            for f in folders
+            if seq in f.figures or seq in f.run_info
+        ]
     figures: dict[str, dict] = {seq: {} for seq in sequences}
     options: dict[str, Any] = {"images": images, "across": rows}
 

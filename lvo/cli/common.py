@@ -7,8 +7,13 @@ import logging
 
 
 def add_verbose(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="log what the run decides (-v) and every rejected factor (-vv)")
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="log what the run decides (-v) and every rejected factor (-vv)",
+    )
 
 
 def setup_logging(verbose: int) -> None:

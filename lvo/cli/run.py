@@ -1,4 +1,5 @@
 """``lvo-run``: the main job.  Thin over :mod:`lvo.pipeline` and :mod:`lvo.outputs`."""
+
 from __future__ import annotations
 
 import argparse
@@ -20,8 +21,10 @@ class RunOutputNames:
     """The top-level names an ``lvo-run`` output folder holds (what ``--overwrite`` may replace):
     trajectories, report, table, evo archives, plots and images, per-run folders."""
 
-    PATTERN = re.compile(r"(.+_(raw|optimized)\.(txt|tum)|report\.(json|md|html)|table\.(md|csv)|.+_ape\.zip"
-                         r"|.+\.png|run-\d+)")
+    PATTERN = re.compile(
+        r"(.+_(raw|optimized)\.(txt|tum)|report\.(json|md|html)|table\.(md|csv)|.+_ape\.zip"
+        r"|.+\.png|run-\d+)"
+    )
 
     def __contains__(self, name: object) -> bool:
         return isinstance(name, str) and self.PATTERN.fullmatch(name) is not None
@@ -40,48 +43,87 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="lvo-run",
         description="Run learned-depth visual odometry on a camera's frames (KITTI odometry or raw, TUM RGB-D, "
-                    "EuRoC, a ROS bag, an image folder or a video) and report ATE, snippet ATE, RPE and KITTI "
-                    "t_err/r_err for the raw network and the optimized trajectory.")
-    p.add_argument("--input", nargs="+", metavar="PATH",
-                   help="what to run: a KITTI odometry sequence folder or raw drive, a TUM RGB-D or EuRoC folder, "
-                        "a ROS bag, a folder of images or a video file (the layout is detected)")
+        "EuRoC, a ROS bag, an image folder or a video) and report ATE, snippet ATE, RPE and KITTI "
+        "t_err/r_err for the raw network and the optimized trajectory.",
+    )
+    p.add_argument(
+        "--input",
+        nargs="+",
+        metavar="PATH",
+        help="what to run: a KITTI odometry sequence folder or raw drive, a TUM RGB-D or EuRoC folder, "
+        "a ROS bag, a folder of images or a video file (the layout is detected)",
+    )
     p.add_argument("--root", help="KITTI odometry root (holding sequences/ and poses/), with --sequence")
     p.add_argument("--sequence", nargs="+", help="sequence name(s), e.g. 09 10 or seq1")
-    p.add_argument("--camera", metavar="FILE",
-                   help="camera YAML (lvo's own, ROS camera_info or ORB-SLAM settings) for --input; replaces the "
-                        "layout's own calibration (TUM defaults, EuRoC sensor.yaml, a bag's camera_info)")
+    p.add_argument(
+        "--camera",
+        metavar="FILE",
+        help="camera YAML (lvo's own, ROS camera_info or ORB-SLAM settings) for --input; replaces the "
+        "layout's own calibration (TUM defaults, EuRoC sensor.yaml, a bag's camera_info)",
+    )
     p.add_argument("--camera-name", help="which camera of the layout: KITTI 0-3, EuRoC cam0/cam1, TUM fr1/fr2/fr3")
     p.add_argument("--topic", help="image topic of a ROS bag (needed when it has several)")
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
     p.add_argument("--start", type=int, default=0, help="first frame to use")
     p.add_argument("--end", type=int, help="frame to stop before (exclusive)")
-    p.add_argument("--max-diff", type=float, default=0.02,
-                   help="seconds: TUM/EuRoC association of depth and ground truth with the frames (default 0.02)")
-    p.add_argument("--depth-source", choices=("network", "sensor"), default="network",
-                   help="sensor: the sensor's depth (TUM RGB-D, a depth/ folder) in the initializer and the depth "
-                        "priors instead of the network's (an RGB-D mode)")
-    p.add_argument("--camera-height", type=float, metavar="H",
-                   help="metres (KITTI: 1.65): recover the metric scale from the ground plane in the depth")
+    p.add_argument(
+        "--max-diff",
+        type=float,
+        default=0.02,
+        help="seconds: TUM/EuRoC association of depth and ground truth with the frames (default 0.02)",
+    )
+    p.add_argument(
+        "--depth-source",
+        choices=("network", "sensor"),
+        default="network",
+        help="sensor: the sensor's depth (TUM RGB-D, a depth/ folder) in the initializer and the depth "
+        "priors instead of the network's (an RGB-D mode)",
+    )
+    p.add_argument(
+        "--camera-height",
+        type=float,
+        metavar="H",
+        help="metres (KITTI: 1.65): recover the metric scale from the ground plane in the depth",
+    )
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped demo model)")
     p.add_argument("--config", help="run config YAML (default: the built-in defaults, see --print-config)")
-    p.add_argument("--print-config", action="store_true",
-                   help="print the run config (the defaults, or --config's) as YAML and exit")
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the run config (the defaults, or --config's) as YAML and exit",
+    )
     p.add_argument("--out", help="output folder (default: runs/<sequence>-<time>)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames of each sequence")
-    p.add_argument("--compare", nargs="+", default=[], metavar="FILE",
-                   help="reference trajectories to compare with (KITTI format; SEQ=FILE with several sequences)")
+    p.add_argument(
+        "--compare",
+        nargs="+",
+        default=[],
+        metavar="FILE",
+        help="reference trajectories to compare with (KITTI format; SEQ=FILE with several sequences)",
+    )
     p.add_argument("--geometry-only", action="store_true", help="no network priors: ORB geometry alone")
-    p.add_argument("--demo", action="store_true",
-                   help="render a short synthetic sequence and run it with the shipped demo model")
-    p.add_argument("--batch-lm", action="store_true",
-                   help="finish with a batch Levenberg-Marquardt pass over the last graph segment "
-                        "(the whole graph with graph.segment_frames: 0)")
+    p.add_argument(
+        "--demo", action="store_true", help="render a short synthetic sequence and run it with the shipped demo model"
+    )
+    p.add_argument(
+        "--batch-lm",
+        action="store_true",
+        help="finish with a batch Levenberg-Marquardt pass over the last graph segment "
+        "(the whole graph with graph.segment_frames: 0)",
+    )
     p.add_argument("--seed", type=int, help="RANSAC seed (frontend.ransac_seed; 0: OpenCV's fixed sampling)")
-    p.add_argument("--runs", type=int, default=1,
-                   help="run every sequence N times with seeds SEED, SEED+1, ... into OUT/run-<seed>/ and write "
-                        "OUT/table.md and table.csv (mean, std, max over the runs)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an earlier lvo-run output in --out (refused otherwise; other files are never removed)")
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=1,
+        help="run every sequence N times with seeds SEED, SEED+1, ... into OUT/run-<seed>/ and write "
+        "OUT/table.md and table.csv (mean, std, max over the runs)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier lvo-run output in --out (refused otherwise; other files are never removed)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--open", action="store_true", help="open OUT/report.html in the default web browser at the end")
     add_verbose(p)
@@ -113,7 +155,6 @@ def main(argv: list[str] | None = None) -> int:
 
     from .. import outputs, pipeline  # heavy imports after argument parsing
 
-
     if args.max_frames is not None and args.max_frames < 2:
         raise InputError("must be at least 2", "--max-frames")
     if args.runs < 1:
@@ -142,15 +183,21 @@ def main(argv: list[str] | None = None) -> int:
         if args.root or args.sequence:
             raise InputError("give --input, or --root with --sequence, not both", "--input")
         seqs = [_open_input(path, args) for path in args.input]
-        out = Path(args.out) if args.out else \
-            Path("runs") / f"{'-'.join(s.name for s in seqs)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        out = (
+            Path(args.out)
+            if args.out
+            else Path("runs") / f"{'-'.join(s.name for s in seqs)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        )
         check_output_folder(out, args.overwrite, own_names=RUN_OUTPUTS)
         summary = _run_sequences(seqs, args, config, out, outputs, pipeline)
     else:
         if not args.root or not args.sequence:
             raise InputError("give --input PATH, or --root and --sequence (or --demo)", "lvo-run")
-        out = Path(args.out) if args.out else \
-            Path("runs") / f"{'-'.join(args.sequence)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        out = (
+            Path(args.out)
+            if args.out
+            else Path("runs") / f"{'-'.join(args.sequence)}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        )
         check_output_folder(out, args.overwrite, own_names=RUN_OUTPUTS)
         summary = _run(Path(args.root), args.sequence, args, config, out, outputs, pipeline)
     print(summary)
@@ -166,17 +213,28 @@ def main(argv: list[str] | None = None) -> int:
 def _open_input(path: str, args):
     from ..data.source import open_input
 
-    return open_input(path, camera=args.camera, topic=args.topic, stride=args.stride, start=args.start,
-                      end=args.end, depth=args.depth_source == "sensor", camera_name=args.camera_name,
-                      max_diff=args.max_diff)
+    return open_input(
+        path,
+        camera=args.camera,
+        topic=args.topic,
+        stride=args.stride,
+        start=args.start,
+        end=args.end,
+        depth=args.depth_source == "sensor",
+        camera_name=args.camera_name,
+        max_diff=args.max_diff,
+    )
 
 
 def _run(root, sequences, args, config, out, outputs, pipeline) -> str:
     if args.camera or args.topic or args.camera_name:
         raise InputError("--camera, --camera-name and --topic go with --input", "--root")
-    seqs = [pipeline.open_sequence(root, name, config, stride=args.stride, start=args.start, end=args.end,
-                                   depth=args.depth_source == "sensor")
-            for name in sequences]  # every sequence is checked before any runs
+    seqs = [
+        pipeline.open_sequence(
+            root, name, config, stride=args.stride, start=args.start, end=args.end, depth=args.depth_source == "sensor"
+        )
+        for name in sequences
+    ]  # every sequence is checked before any runs
     return _run_sequences(seqs, args, config, out, outputs, pipeline)
 
 
@@ -194,7 +252,7 @@ def _check_before_running(seqs, args, predictor, compare, outputs) -> None:
             raise InputError(f"{n} frames to run, but {what}", seq.dir if args.max_frames is None else "--max-frames")
         like = Trajectory(np.tile(np.eye(4), (n, 1, 1)), np.asarray(seq.times[:n], dtype=np.float64))
         for path in compare.get(seq.name, []):
-            outputs.read_comparison(path, like)   # one pose per frame run (or frame-indexed within them)
+            outputs.read_comparison(path, like)  # one pose per frame run (or frame-indexed within them)
 
 
 def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
@@ -204,16 +262,25 @@ def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
     _check_before_running(seqs, args, predictor, compare, outputs)
 
     def run_all(cfg):
-        results = [pipeline.run_sequence(seq, predictor, cfg, max_frames=args.max_frames,
-                                         progress=not args.no_progress, depth_source=args.depth_source,
-                                         camera_height=args.camera_height) for seq in seqs]
+        results = [
+            pipeline.run_sequence(
+                seq,
+                predictor,
+                cfg,
+                max_frames=args.max_frames,
+                progress=not args.no_progress,
+                depth_source=args.depth_source,
+                camera_height=args.camera_height,
+            )
+            for seq in seqs
+        ]
         args.not_results = [(r.sequence, r.stats["verdict_reason"]) for r in results if r.stats["verdict"] != "ok"]
         return results
 
     visuals = {"sequences": seqs, "predictor": predictor, "frontend": config.frontend}  # the report's images
     try:
         return _write(args, config, out, outputs, run_all, compare, visuals)
-    except OSError as exc:   # a full disk, say: the staged outputs are gone, an earlier output is untouched
+    except OSError as exc:  # a full disk, say: the staged outputs are gone, an earlier output is untouched
         raise InputError(f"writing the outputs failed ({exc.strerror or exc}); nothing was written", out) from None
 
 

@@ -1,5 +1,6 @@
 """``lvo-stream``: stream a recorded sequence, a video, an image folder or a camera to ``lvo-serve``
 and write what comes back as ``lvo-run`` does.  Thin over :mod:`lvo.serve.client`."""
+
 from __future__ import annotations
 
 import argparse
@@ -16,10 +17,14 @@ def build_parser() -> argparse.ArgumentParser:
         allow_abbrev=False,
         prog="lvo-stream",
         description="Stream frames to an lvo-serve server and write the returned trajectory (KITTI and TUM "
-                    "format) and, where the input has ground truth, the same report as lvo-run.")
-    p.add_argument("--input", required=True,
-                   help="anything lvo-run's input layer reads (KITTI/TUM/EuRoC folder, bag, video, image folder) "
-                        "or a camera device number (0, 1, ...) read with OpenCV")
+        "format) and, where the input has ground truth, the same report as lvo-run.",
+    )
+    p.add_argument(
+        "--input",
+        required=True,
+        help="anything lvo-run's input layer reads (KITTI/TUM/EuRoC folder, bag, video, image folder) "
+        "or a camera device number (0, 1, ...) read with OpenCV",
+    )
     p.add_argument("--server", default="ws://127.0.0.1:8765", help="the server (default ws://127.0.0.1:8765)")
     p.add_argument("--token-file", help="file holding the server's shared token")
     p.add_argument("--camera", help="camera YAML (needed for a camera device, a video or images without one)")
@@ -29,16 +34,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=int, default=0, help="first frame")
     p.add_argument("--end", type=int, help="stop before this frame")
     p.add_argument("--max-frames", type=int, help="stream at most N frames")
-    p.add_argument("--rate", choices=("source", "max"), default="source",
-                   help="source: at the input's own frame times (default); max: as fast as the server takes them")
+    p.add_argument(
+        "--rate",
+        choices=("source", "max"),
+        default="source",
+        help="source: at the input's own frame times (default); max: as fast as the server takes them",
+    )
     p.add_argument("--speed", type=float, default=1.0, help="with --rate source: play N times faster")
-    p.add_argument("--encoding", choices=("png", "jpeg"), default="png",
-                   help="frame encoding: png (lossless, default) or jpeg (smaller, lossy)")
+    p.add_argument(
+        "--encoding",
+        choices=("png", "jpeg"),
+        default="png",
+        help="frame encoding: png (lossless, default) or jpeg (smaller, lossy)",
+    )
     p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100 (default 95)")
     p.add_argument("--name", help="session name shown in the live view (default: the input's name)")
     p.add_argument("--out", help="output folder (default runs/<name>-stream-<time>)")
-    p.add_argument("--compare", nargs="+", default=[], metavar="FILE",
-                   help="reference trajectories to compare with (KITTI format)")
+    p.add_argument(
+        "--compare", nargs="+", default=[], metavar="FILE", help="reference trajectories to compare with (KITTI format)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbose(p)
     return p
@@ -54,8 +68,15 @@ def open_source(args):
         if (args.stride, args.start, args.end) != (1, 0, None):
             raise InputError("--stride/--start/--end apply to recorded inputs, not a camera", "--input")
         return CameraDevice(int(args.input), args.camera, args.max_frames)
-    return open_input(args.input, camera=args.camera, topic=args.topic, stride=args.stride, start=args.start,
-                      end=args.end, camera_name=args.camera_name)
+    return open_input(
+        args.input,
+        camera=args.camera,
+        topic=args.topic,
+        stride=args.stride,
+        start=args.start,
+        end=args.end,
+        camera_name=args.camera_name,
+    )
 
 
 @cli_entry
@@ -68,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         raise InputError("must be at least 2", "--max-frames")
     if not 1 <= args.jpeg_quality <= 100:
         raise InputError(f"must be 1..100, got {args.jpeg_quality}", "--jpeg-quality")
-    session_url(args.server)   # a bad URL is refused before the input is opened
+    session_url(args.server)  # a bad URL is refused before the input is opened
     token = None
     if args.token_file:
         from ..serve.server import read_token
@@ -83,9 +104,17 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(path).is_file():
             raise InputError("comparison trajectory not found", path)
     compare = {str(source.name): [Path(path) for path in args.compare]}
-    opts = StreamOptions(server=args.server, token=token, rate=args.rate, speed=args.speed, encoding=args.encoding,
-                         jpeg_quality=args.jpeg_quality, name=name, max_frames=args.max_frames,
-                         progress=not args.no_progress)
+    opts = StreamOptions(
+        server=args.server,
+        token=token,
+        rate=args.rate,
+        speed=args.speed,
+        encoding=args.encoding,
+        jpeg_quality=args.jpeg_quality,
+        name=name,
+        max_frames=args.max_frames,
+        progress=not args.no_progress,
+    )
     summary: dict = {}
 
     def report(run):
@@ -101,10 +130,12 @@ def main(argv: list[str] | None = None) -> int:
             source.close()
     med, p95 = res.latency_ms()
     print(summary.get("table", ""))
-    print(f"streamed {res.frames_sent} frames to {args.server} (session {res.session}): "
-          f"{_num(res.fps)} frames/s, latency median {_num(med)} ms, p95 {_num(p95)} ms, "
-          f"{len(res.dropped)} dropped, {len(res.refused)} refused"
-          + ("; the server stopped during the stream" if res.shutdown else ""))
+    print(
+        f"streamed {res.frames_sent} frames to {args.server} (session {res.session}): "
+        f"{_num(res.fps)} frames/s, latency median {_num(med)} ms, p95 {_num(p95)} ms, "
+        f"{len(res.dropped)} dropped, {len(res.refused)} refused"
+        + ("; the server stopped during the stream" if res.shutdown else "")
+    )
     print(f"outputs in {out}")
     return 0
 
@@ -124,8 +155,11 @@ def _figures(out: Path) -> dict | None:
     # one sequence: {seq: {name: figures}} or {name: figures}
     if len(est) == 1 and all(isinstance(v, dict) and not ({"ate", "kitti"} & set(v)) for v in est.values()):
         est = next(iter(est.values()))
-    return {name: {k: f.get(k) for k in ("ate", "kitti") if isinstance(f, dict) and k in f}
-            for name, f in est.items() if isinstance(f, dict)}
+    return {
+        name: {k: f.get(k) for k in ("ate", "kitti") if isinstance(f, dict) and k in f}
+        for name, f in est.items()
+        if isinstance(f, dict)
+    }
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ undistort with :class:`lvo.geometry.camera.Undistorter` and hand out pinhole fra
 
 Every problem is an :class:`lvo.errors.InputError` naming the file and the key.
 """
+
 from __future__ import annotations
 
 import logging
@@ -36,13 +37,24 @@ from ..geometry.camera import Intrinsics, Undistorter, check_focal, check_intrin
 
 logger = logging.getLogger(__name__)
 
-CAMERA_YAML_FORMATS = ("lvo (fx fy cx cy width height [k1 k2 p1 p2 k3])",
-                       "ROS camera_info (camera_matrix, distortion_coefficients, image_width, image_height)",
-                       "ORB-SLAM settings (Camera.fx ... / Camera1.fx ...)",
-                       "EuRoC/Kalibr sensor.yaml (intrinsics, resolution, distortion_coefficients)")
+CAMERA_YAML_FORMATS = (
+    "lvo (fx fy cx cy width height [k1 k2 p1 p2 k3])",
+    "ROS camera_info (camera_matrix, distortion_coefficients, image_width, image_height)",
+    "ORB-SLAM settings (Camera.fx ... / Camera1.fx ...)",
+    "EuRoC/Kalibr sensor.yaml (intrinsics, resolution, distortion_coefficients)",
+)
 
-_RADTAN_NAMES = {"plumb_bob", "radtan", "radial-tangential", "radial_tangential", "rational_polynomial",
-                 "pinhole", "opencv", "none", ""}
+_RADTAN_NAMES = {
+    "plumb_bob",
+    "radtan",
+    "radial-tangential",
+    "radial_tangential",
+    "rational_polynomial",
+    "pinhole",
+    "opencv",
+    "none",
+    "",
+}
 _FISHEYE_NAMES = {"equidistant", "fisheye", "kannalabrandt8", "kannala_brandt", "kb4"}
 
 
@@ -68,8 +80,9 @@ class CameraCalibration:
 
     @property
     def intrinsics(self) -> Intrinsics:
-        return Intrinsics(float(self.fx), float(self.fy), float(self.cx), float(self.cy),
-                          int(self.width), int(self.height))
+        return Intrinsics(
+            float(self.fx), float(self.fy), float(self.cx), float(self.cy), int(self.width), int(self.height)
+        )
 
     @property
     def has_size(self) -> bool:
@@ -85,8 +98,10 @@ class CameraCalibration:
         if not self.has_size:
             return replace(self, width=int(width), height=int(height))
         if (self.width, self.height) != (width, height):
-            raise InputError(f"the calibration is for {self.width}x{self.height} images but {image} is "
-                             f"{width}x{height}", self.source or None)
+            raise InputError(
+                f"the calibration is for {self.width}x{self.height} images but {image} is {width}x{height}",
+                self.source or None,
+            )
         return self
 
     def check(self) -> CameraCalibration:
@@ -94,14 +109,21 @@ class CameraCalibration:
         check_intrinsics(self.intrinsics, self.source or None, self.key)
         d = np.asarray(self.distortion, dtype=np.float64)
         if not np.all(np.isfinite(d)):
-            raise InputError(f"calibration{f' ({self.key})' if self.key else ''}: distortion coefficients "
-                             f"{list(self.distortion)} are not all finite", self.source or None)
+            raise InputError(
+                f"calibration{f' ({self.key})' if self.key else ''}: distortion coefficients "
+                f"{list(self.distortion)} are not all finite",
+                self.source or None,
+            )
         if self.model == "pinhole" and len(d) not in (0, 4, 5, 8, 12, 14):
-            raise InputError(f"{len(d)} distortion coefficients: OpenCV's model takes 4, 5, 8, 12 or 14 "
-                             "(k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tx ty]]]])", self.source or None)
+            raise InputError(
+                f"{len(d)} distortion coefficients: OpenCV's model takes 4, 5, 8, 12 or 14 "
+                "(k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tx ty]]]])",
+                self.source or None,
+            )
         if self.model == "fisheye" and len(d) > 4:
-            raise InputError(f"{len(d)} distortion coefficients: the fisheye (equidistant) model takes k1..k4",
-                             self.source or None)
+            raise InputError(
+                f"{len(d)} distortion coefficients: the fisheye (equidistant) model takes k1..k4", self.source or None
+            )
         return self
 
     def undistorter(self) -> Undistorter:
@@ -109,12 +131,23 @@ class CameraCalibration:
         return Undistorter(self.intrinsics, self.distortion, self.model)
 
 
-def calibration_from_matrix(K, distortion=(), width: int = 0, height: int = 0, model: str = "pinhole",
-                            source: str = "", key: str | None = None) -> CameraCalibration:
+def calibration_from_matrix(
+    K, distortion=(), width: int = 0, height: int = 0, model: str = "pinhole", source: str = "", key: str | None = None
+) -> CameraCalibration:
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-    return CameraCalibration(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width),
-                             int(height), tuple(float(v) for v in np.asarray(distortion, dtype=np.float64).ravel()),
-                             model, None, source, key)
+    return CameraCalibration(
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        int(width),
+        int(height),
+        tuple(float(v) for v in np.asarray(distortion, dtype=np.float64).ravel()),
+        model,
+        None,
+        source,
+        key,
+    )
 
 
 def lens_model(name, where, key: str) -> str:
@@ -124,8 +157,11 @@ def lens_model(name, where, key: str) -> str:
         return "pinhole"
     if s in _FISHEYE_NAMES:
         return "fisheye"
-    raise InputError(f"{key}: unsupported distortion model {name!r} (radial-tangential/plumb_bob/"
-                     "rational_polynomial or equidistant/fisheye/KannalaBrandt8)", where)
+    raise InputError(
+        f"{key}: unsupported distortion model {name!r} (radial-tangential/plumb_bob/"
+        "rational_polynomial or equidistant/fisheye/KannalaBrandt8)",
+        where,
+    )
 
 
 # --------------------------------------------------------------------------- YAML reading
@@ -163,8 +199,11 @@ def _load_yaml(path: Path) -> dict:
         except (cv2.error, SystemError) as exc:  # the binding wraps OpenCV's parse error in a SystemError
             text = f"{exc} {exc.__cause__ or ''}"
             m = re.search(r"\((\d+)\): ([^'\n]*)", text)
-            raise InputError(f"not a readable OpenCV YAML file ({m.group(2).strip() if m else 'parse error'})",
-                             path, int(m.group(1)) if m else None) from None
+            raise InputError(
+                f"not a readable OpenCV YAML file ({m.group(2).strip() if m else 'parse error'})",
+                path,
+                int(m.group(1)) if m else None,
+            ) from None
         try:
             if not fs.isOpened():
                 raise InputError("not a readable OpenCV YAML file", path)
@@ -181,8 +220,11 @@ def _load_yaml(path: Path) -> dict:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         line = getattr(getattr(exc, "problem_mark", None), "line", None)
-        raise InputError(f"not valid YAML ({getattr(exc, 'problem', None) or exc.__class__.__name__})", path,
-                         None if line is None else line + 1) from None
+        raise InputError(
+            f"not valid YAML ({getattr(exc, 'problem', None) or exc.__class__.__name__})",
+            path,
+            None if line is None else line + 1,
+        ) from None
     if not isinstance(data, dict):
         raise InputError("a camera calibration must be a YAML mapping", path)
     return data
@@ -237,21 +279,39 @@ def _from_lvo(d: dict, path: Path) -> CameraCalibration:
         dist = []
     w, h = _size(d, "width", "height", path, required=True)
     fps = _number(d, "fps", path, None, required=False)
-    return CameraCalibration(_number(d, "fx", path), _number(d, "fy", path), _number(d, "cx", path),
-                             _number(d, "cy", path), w, h, tuple(dist), model, fps, str(path), "fx/fy/cx/cy")
+    return CameraCalibration(
+        _number(d, "fx", path),
+        _number(d, "fy", path),
+        _number(d, "cx", path),
+        _number(d, "cy", path),
+        w,
+        h,
+        tuple(dist),
+        model,
+        fps,
+        str(path),
+        "fx/fy/cx/cy",
+    )
 
 
 def _from_ros(d: dict, path: Path) -> CameraCalibration:
     K = _numbers(d["camera_matrix"], "camera_matrix", path, 9)
-    dist = _numbers(d.get("distortion_coefficients", []), "distortion_coefficients", path) \
-        if d.get("distortion_coefficients") is not None else []
+    dist = (
+        _numbers(d.get("distortion_coefficients", []), "distortion_coefficients", path)
+        if d.get("distortion_coefficients") is not None
+        else []
+    )
     model = lens_model(d.get("distortion_model", "plumb_bob"), path, "distortion_model")
     w, h = _size(d, "image_width", "image_height", path, required=True)
     R = d.get("rectification_matrix")
-    if R is not None and not np.allclose(np.reshape(_numbers(R, "rectification_matrix", path, 9), (3, 3)),
-                                         np.eye(3), atol=1e-9):
-        logger.warning("%s: rectification_matrix is not the identity; a single camera is undistorted "
-                       "without it (stereo rectification is not applied)", path)
+    if R is not None and not np.allclose(
+        np.reshape(_numbers(R, "rectification_matrix", path, 9), (3, 3)), np.eye(3), atol=1e-9
+    ):
+        logger.warning(
+            "%s: rectification_matrix is not the identity; a single camera is undistorted "
+            "without it (stereo rectification is not applied)",
+            path,
+        )
     return calibration_from_matrix(np.reshape(K, (3, 3)), dist, w, h, model, str(path), "camera_matrix")
 
 
@@ -260,8 +320,7 @@ def _from_orbslam(d: dict, path: Path) -> CameraCalibration:
     p = "Camera1." if new else "Camera."
     ctype = str(d.get("Camera.type", "PinHole"))
     if ctype.lower() not in ("pinhole", "kannalabrandt8"):
-        raise InputError(f"key 'Camera.type': unsupported camera type {ctype!r} (PinHole or KannalaBrandt8)",
-                         path)
+        raise InputError(f"key 'Camera.type': unsupported camera type {ctype!r} (PinHole or KannalaBrandt8)", path)
     model = "fisheye" if ctype.lower() == "kannalabrandt8" else "pinhole"
     names = ("k1", "k2", "k3", "k4") if model == "fisheye" else ("k1", "k2", "p1", "p2", "k3")
     dist = [_number(d, p + k, path, 0.0, required=False) for k in names]
@@ -271,9 +330,19 @@ def _from_orbslam(d: dict, path: Path) -> CameraCalibration:
         dist = []
     w, h = _size(d, "Camera.width", "Camera.height", path, required=False)
     fps = _number(d, "Camera.fps", path, None, required=False)
-    return CameraCalibration(_number(d, p + "fx", path), _number(d, p + "fy", path), _number(d, p + "cx", path),
-                             _number(d, p + "cy", path), w, h, tuple(dist), model, fps, str(path),
-                             f"{p}fx/fy/cx/cy")
+    return CameraCalibration(
+        _number(d, p + "fx", path),
+        _number(d, p + "fy", path),
+        _number(d, p + "cx", path),
+        _number(d, p + "cy", path),
+        w,
+        h,
+        tuple(dist),
+        model,
+        fps,
+        str(path),
+        f"{p}fx/fy/cx/cy",
+    )
 
 
 def _from_kalibr(d: dict, path: Path) -> CameraCalibration:
@@ -321,17 +390,21 @@ def _check_focal_only(calib: CameraCalibration) -> None:
     check_focal(calib.fx, calib.fy, calib.cx, calib.cy, calib.source or None, calib.key)
     d = np.asarray(calib.distortion, dtype=np.float64)
     if not np.all(np.isfinite(d)):
-        raise InputError(f"distortion coefficients {list(calib.distortion)} are not all finite",
-                         calib.source or None)
+        raise InputError(f"distortion coefficients {list(calib.distortion)} are not all finite", calib.source or None)
 
 
 def write_camera_yaml(path: str | Path, calib: CameraCalibration) -> None:
     """Write a calibration in lvo's own format (atomically)."""
     from ..fileio import atomic_write_text
 
-    lines = [f"fx: {float(calib.fx)!r}", f"fy: {float(calib.fy)!r}", f"cx: {float(calib.cx)!r}",
-             f"cy: {float(calib.cy)!r}",
-             f"width: {int(calib.width)}", f"height: {int(calib.height)}"]
+    lines = [
+        f"fx: {float(calib.fx)!r}",
+        f"fy: {float(calib.fy)!r}",
+        f"cx: {float(calib.cx)!r}",
+        f"cy: {float(calib.cy)!r}",
+        f"width: {int(calib.width)}",
+        f"height: {int(calib.height)}",
+    ]
     if calib.model != "pinhole":
         lines.append(f"model: {calib.model}")
     names = ("k1", "k2", "k3", "k4") if calib.model == "fisheye" else ("k1", "k2", "p1", "p2", "k3")

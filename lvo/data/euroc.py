@@ -13,6 +13,7 @@ Layout (the sequence folder, e.g. ``MH_01_easy/``, or its ``mav0/`` given direct
 (:func:`lvo.data.source.ground_truth_at`, default tolerance 0.02 s: the estimate runs at 200 Hz;
 frames before its first sample, as at the start of most sequences, have none).
 """
+
 from __future__ import annotations
 
 import logging
@@ -40,8 +41,9 @@ def _csv_rows(path: Path, min_fields: int, what: str):
             continue
         fields = [f.strip() for f in s.split(",")]
         if len(fields) < min_fields:
-            raise InputError(f"expected at least {min_fields} comma-separated fields, found {len(fields)}", path,
-                             lineno)
+            raise InputError(
+                f"expected at least {min_fields} comma-separated fields, found {len(fields)}", path, lineno
+            )
         yield lineno, fields
 
 
@@ -105,8 +107,12 @@ def read_T_BS(path: Path) -> np.ndarray:
     except (TypeError, ValueError):
         raise InputError("key 'T_BS' must hold 16 numbers", path) from None
     R = T[:3, :3]
-    if not (np.all(np.isfinite(T)) and np.allclose(T[3], [0, 0, 0, 1]) and np.allclose(R @ R.T, np.eye(3), atol=1e-4)
-            and np.linalg.det(R) > 0):
+    if not (
+        np.all(np.isfinite(T))
+        and np.allclose(T[3], [0, 0, 0, 1])
+        and np.allclose(R @ R.T, np.eye(3), atol=1e-4)
+        and np.linalg.det(R) > 0
+    ):
         raise InputError("key 'T_BS' is not a rigid transform", path)
     return T
 
@@ -125,8 +131,14 @@ class EurocSequence(CameraSource):
 
     layout = "euroc"
 
-    def __init__(self, folder: str | Path, camera: str = "cam0", calibration: CameraCalibration | None = None,
-                 max_diff: float = 0.02, size: tuple[int, int] | None = None):
+    def __init__(
+        self,
+        folder: str | Path,
+        camera: str = "cam0",
+        calibration: CameraCalibration | None = None,
+        max_diff: float = 0.02,
+        size: tuple[int, int] | None = None,
+    ):
         folder = Path(folder)
         mav = folder / "mav0" if (folder / "mav0").is_dir() else folder
         self.dir = folder
@@ -134,8 +146,9 @@ class EurocSequence(CameraSource):
         self.size = size
         cam_dir = mav / str(camera)
         if not cam_dir.is_dir():
-            avail = sorted(p.name for p in mav.iterdir() if p.is_dir() and p.name.startswith("cam")) \
-                if mav.is_dir() else []
+            avail = (
+                sorted(p.name for p in mav.iterdir() if p.is_dir() and p.name.startswith("cam")) if mav.is_dir() else []
+            )
             raise InputError(f"no camera folder {camera!r} (available: {', '.join(avail) or 'none'})", mav)
         self.camera = str(camera)
         data_csv = cam_dir / "data.csv"

@@ -15,6 +15,7 @@ Video (``.mp4 .avi .mov .mkv ...``, decoded by OpenCV): the camera YAML is given
 (``grab``, no colour conversion) to count the frames exactly and take each one's presentation
 time; frames are then decoded sequentially (a backwards jump reopens the file).
 """
+
 from __future__ import annotations
 
 import logging
@@ -48,8 +49,13 @@ class ImageFolderSequence(CameraSource):
 
     layout = "images"
 
-    def __init__(self, folder: str | Path, calibration: CameraCalibration | str | Path | None = None,
-                 load_depth: bool = False, size: tuple[int, int] | None = None):
+    def __init__(
+        self,
+        folder: str | Path,
+        calibration: CameraCalibration | str | Path | None = None,
+        load_depth: bool = False,
+        size: tuple[int, int] | None = None,
+    ):
         self.dir = Path(folder)
         if not self.dir.is_dir():
             raise InputError("image folder not found", self.dir)
@@ -62,10 +68,16 @@ class ImageFolderSequence(CameraSource):
         if calibration is None:
             found = find_camera_yaml(self.dir)
             if found is None:
-                hint = " (this looks like a KITTI odometry image folder: give its parent folder)" \
-                    if (self.dir.parent / "calib.txt").is_file() else ""
-                raise InputError("no camera calibration for this image folder: give --camera FILE or put "
-                                 f"camera.yaml beside the images{hint}", self.dir)
+                hint = (
+                    " (this looks like a KITTI odometry image folder: give its parent folder)"
+                    if (self.dir.parent / "calib.txt").is_file()
+                    else ""
+                )
+                raise InputError(
+                    "no camera calibration for this image folder: give --camera FILE or put "
+                    f"camera.yaml beside the images{hint}",
+                    self.dir,
+                )
             calibration = found
         calib = calibration if isinstance(calibration, CameraCalibration) else read_camera_yaml(calibration)
         w, h = check_image_sizes(self.image_paths)
@@ -74,8 +86,9 @@ class ImageFolderSequence(CameraSource):
         if times_path.is_file():
             self.times = read_times(times_path)
             if len(self.times) != len(self.image_paths):
-                raise InputError(f"{len(self.times)} timestamps but {len(self.image_paths)} images in the folder",
-                                 times_path)
+                raise InputError(
+                    f"{len(self.times)} timestamps but {len(self.image_paths)} images in the folder", times_path
+                )
             check_increasing(self.times, times_path, _data_lines(times_path))
         else:
             fps = self.calibration.fps
@@ -112,8 +125,9 @@ class VideoSequence(CameraSource):
 
     layout = "video"
 
-    def __init__(self, path: str | Path, calibration: CameraCalibration | str | Path,
-                 size: tuple[int, int] | None = None):
+    def __init__(
+        self, path: str | Path, calibration: CameraCalibration | str | Path, size: tuple[int, int] | None = None
+    ):
         self.path = Path(path)
         self.dir = self.path
         self.name = self.path.stem
@@ -141,8 +155,11 @@ class VideoSequence(CameraSource):
         else:
             rate = fps if fps and np.isfinite(fps) and fps > 0 else (self.calibration.fps or 0.0)
             if not rate > 0:
-                raise InputError("the video's frame times are not increasing and it states no frame rate: give "
-                                 "fps in the camera YAML", self.path)
+                raise InputError(
+                    "the video's frame times are not increasing and it states no frame rate: give "
+                    "fps in the camera YAML",
+                    self.path,
+                )
             logger.warning("%s: frame times from the container are not increasing; using %.3f fps", self.path, rate)
             self.times = np.arange(self.n_frames) / rate
         self._cap: cv2.VideoCapture | None = None

@@ -1,4 +1,5 @@
 """Frames and image reading shared by every dataset reader."""
+
 from __future__ import annotations
 
 import logging
@@ -90,8 +91,15 @@ def resize_depth(depth: np.ndarray, width: int, height: int) -> np.ndarray:
     return cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
 
 
-def make_frame(index: int, timestamp: float, raw: np.ndarray, intr: Intrinsics,
-               size: tuple[int, int] | None, path: str = "", depth: np.ndarray | None = None) -> Frame:
+def make_frame(
+    index: int,
+    timestamp: float,
+    raw: np.ndarray,
+    intr: Intrinsics,
+    size: tuple[int, int] | None,
+    path: str = "",
+    depth: np.ndarray | None = None,
+) -> Frame:
     """Build a Frame from a raw uint8 image, resizing to ``size`` = (height, width) if given."""
     if size is not None:
         height, width = size

@@ -25,6 +25,7 @@ be checked without decoding frames: the camera matrix (finite, positive focal le
 principal point inside the image), every image's size (header reads) and the timestamps
 (strictly increasing).
 """
+
 from __future__ import annotations
 
 import logging
@@ -121,8 +122,15 @@ class KittiOdometrySequence:
     layout = "kitti_odometry"
     ground_truth_starts_at_identity = True
 
-    def __init__(self, root: str | Path, name: str, camera: int | None = None,
-                 size: tuple[int, int] | None = None, load_depth: bool = True, check_readable: bool = False):
+    def __init__(
+        self,
+        root: str | Path,
+        name: str,
+        camera: int | None = None,
+        size: tuple[int, int] | None = None,
+        load_depth: bool = True,
+        check_readable: bool = False,
+    ):
         self.root = Path(root)
         self.name = str(name)
         self.dir = self.root / "sequences" / self.name
@@ -133,8 +141,14 @@ class KittiOdometrySequence:
         self._open(self.root / "poses" / f"{self.name}.txt", camera, size, load_depth, check_readable)
 
     @classmethod
-    def from_dir(cls, folder: str | Path, camera: int | None = None, size: tuple[int, int] | None = None,
-                 load_depth: bool = True, check_readable: bool = True) -> KittiOdometrySequence:
+    def from_dir(
+        cls,
+        folder: str | Path,
+        camera: int | None = None,
+        size: tuple[int, int] | None = None,
+        load_depth: bool = True,
+        check_readable: bool = True,
+    ) -> KittiOdometrySequence:
         """The sequence in ``folder`` (``.../sequences/NN``; poses from ``../../poses/NN.txt`` where the
         folder sits in a ``sequences/`` folder)."""
         folder = Path(folder)
@@ -177,8 +191,9 @@ class KittiOdometrySequence:
         if times_path.is_file():
             self.times = read_times(times_path)
             if len(self.times) != len(self.image_paths):
-                raise InputError(f"{len(self.times)} timestamps but {len(self.image_paths)} images in "
-                                 f"{self.image_dir}", times_path)
+                raise InputError(
+                    f"{len(self.times)} timestamps but {len(self.image_paths)} images in {self.image_dir}", times_path
+                )
             check_increasing(self.times, times_path, _data_line_numbers(times_path))
         else:
             self.times = np.arange(len(self.image_paths)) * 0.1
@@ -187,8 +202,7 @@ class KittiOdometrySequence:
         if pose_path is not None and pose_path.is_file():
             gt = read_kitti(pose_path)
             if len(gt) != len(self.image_paths):
-                raise InputError(f"{len(gt)} poses but {len(self.image_paths)} images in "
-                                 f"{self.image_dir}", pose_path)
+                raise InputError(f"{len(gt)} poses but {len(self.image_paths)} images in {self.image_dir}", pose_path)
             gt.timestamps = self.times.copy()
             self._gt = gt
         self.depth_dir = self.dir / "depth"
@@ -221,8 +235,9 @@ class KittiOdometrySequence:
         if not 0 <= i < len(self):
             raise IndexError(i)
         depth = self.depth(i) if self.load_depth and self.has_depth else None
-        return make_frame(i, self.times[i], self.read_raw(i), self.native_intrinsics, self.size,
-                          str(self.image_paths[i]), depth)
+        return make_frame(
+            i, self.times[i], self.read_raw(i), self.native_intrinsics, self.size, str(self.image_paths[i]), depth
+        )
 
     def __iter__(self):
         for i in range(len(self)):
@@ -304,9 +319,7 @@ def oxts_to_imu_poses(oxts: np.ndarray) -> np.ndarray:
     lat, lon, alt, roll, pitch, yaw = (oxts[:, k] for k in range(6))
     scale = np.cos(np.deg2rad(lat[0]))
     er = OXTS_EARTH_RADIUS
-    t = np.stack([scale * er * np.deg2rad(lon),
-                  scale * er * np.log(np.tan(np.deg2rad(90.0 + lat) / 2.0)),
-                  alt], -1)
+    t = np.stack([scale * er * np.deg2rad(lon), scale * er * np.log(np.tan(np.deg2rad(90.0 + lat) / 2.0)), alt], -1)
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
     n = len(oxts)
     Rx = np.tile(np.eye(3), (n, 1, 1))
@@ -384,8 +397,9 @@ class KittiRawDrive:
         w, h = check_image_sizes(self.image_paths, unreadable="raise" if self.check_readable else "skip")
         self.native_intrinsics = Intrinsics.from_matrix(calib[key].reshape(3, 4)[:3, :3], w, h)
         check_intrinsics(self.native_intrinsics, calib_path, key, calib.lines.get(key))
-        self.intrinsics = self.native_intrinsics if self.size is None else \
-            self.native_intrinsics.resized(self.size[1], self.size[0])
+        self.intrinsics = (
+            self.native_intrinsics if self.size is None else self.native_intrinsics.resized(self.size[1], self.size[0])
+        )
         ts = self.dir / f"image_{self.camera:02d}" / "timestamps.txt"
         if ts.is_file():
             self.times, lines = _raw_timestamps(ts)
@@ -427,8 +441,7 @@ class KittiRawDrive:
                 T_w_imu = oxts_to_imu_poses(read_oxts(oxts_dir, len(self.image_paths)))
                 T_imu_cam = np.linalg.inv(self.camera_from_imu())
                 T_w_cam = T_w_imu @ T_imu_cam
-                self._gt = Trajectory(np.linalg.inv(T_w_cam[0]) @ T_w_cam, self.times.copy(),
-                                      name=f"{self.drive}_oxts")
+                self._gt = Trajectory(np.linalg.inv(T_w_cam[0]) @ T_w_cam, self.times.copy(), name=f"{self.drive}_oxts")
         return self._gt
 
     def depth(self, i: int) -> None:
@@ -442,8 +455,14 @@ class KittiRawDrive:
             i += len(self)
         if not 0 <= i < len(self):
             raise IndexError(i)
-        return make_frame(i, self.times[i], read_image(self.image_paths[i]), self.native_intrinsics,
-                          self.size, str(self.image_paths[i]))
+        return make_frame(
+            i,
+            self.times[i],
+            read_image(self.image_paths[i]),
+            self.native_intrinsics,
+            self.size,
+            str(self.image_paths[i]),
+        )
 
     def __iter__(self):
         for i in range(len(self)):

@@ -14,6 +14,7 @@ stamp is zero) and size, so that timestamps (strictly increasing) and sizes (all
 to the camera's) are checked before any frame is processed.  A frame is then read by its record
 time (an indexed look-up in the bag).
 """
+
 from __future__ import annotations
 
 import io
@@ -35,15 +36,28 @@ IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 
 _ENCODINGS = {  # encoding -> (channels, dtype)
-    "mono8": (1, np.uint8), "8uc1": (1, np.uint8), "rgb8": (3, np.uint8), "bgr8": (3, np.uint8),
-    "8uc3": (3, np.uint8), "rgba8": (4, np.uint8), "bgra8": (4, np.uint8), "8uc4": (4, np.uint8),
-    "mono16": (1, np.uint16), "16uc1": (1, np.uint16),
-    "bayer_rggb8": (1, np.uint8), "bayer_bggr8": (1, np.uint8), "bayer_gbrg8": (1, np.uint8),
+    "mono8": (1, np.uint8),
+    "8uc1": (1, np.uint8),
+    "rgb8": (3, np.uint8),
+    "bgr8": (3, np.uint8),
+    "8uc3": (3, np.uint8),
+    "rgba8": (4, np.uint8),
+    "bgra8": (4, np.uint8),
+    "8uc4": (4, np.uint8),
+    "mono16": (1, np.uint16),
+    "16uc1": (1, np.uint16),
+    "bayer_rggb8": (1, np.uint8),
+    "bayer_bggr8": (1, np.uint8),
+    "bayer_gbrg8": (1, np.uint8),
     "bayer_grbg8": (1, np.uint8),
 }
 # ROS Bayer names give the first row's pattern, OpenCV's the second's (as cv_bridge maps them).
-_BAYER = {"bayer_rggb8": cv2.COLOR_BayerBG2RGB, "bayer_bggr8": cv2.COLOR_BayerRG2RGB,
-          "bayer_gbrg8": cv2.COLOR_BayerGR2RGB, "bayer_grbg8": cv2.COLOR_BayerGB2RGB}
+_BAYER = {
+    "bayer_rggb8": cv2.COLOR_BayerBG2RGB,
+    "bayer_bggr8": cv2.COLOR_BayerRG2RGB,
+    "bayer_gbrg8": cv2.COLOR_BayerGR2RGB,
+    "bayer_grbg8": cv2.COLOR_BayerGB2RGB,
+}
 
 
 def decode_raw_image(msg, where) -> np.ndarray:
@@ -56,8 +70,9 @@ def decode_raw_image(msg, where) -> np.ndarray:
     item = np.dtype(dtype).itemsize
     data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
     if step < w * ch * item or data.size < h * step:
-        raise InputError(f"image message of {data.size} bytes does not hold {h} rows of {step} bytes "
-                         f"({w}x{h} {msg.encoding})", where)
+        raise InputError(
+            f"image message of {data.size} bytes does not hold {h} rows of {step} bytes ({w}x{h} {msg.encoding})", where
+        )
     rows = data[: h * step].reshape(h, step)[:, : w * ch * item]
     dt = np.dtype(dtype).newbyteorder(">" if getattr(msg, "is_bigendian", 0) else "<")
     img = np.ascontiguousarray(rows).view(dt).reshape(h, w, ch).astype(dtype)
@@ -125,8 +140,13 @@ class BagSequence(CameraSource):
 
     layout = "rosbag"
 
-    def __init__(self, path: str | Path, topic: str | None = None, calibration: CameraCalibration | None = None,
-                 size: tuple[int, int] | None = None):
+    def __init__(
+        self,
+        path: str | Path,
+        topic: str | None = None,
+        calibration: CameraCalibration | None = None,
+        size: tuple[int, int] | None = None,
+    ):
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
 
@@ -144,12 +164,17 @@ class BagSequence(CameraSource):
             raise InputError("no sensor_msgs/Image or CompressedImage topic in the bag", self.dir)
         if topic is None:
             if len(images) > 1:
-                raise InputError("several image topics: choose one with --topic (" +
-                                 ", ".join(f"{t} [{m.rsplit('/', 1)[-1]}]" for t, m in images) + ")", self.dir)
+                raise InputError(
+                    "several image topics: choose one with --topic ("
+                    + ", ".join(f"{t} [{m.rsplit('/', 1)[-1]}]" for t, m in images)
+                    + ")",
+                    self.dir,
+                )
             topic = images[0][0]
         elif topic not in dict(images):
-            raise InputError(f"no image topic {topic!r} in the bag (image topics: " +
-                             ", ".join(t for t, _ in images) + ")", self.dir)
+            raise InputError(
+                f"no image topic {topic!r} in the bag (image topics: " + ", ".join(t for t, _ in images) + ")", self.dir
+            )
         self.topic = topic
         self.msgtype = dict(images)[topic]
         self.name = topic.strip("/").replace("/", "_") or "bag"
@@ -178,12 +203,18 @@ class BagSequence(CameraSource):
         bad = np.flatnonzero(np.diff(self.stamps_ns) <= 0)
         if bad.size:
             k = int(bad[0]) + 1
-            raise InputError(f"image timestamps not strictly increasing on {topic}: message {k} has stamp "
-                             f"{self.stamps_ns[k] / 1e9:.9f} s after {self.stamps_ns[k - 1] / 1e9:.9f} s", self.dir)
+            raise InputError(
+                f"image timestamps not strictly increasing on {topic}: message {k} has stamp "
+                f"{self.stamps_ns[k] / 1e9:.9f} s after {self.stamps_ns[k - 1] / 1e9:.9f} s",
+                self.dir,
+            )
         for k, s in enumerate(sizes):
             if s != sizes[0]:
-                raise InputError(f"mixed image sizes on {topic}: message {k} is {s[0]}x{s[1]}, message 0 is "
-                                 f"{sizes[0][0]}x{sizes[0][1]}", self.dir)
+                raise InputError(
+                    f"mixed image sizes on {topic}: message {k} is {s[0]}x{s[1]}, message 0 is "
+                    f"{sizes[0][0]}x{sizes[0][1]}",
+                    self.dir,
+                )
         self.times = self.stamps_ns / 1e9
         if calibration is None:
             calibration = self._camera_info(reader, topic, where)

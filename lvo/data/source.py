@@ -32,6 +32,7 @@ two neighbouring samples; frames with no sample within ``max_diff`` get none, an
 trajectory then covers only the frames listed in its ``meta["frames"]``).  The full stream is
 kept as ``ground_truth_raw`` for evaluation by timestamp association (evo's ``sync``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -122,8 +123,11 @@ def check_image_sizes(paths, what: str = "image", unreadable: str = "raise") -> 
                 continue
             raise
         if size != first:
-            raise InputError(f"mixed {what} sizes: this {what} is {size[0]}x{size[1]} but {Path(paths[0]).name} "
-                             f"is {first[0]}x{first[1]} (one calibration holds for one size)", p)
+            raise InputError(
+                f"mixed {what} sizes: this {what} is {size[0]}x{size[1]} but {Path(paths[0]).name} "
+                f"is {first[0]}x{first[1]} (one calibration holds for one size)",
+                p,
+            )
     return first
 
 
@@ -137,8 +141,9 @@ def check_increasing(times, path, lines=None, what: str = "timestamps") -> np.nd
     bad = np.flatnonzero(~(np.diff(t) > 0))
     if bad.size:
         k = int(bad[0]) + 1
-        raise InputError(f"{what} not strictly increasing: {t[k]!r} follows {t[k - 1]!r}", path,
-                         None if lines is None else lines[k])
+        raise InputError(
+            f"{what} not strictly increasing: {t[k]!r} follows {t[k - 1]!r}", path, None if lines is None else lines[k]
+        )
     return t
 
 
@@ -148,8 +153,9 @@ def check_calibration(calib: CameraCalibration, width: int, height: int, first_i
     return calib.with_size(width, height, first_image).check()
 
 
-def ground_truth_at(times: np.ndarray, ref: Trajectory, max_diff: float = DEFAULT_MAX_DIFF,
-                    where=None, name: str = "groundtruth") -> Trajectory | None:
+def ground_truth_at(
+    times: np.ndarray, ref: Trajectory, max_diff: float = DEFAULT_MAX_DIFF, where=None, name: str = "groundtruth"
+) -> Trajectory | None:
     """Camera poses at ``times`` from a reference stream ``ref`` (timestamps, any rate).
 
     A frame gets a pose when a reference sample lies within ``max_diff`` seconds of it; the pose
@@ -177,8 +183,9 @@ def ground_truth_at(times: np.ndarray, ref: Trajectory, max_diff: float = DEFAUL
             poses[k] = se3.interpolate(tr[[a, b]], ref.poses[[a, b]], times[[i]])[0]
         else:
             poses[k] = ref.poses[a if d_prev[i] <= d_next[i] else b]
-    return Trajectory(poses, times[keep], name=name,
-                      meta={"frames": keep.astype(np.int64), "max_diff": float(max_diff)})
+    return Trajectory(
+        poses, times[keep], name=name, meta={"frames": keep.astype(np.int64), "max_diff": float(max_diff)}
+    )
 
 
 def natural_key(path: Path):
@@ -187,8 +194,9 @@ def natural_key(path: Path):
 
 
 def list_images(folder: Path) -> list[Path]:
-    return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
-                  key=natural_key)
+    return sorted(
+        (p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS), key=natural_key
+    )
 
 
 # --------------------------------------------------------------------------- a reader with a lens
@@ -217,9 +225,16 @@ class CameraSource:
         self.undistorter = self.calibration.undistorter()  # maps computed once per source
         self.intrinsics = self.undistorter.intrinsics
         if self.calibration.distorted:
-            logger.info("%s: distortion removed with precomputed maps (%s, %s); pinhole fx %.2f fy %.2f "
-                        "cx %.2f cy %.2f", self.dir, self.calibration.model, list(self.calibration.distortion),
-                        self.intrinsics.fx, self.intrinsics.fy, self.intrinsics.cx, self.intrinsics.cy)
+            logger.info(
+                "%s: distortion removed with precomputed maps (%s, %s); pinhole fx %.2f fy %.2f cx %.2f cy %.2f",
+                self.dir,
+                self.calibration.model,
+                list(self.calibration.distortion),
+                self.intrinsics.fx,
+                self.intrinsics.fy,
+                self.intrinsics.cx,
+                self.intrinsics.cy,
+            )
 
     # subclasses
     def read_raw(self, i: int) -> np.ndarray:
@@ -258,11 +273,15 @@ class CameraSource:
         raw = self.read_raw(i)
         c = self.calibration
         if raw.shape[:2] != (c.height, c.width):
-            raise InputError(f"frame {i} is {raw.shape[1]}x{raw.shape[0]} but the calibration and the first frame "
-                             f"are {c.width}x{c.height}", self.frame_path(i))
+            raise InputError(
+                f"frame {i} is {raw.shape[1]}x{raw.shape[0]} but the calibration and the first frame "
+                f"are {c.width}x{c.height}",
+                self.frame_path(i),
+            )
         depth = self.depth(i) if self.load_depth else None
-        return make_frame(i, self.times[i], self.undistorter.image(raw), self.intrinsics, self.size,
-                          self.frame_path(i), depth)
+        return make_frame(
+            i, self.times[i], self.undistorter.image(raw), self.intrinsics, self.size, self.frame_path(i), depth
+        )
 
     def __iter__(self):
         for i in range(len(self)):
@@ -272,6 +291,7 @@ class CameraSource:
 # --------------------------------------------------------------------------- stride, start, end
 def check_range(stride, start, end) -> tuple[int, int, int | None]:
     """Validate ``--stride`` (>= 1), ``--start`` (>= 0) and ``--end`` (> start, or None)."""
+
     def as_int(v, flag):
         try:
             ok = not isinstance(v, bool) and v == int(v)
@@ -386,8 +406,11 @@ def _layout_markers(p: Path) -> dict[str, str]:
     found: dict[str, str] = {}
     if (p / "calib.txt").is_file():
         found["kitti_odometry"] = "calib.txt (KITTI odometry)"
-    if _DRIVE.match(p.name) or (p.parent / "calib_cam_to_cam.txt").is_file() and \
-            any((p / f"image_{c:02d}").is_dir() for c in range(4)):
+    if (
+        _DRIVE.match(p.name)
+        or (p.parent / "calib_cam_to_cam.txt").is_file()
+        and any((p / f"image_{c:02d}").is_dir() for c in range(4))
+    ):
         found["kitti_raw"] = f"{p.name} (KITTI raw drive)"
     if (p / "rgb.txt").is_file():
         found["tum"] = "rgb.txt (TUM RGB-D)"
@@ -414,19 +437,28 @@ def detect_layout(path: str | Path) -> str:
         if suffix in IMAGE_EXTENSIONS:
             raise InputError("a single image is not a sequence: give the folder that holds the images", p)
         if suffix in (".yaml", ".yml"):
-            raise InputError("this is a YAML file: give the images, video or dataset as the input and the "
-                             "camera file with --camera", p)
+            raise InputError(
+                "this is a YAML file: give the images, video or dataset as the input and the camera file with --camera",
+                p,
+            )
         raise InputError("not a recognised input; looked for: " + "; ".join(LOOKED_FOR), p)
     markers = _layout_markers(p)
     if len(markers) > 1:
-        raise InputError("files of several layouts in one folder: " + ", ".join(markers.values())
-                         + "; give the folder of one dataset", p)
+        raise InputError(
+            "files of several layouts in one folder: "
+            + ", ".join(markers.values())
+            + "; give the folder of one dataset",
+            p,
+        )
     if markers:
         return next(iter(markers))
     if (p / "sequences").is_dir():
         names = sorted(q.name for q in (p / "sequences").iterdir() if q.is_dir())
-        raise InputError("this is a KITTI odometry root: give one sequence folder, e.g. "
-                         f"{p / 'sequences' / (names[0] if names else 'NN')} (or --root/--sequence)", p)
+        raise InputError(
+            "this is a KITTI odometry root: give one sequence folder, e.g. "
+            f"{p / 'sequences' / (names[0] if names else 'NN')} (or --root/--sequence)",
+            p,
+        )
     if any((p / f"image_{c}").is_dir() for c in range(4)):
         raise InputError("image_N/ folders but no calib.txt: a KITTI odometry sequence needs its calib.txt", p)
     if (p / "cam0" / "data.csv").is_file() or (p / "state_groundtruth_estimate0").is_dir():
@@ -450,9 +482,18 @@ def _camera(camera) -> CameraCalibration | None:
     return read_camera_yaml(camera)
 
 
-def open_input(path: str | Path, *, camera: str | Path | CameraCalibration | None = None, topic: str | None = None,
-               stride: int = 1, start: int = 0, end: int | None = None, depth: bool = False,
-               camera_name: str | None = None, max_diff: float = DEFAULT_MAX_DIFF):
+def open_input(
+    path: str | Path,
+    *,
+    camera: str | Path | CameraCalibration | None = None,
+    topic: str | None = None,
+    stride: int = 1,
+    start: int = 0,
+    end: int | None = None,
+    depth: bool = False,
+    camera_name: str | None = None,
+    max_diff: float = DEFAULT_MAX_DIFF,
+):
     """Open any supported input as a :class:`SequenceSource` (see the module docstring).
 
     Args:
@@ -470,8 +511,9 @@ def open_input(path: str | Path, *, camera: str | Path | CameraCalibration | Non
         max_diff: TUM/EuRoC association tolerance in seconds (rgb-depth pairs and ground truth).
     """
     check_range(stride, start, end)
-    if isinstance(max_diff, bool) or not (isinstance(max_diff, (int, float)) and np.isfinite(max_diff)
-                                          and max_diff >= 0):
+    if isinstance(max_diff, bool) or not (
+        isinstance(max_diff, (int, float)) and np.isfinite(max_diff) and max_diff >= 0
+    ):
         raise InputError(f"must be a non-negative number of seconds, got {max_diff!r}", "--max-diff")
     p = Path(path)
     layout = detect_layout(p)
@@ -481,8 +523,10 @@ def open_input(path: str | Path, *, camera: str | Path | CameraCalibration | Non
     src: SequenceSource
     if layout in ("kitti_odometry", "kitti_raw"):
         if calib is not None:
-            raise InputError("KITTI images are rectified and calibrated by their calib files; --camera "
-                             "does not apply", camera if not isinstance(camera, CameraCalibration) else p)
+            raise InputError(
+                "KITTI images are rectified and calibrated by their calib files; --camera does not apply",
+                camera if not isinstance(camera, CameraCalibration) else p,
+            )
         cam = _kitti_camera_index(camera_name, p)
         if layout == "kitti_odometry":
             from .kitti import KittiOdometrySequence
@@ -499,8 +543,9 @@ def open_input(path: str | Path, *, camera: str | Path | CameraCalibration | Non
     elif layout == "tum":
         from .tum import TumRgbdSequence
 
-        src = TumRgbdSequence(p, camera=calib if calib is not None else camera_name, max_diff=max_diff,
-                              load_depth=depth)
+        src = TumRgbdSequence(
+            p, camera=calib if calib is not None else camera_name, max_diff=max_diff, load_depth=depth
+        )
     elif layout == "euroc":
         from .euroc import EurocSequence
 
@@ -518,14 +563,22 @@ def open_input(path: str | Path, *, camera: str | Path | CameraCalibration | Non
 
         src = ImageFolderSequence(p, calib, load_depth=depth)
     if depth and not getattr(src, "has_depth", False):
-        raise InputError(f"no sensor depth in this {layout.replace('_', ' ')} input (TUM RGB-D depth.txt or a "
-                         "depth/ folder beside the images)", p)
+        raise InputError(
+            f"no sensor depth in this {layout.replace('_', ' ')} input (TUM RGB-D depth.txt or a "
+            "depth/ folder beside the images)",
+            p,
+        )
     if (stride, start, end) != (1, 0, None):
         src = FrameSelection(src, stride, start, end)
     if len(src) == 0:
         raise InputError("no frames selected", p)
-    logger.info("input %s: %s, %d frames, %s", p, layout, len(src),
-                "ground truth" if src.ground_truth is not None else "no ground truth")
+    logger.info(
+        "input %s: %s, %d frames, %s",
+        p,
+        layout,
+        len(src),
+        "ground truth" if src.ground_truth is not None else "no ground truth",
+    )
     return src
 
 
@@ -533,8 +586,10 @@ def _beside(video: Path) -> CameraCalibration:
     for cand in (video.with_suffix(".yaml"), video.with_suffix(".yml"), *(video.parent / n for n in CAMERA_YAML_NAMES)):
         if cand.is_file():
             return read_camera_yaml(cand)
-    raise InputError(f"no camera calibration for the video: give --camera FILE or put {video.stem}.yaml or "
-                     "camera.yaml beside it", video)
+    raise InputError(
+        f"no camera calibration for the video: give --camera FILE or put {video.stem}.yaml or camera.yaml beside it",
+        video,
+    )
 
 
 def _kitti_camera_index(camera_name, where) -> int | None:
@@ -560,4 +615,3 @@ def evaluation_reference(seq) -> tuple[Trajectory | None, str, float]:
         raw = getattr(seq, "ground_truth_raw", None)
         return (raw if raw is not None else seq.ground_truth), "timestamps", float(getattr(seq, "max_diff", 0.02))
     return seq.ground_truth, "frames", 0.02
-

@@ -9,6 +9,7 @@ the first camera pose is the identity.
 Lateral coordinates ``l`` are measured along the right-hand normal (positive = right of the
 path, the camera's x), arc length ``s`` from the path start.
 """
+
 from __future__ import annotations
 
 import logging

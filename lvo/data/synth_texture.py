@@ -9,6 +9,7 @@ Lookups go through ``cv2.remap`` with wrap-around borders.
 Textures are generated from band-limited noise (FFT-filtered white noise, so they tile
 exactly), bricks, slabs and panels; nothing finer than about 0.1 m.
 """
+
 from __future__ import annotations
 
 import functools
@@ -43,7 +44,7 @@ class Texture:
     def _lookup(self, k: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         # cv2.remap wraps coordinates of any size (BORDER_WRAP); float32 keeps ~1e-3 texel here
         tex = self.levels[k]
-        inv = np.float32(1.0 / (self.texel * (2 ** k)))
+        inv = np.float32(1.0 / (self.texel * (2**k)))
         m = len(a)
         mp = m + (-m) % _CHUNK
         x = np.zeros(mp, np.float32)
@@ -52,8 +53,7 @@ class Texture:
         np.multiply(b, inv, out=y[:m], casting="unsafe")
         x[:m] -= np.float32(0.5)
         y[:m] -= np.float32(0.5)
-        out = cv2.remap(tex, x.reshape(-1, _CHUNK), y.reshape(-1, _CHUNK), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_WRAP)
+        out = cv2.remap(tex, x.reshape(-1, _CHUNK), y.reshape(-1, _CHUNK), cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         return out.reshape(-1, 3)[:m]
 
     def sample(self, a: np.ndarray, b: np.ndarray, footprint: np.ndarray) -> np.ndarray:
@@ -64,8 +64,9 @@ class Texture:
         if len(a) == 0:
             return out
         top = len(self.levels) - 1
-        lam = np.clip(np.log2(np.maximum(np.asarray(footprint, np.float32), 1e-6) * np.float32(1.0 / self.texel)),
-                      0.0, top)
+        lam = np.clip(
+            np.log2(np.maximum(np.asarray(footprint, np.float32), 1e-6) * np.float32(1.0 / self.texel)), 0.0, top
+        )
         k0 = np.minimum(lam.astype(np.int64), top)
         w = lam - k0.astype(np.float32)  # weight of level k0 + 1
         present = np.bincount(k0, minlength=top + 2)
@@ -88,8 +89,9 @@ class Texture:
 
 
 # --------------------------------------------------------------------------- generators
-def band_noise(rng: np.random.Generator, n: int, texel: float, lo: float, hi: float,
-               beta: float = 1.0, aspect: float = 1.0) -> np.ndarray:
+def band_noise(
+    rng: np.random.Generator, n: int, texel: float, lo: float, hi: float, beta: float = 1.0, aspect: float = 1.0
+) -> np.ndarray:
     """Tileable noise (n, n), zero mean, unit std, wavelengths between ``lo`` and ``hi`` metres.
 
     Power falls as (frequency)^-beta; ``aspect`` > 1 stretches features along the first axis
@@ -156,7 +158,7 @@ def make_textures(seed: int, weak: bool) -> dict[str, Texture]:
 
     # asphalt: dark grey, grain + patches
     n, t = big, 0.05
-    g = (0.30 + 0.035 * band_noise(rng, n, t, 0.12, 0.6) + 0.05 * band_noise(rng, n, t, 0.6, 6.0, 1.5))
+    g = 0.30 + 0.035 * band_noise(rng, n, t, 0.12, 0.6) + 0.05 * band_noise(rng, n, t, 0.6, 6.0, 1.5)
     if not weak:
         g += 0.04 * np.clip(band_noise(rng, n, t, 2.0, 12.0, 2.0), 0, None)  # repaired patches
     tex["asphalt"] = Texture(_contrast(_rgb(g, (1.0, 1.0, 1.05)), c), t)
@@ -203,11 +205,13 @@ def make_textures(seed: int, weak: bool) -> dict[str, Texture]:
     n, t = 128, 0.05
     tex["roof"] = Texture(_contrast(_rgb(0.35 + 0.05 * band_noise(rng, n, t, 0.12, 2.0), (1, 0.95, 0.9)), c), t)
     tex["paint"] = Texture(_contrast(_rgb(1.0 + 0.05 * band_noise(rng, n, t, 0.2, 2.0), (1, 1, 1)), c), t)
-    tex["metal"] = Texture(_contrast(_rgb(0.5 + 0.06 * band_noise(rng, n, t, 0.12, 1.5, aspect=4.0),
-                                          (1, 1, 1.03)), c), t)
+    tex["metal"] = Texture(
+        _contrast(_rgb(0.5 + 0.06 * band_noise(rng, n, t, 0.12, 1.5, aspect=4.0), (1, 1, 1.03)), c), t
+    )
     n, t = 128, 0.04
-    tex["bark"] = Texture(_contrast(_rgb(0.30 + 0.08 * band_noise(rng, n, t, 0.1, 0.8, aspect=5.0),
-                                         (1.0, 0.8, 0.6)), c), t)
+    tex["bark"] = Texture(
+        _contrast(_rgb(0.30 + 0.08 * band_noise(rng, n, t, 0.1, 0.8, aspect=5.0), (1.0, 0.8, 0.6)), c), t
+    )
     n, t = 256, 0.05
     blot = np.clip(0.5 + 0.5 * band_noise(rng, n, t, 0.15, 1.5, 1.0), 0, 1)[..., None]
     leaves = blot * np.array([0.30, 0.50, 0.20]) + (1 - blot) * np.array([0.10, 0.20, 0.08])

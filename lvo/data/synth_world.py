@@ -17,6 +17,7 @@ Primitives (all arrays, one row per object):
   (0 pole, 1 trunk), ``tint`` (C, 3).
 * spheres (tree crowns): ``centre`` (S, 3), ``radius`` (S,), ``tint`` (S, 3).
 """
+
 from __future__ import annotations
 
 import logging
@@ -78,8 +79,7 @@ class Cylinders:
 
     def corners(self) -> np.ndarray:
         lo = np.stack([self.xz[:, 0] - self.radius, self.top, self.xz[:, 1] - self.radius], -1)
-        hi = np.stack([self.xz[:, 0] + self.radius, np.full_like(self.top, GROUND_Y),
-                       self.xz[:, 1] + self.radius], -1)
+        hi = np.stack([self.xz[:, 0] + self.radius, np.full_like(self.top, GROUND_Y), self.xz[:, 1] + self.radius], -1)
         return _aabb_corners(lo, hi)
 
 
@@ -102,8 +102,9 @@ def _aabb_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.where(bits[None], hi[:, None, :], lo[:, None, :])
 
 
-def rect_distance(points: np.ndarray, centre: np.ndarray, yaw: float, half_across: float,
-                  half_along: float) -> np.ndarray:
+def rect_distance(
+    points: np.ndarray, centre: np.ndarray, yaw: float, half_across: float, half_along: float
+) -> np.ndarray:
     """Distances (n,) from ground points (n, 2) to a yawed rectangle's footprint."""
     d = points - centre
     u = d @ right(yaw)
@@ -143,17 +144,36 @@ class StreetWorld:
         for side in (1.0, -1.0):
             self._place_poles(side)
             self._place_trees(side)
-        self.boxes = Boxes(*[np.array([b[k] for b in self._boxes], np.float64).reshape(len(self._boxes), *shape)
-                             for k, shape in (("centre", (3,)), ("yaw", ()), ("half", (3,)), ("kind", ()),
-                                              ("style", ()), ("tint", (3,)), ("win", (5,)), ("offset", (2,)))])
+        self.boxes = Boxes(
+            *[
+                np.array([b[k] for b in self._boxes], np.float64).reshape(len(self._boxes), *shape)
+                for k, shape in (
+                    ("centre", (3,)),
+                    ("yaw", ()),
+                    ("half", (3,)),
+                    ("kind", ()),
+                    ("style", ()),
+                    ("tint", (3,)),
+                    ("win", (5,)),
+                    ("offset", (2,)),
+                )
+            ]
+        )
         self.boxes.kind = self.boxes.kind.astype(np.int64)
         self.boxes.style = self.boxes.style.astype(np.int64)
-        self.cylinders = Cylinders(*[np.array([c[k] for c in self._cyl], np.float64).reshape(len(self._cyl), *shape)
-                                     for k, shape in (("xz", (2,)), ("radius", ()), ("top", ()), ("kind", ()),
-                                                      ("tint", (3,)))])
+        self.cylinders = Cylinders(
+            *[
+                np.array([c[k] for c in self._cyl], np.float64).reshape(len(self._cyl), *shape)
+                for k, shape in (("xz", (2,)), ("radius", ()), ("top", ()), ("kind", ()), ("tint", (3,)))
+            ]
+        )
         self.cylinders.kind = self.cylinders.kind.astype(np.int64)
-        self.spheres = Spheres(*[np.array([c[k] for c in self._sph], np.float64).reshape(len(self._sph), *shape)
-                                 for k, shape in (("centre", (3,)), ("radius", ()), ("tint", (3,)))])
+        self.spheres = Spheres(
+            *[
+                np.array([c[k] for c in self._sph], np.float64).reshape(len(self._sph), *shape)
+                for k, shape in (("centre", (3,)), ("radius", ()), ("tint", (3,)))
+            ]
+        )
 
     # ------------------------------------------------------------------ helpers
     def _clearance(self, centre, yaw, half_across, half_along) -> float:
@@ -191,8 +211,17 @@ class StreetWorld:
         rng = self._rng
         end = self.path.total_length
         s = float(rng.uniform(-4.0, 4.0))
-        palette = np.array([[0.72, 0.45, 0.35], [0.80, 0.74, 0.62], [0.62, 0.62, 0.64], [0.85, 0.80, 0.70],
-                            [0.55, 0.38, 0.30], [0.70, 0.72, 0.78], [0.78, 0.66, 0.50]])
+        palette = np.array(
+            [
+                [0.72, 0.45, 0.35],
+                [0.80, 0.74, 0.62],
+                [0.62, 0.62, 0.64],
+                [0.85, 0.80, 0.70],
+                [0.55, 0.38, 0.30],
+                [0.70, 0.72, 0.78],
+                [0.78, 0.66, 0.50],
+            ]
+        )
         clear = self.CLEAR_BUILDING_R if side > 0 else self.CLEAR_BUILDING_L
         while s < end:
             if rng.random() < 0.12:
@@ -222,11 +251,25 @@ class StreetWorld:
                 style, tint = 1, palette[1]
             bay = float(rng.uniform(2.4, 3.6))
             floor = float(rng.uniform(2.9, 3.5))
-            win = [bay, floor, bay * float(rng.uniform(0.35, 0.6)), floor * float(rng.uniform(0.4, 0.55)),
-                   floor * float(rng.uniform(0.25, 0.35))]
-            self._boxes.append(dict(centre=[c2[0], GROUND_Y - height / 2, c2[1]], yaw=th,
-                                    half=[depth / 2, height / 2, width / 2], kind=0, style=style, tint=tint,
-                                    win=win, offset=rng.uniform(0, 50, 2)))
+            win = [
+                bay,
+                floor,
+                bay * float(rng.uniform(0.35, 0.6)),
+                floor * float(rng.uniform(0.4, 0.55)),
+                floor * float(rng.uniform(0.25, 0.35)),
+            ]
+            self._boxes.append(
+                dict(
+                    centre=[c2[0], GROUND_Y - height / 2, c2[1]],
+                    yaw=th,
+                    half=[depth / 2, height / 2, width / 2],
+                    kind=0,
+                    style=style,
+                    tint=tint,
+                    win=win,
+                    offset=rng.uniform(0, 50, 2),
+                )
+            )
             self._footprints.append((c2, th, depth / 2, width / 2))
             s += width + float(rng.uniform(1.5, 8.0))
 
@@ -235,8 +278,18 @@ class StreetWorld:
         end = self.path.total_length
         s = float(rng.uniform(2.0, 12.0))
         lateral = 4.25 if side > 0 else -5.95
-        colours = np.array([[0.75, 0.1, 0.1], [0.1, 0.2, 0.6], [0.85, 0.85, 0.85], [0.15, 0.15, 0.15],
-                            [0.5, 0.5, 0.55], [0.2, 0.45, 0.25], [0.9, 0.75, 0.2], [0.35, 0.25, 0.2]])
+        colours = np.array(
+            [
+                [0.75, 0.1, 0.1],
+                [0.1, 0.2, 0.6],
+                [0.85, 0.85, 0.85],
+                [0.15, 0.15, 0.15],
+                [0.5, 0.5, 0.55],
+                [0.2, 0.45, 0.25],
+                [0.9, 0.75, 0.2],
+                [0.35, 0.25, 0.2],
+            ]
+        )
         while s < end:
             if rng.random() < 0.3:
                 s += float(rng.uniform(10.0, 30.0))
@@ -247,20 +300,39 @@ class StreetWorld:
             cab_h = float(rng.uniform(0.45, 0.6))
             c2, th = self._station(s + length / 2, lateral)
             yaw = th + float(rng.uniform(-0.04, 0.04))
-            if (self._clearance(c2, yaw, width / 2, length / 2) >= self.CLEAR_CAR
-                    and self._free_of_buildings(c2, length / 2)):
+            if self._clearance(c2, yaw, width / 2, length / 2) >= self.CLEAR_CAR and self._free_of_buildings(
+                c2, length / 2
+            ):
                 tint = colours[rng.integers(0, len(colours))]
                 if self.weak:
                     tint = np.full(3, 0.6)
-                self._boxes.append(dict(centre=[c2[0], GROUND_Y - body_h / 2, c2[1]], yaw=yaw,
-                                        half=[width / 2, body_h / 2, length / 2], kind=1, style=0, tint=tint,
-                                        win=[0, 0, 0, 0, 0], offset=rng.uniform(0, 50, 2)))
+                self._boxes.append(
+                    dict(
+                        centre=[c2[0], GROUND_Y - body_h / 2, c2[1]],
+                        yaw=yaw,
+                        half=[width / 2, body_h / 2, length / 2],
+                        kind=1,
+                        style=0,
+                        tint=tint,
+                        win=[0, 0, 0, 0, 0],
+                        offset=rng.uniform(0, 50, 2),
+                    )
+                )
                 cab_len = length * float(rng.uniform(0.5, 0.6))
                 back = float(rng.uniform(-0.15, 0.05)) * length
                 cc = c2 + back * fwd(yaw)
-                self._boxes.append(dict(centre=[cc[0], GROUND_Y - body_h - cab_h / 2, cc[1]], yaw=yaw,
-                                        half=[width / 2 - 0.08, cab_h / 2, cab_len / 2], kind=2, style=0,
-                                        tint=tint, win=[0, 0, 0, 0, 0], offset=rng.uniform(0, 50, 2)))
+                self._boxes.append(
+                    dict(
+                        centre=[cc[0], GROUND_Y - body_h - cab_h / 2, cc[1]],
+                        yaw=yaw,
+                        half=[width / 2 - 0.08, cab_h / 2, cab_len / 2],
+                        kind=2,
+                        style=0,
+                        tint=tint,
+                        win=[0, 0, 0, 0, 0],
+                        offset=rng.uniform(0, 50, 2),
+                    )
+                )
                 self._circles.append((c2, length / 2))
             s += length + float(rng.uniform(0.8, 6.0))
 
@@ -272,10 +344,14 @@ class StreetWorld:
         while s < end:
             c2, _ = self._station(s, lateral)
             r = float(rng.uniform(0.09, 0.13))
-            if (self._circle_clearance(c2, r) >= self.CLEAR_SMALL + 0.5 and self._free_of_buildings(c2, r)
-                    and self._free_of_circles(c2, r)):
-                self._cyl.append(dict(xz=c2, radius=r, top=GROUND_Y - float(rng.uniform(6.0, 8.0)), kind=0,
-                                      tint=np.full(3, 1.0)))
+            if (
+                self._circle_clearance(c2, r) >= self.CLEAR_SMALL + 0.5
+                and self._free_of_buildings(c2, r)
+                and self._free_of_circles(c2, r)
+            ):
+                self._cyl.append(
+                    dict(xz=c2, radius=r, top=GROUND_Y - float(rng.uniform(6.0, 8.0)), kind=0, tint=np.full(3, 1.0))
+                )
                 self._circles.append((c2, r))
             s += float(rng.uniform(18.0, 35.0))
 
@@ -292,8 +368,11 @@ class StreetWorld:
             crown = float(rng.uniform(1.4, 2.0))
             trunk = float(rng.uniform(0.14, 0.22))
             cy = GROUND_Y - float(rng.uniform(3.6, 4.6))
-            if (self._circle_clearance(c2, crown) >= self.CLEAR_SMALL and self._free_of_buildings(c2, crown)
-                    and self._free_of_circles(c2, trunk + 0.5)):
+            if (
+                self._circle_clearance(c2, crown) >= self.CLEAR_SMALL
+                and self._free_of_buildings(c2, crown)
+                and self._free_of_circles(c2, trunk + 0.5)
+            ):
                 g = float(rng.uniform(0.8, 1.2))
                 if self.weak:
                     g = 1.0

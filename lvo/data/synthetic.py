@@ -26,6 +26,7 @@ On disk (:func:`write_synthetic_dataset`) a dataset has KITTI odometry's layout,
     OUT/sequences/<NN>/depth/000000.png    16-bit, metres x 256, 0 = none
     OUT/poses/<NN>.txt                     T_w_i, 12 numbers a line
 """
+
 from __future__ import annotations
 
 import concurrent.futures
@@ -178,9 +179,11 @@ def _box_cover(x, f, lo, hi):
 
 def _periodic_cover(x, f, period, lo, width):
     """Box-filtered coverage of the pulse train [k*period + lo, k*period + lo + width]."""
+
     def cum(y):
         k = np.floor(y / period)
         return k * width + np.clip(y - k * period - lo, 0.0, width)
+
     return (cum(x + 0.5 * f) - cum(x - 0.5 * f)) / f
 
 
@@ -207,9 +210,10 @@ class StreetRenderer:
         self.tex = textures
         self.weak = weak
         self.fpx = 0.5 * (intrinsics.fx + intrinsics.fy)
-        v, u = np.mgrid[0:self.H, 0:self.W].astype(np.float64)
-        self.rays = np.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy,
-                              np.ones_like(u)], -1).astype(np.float32)  # (H, W, 3), z = 1
+        v, u = np.mgrid[0 : self.H, 0 : self.W].astype(np.float64)
+        self.rays = np.stack(
+            [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], -1
+        ).astype(np.float32)  # (H, W, 3), z = 1
         self.ray_len = np.linalg.norm(self.rays, axis=-1).reshape(-1)
         w = world
         self._corners = [w.boxes.corners(), w.cylinders.corners(), w.spheres.corners()]
@@ -325,12 +329,12 @@ class StreetRenderer:
                 Ds = D[r0:r1, c0:c1]
                 # float32 throughout: camera-relative coordinates keep it exact to ~1e-5 m
                 if kind == 0:
-                    t = self._hit_box(Ds, (w.boxes.centre[j] - C).astype(f32), f32(w.boxes.yaw[j]),
-                                      self._box_half[j])
+                    t = self._hit_box(Ds, (w.boxes.centre[j] - C).astype(f32), f32(w.boxes.yaw[j]), self._box_half[j])
                 elif kind == 1:
                     cx, cz = (w.cylinders.xz[j] - C[[0, 2]]).astype(f32)
-                    t = self._hit_cylinder(Ds, cx, cz, f32(w.cylinders.radius[j]), f32(w.cylinders.top[j] - C[1]),
-                                           f32(GROUND_Y - C[1]))
+                    t = self._hit_cylinder(
+                        Ds, cx, cz, f32(w.cylinders.radius[j]), f32(w.cylinders.top[j] - C[1]), f32(GROUND_Y - C[1])
+                    )
                 else:
                     t = self._hit_sphere(Ds, (w.spheres.centre[j] - C).astype(f32), f32(w.spheres.radius[j]))
                 sub = depth[r0:r1, c0:c1]
@@ -490,8 +494,11 @@ class StreetRenderer:
             if self.weak:
                 glass = 0.6 * paint + 0.4 * glass
             bottom = self._box_bottom[j[m]]  # cabin bottom height above the road
-            gcov = (_box_cover(along[m], f[m], 0.12, face_w[m] - 0.12)
-                    * _box_cover(height[m], f[m], bottom + 0.06, bottom + 2 * half[m, 1] - 0.06) * ~top[m])
+            gcov = (
+                _box_cover(along[m], f[m], 0.12, face_w[m] - 0.12)
+                * _box_cover(height[m], f[m], bottom + 0.06, bottom + 2 * half[m, 1] - 0.06)
+                * ~top[m]
+            )
             gcov = gcov[:, None]
             col[m] = paint * (1 - gcov) + gcov * glass
         return col * self._lambert(nw)[:, None]
@@ -523,8 +530,11 @@ class StreetRenderer:
         w = (n * n).astype(np.float32)
         tex = self.tex["leaves"]
         off = 11.0 * j
-        col = (w[:, 2:3] * tex.sample(q[:, 0] + off, q[:, 1], f) + w[:, 0:1] * tex.sample(q[:, 2] + off, q[:, 1], f)
-               + w[:, 1:2] * tex.sample(q[:, 0] + off, q[:, 2], f))
+        col = (
+            w[:, 2:3] * tex.sample(q[:, 0] + off, q[:, 1], f)
+            + w[:, 0:1] * tex.sample(q[:, 2] + off, q[:, 1], f)
+            + w[:, 1:2] * tex.sample(q[:, 0] + off, q[:, 2], f)
+        )
         occl = (0.75 - 0.25 * n[:, 1]).astype(np.float32)[:, None]  # darker underneath
         return col * sp.tint[j].astype(np.float32) * occl * self._lambert(n)[:, None]
 
@@ -564,8 +574,16 @@ class SyntheticSequence:
         name: two-digit sequence name.
     """
 
-    def __init__(self, seq_index: int, frames: int, height: int = 128, width: int = 416,
-                 texture: str = "normal", lighting: str = "normal", seed: int = 0):
+    def __init__(
+        self,
+        seq_index: int,
+        frames: int,
+        height: int = 128,
+        width: int = 416,
+        texture: str = "normal",
+        lighting: str = "normal",
+        seed: int = 0,
+    ):
         frames, height, width, seed = validate_options(frames, height, width, texture, lighting, seed)
         if not 0 <= int(seq_index) <= MAX_SEQUENCE:
             raise InputError(f"sequence index {seq_index} out of range 0..{MAX_SEQUENCE}", "--sequences")
@@ -595,8 +613,9 @@ class SyntheticSequence:
         self.poses = poses
         self.arc_length = s
         self.world = StreetWorld(np.random.default_rng([seed, self.index, 2]), self.path, texture == "weak")
-        self.renderer = StreetRenderer(self.world, self.intrinsics, make_textures(seed, texture == "weak"),
-                                       texture == "weak")
+        self.renderer = StreetRenderer(
+            self.world, self.intrinsics, make_textures(seed, texture == "weak"), texture == "weak"
+        )
 
     def __len__(self) -> int:
         return self.frames
@@ -623,8 +642,15 @@ class SyntheticSequence:
         """Frame i as a :class:`lvo.data.frames.Frame` (with ground-truth depth)."""
         rgb, depth = self.render(i)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        return Frame(int(i), float(self.times[i]), rgb.astype(np.float32) / 255.0, gray, self.intrinsics,
-                     f"synthetic:{self.name}:{i:06d}", depth)
+        return Frame(
+            int(i),
+            float(self.times[i]),
+            rgb.astype(np.float32) / 255.0,
+            gray,
+            self.intrinsics,
+            f"synthetic:{self.name}:{i:06d}",
+            depth,
+        )
 
 
 def calib_text(intr: Intrinsics, baseline: float = STEREO_BASELINE) -> str:
@@ -638,9 +664,18 @@ def calib_text(intr: Intrinsics, baseline: float = STEREO_BASELINE) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_synthetic_dataset(out: str | Path, sequences: list[int], frames: int, height: int = 128,
-                            width: int = 416, texture: str = "normal", lighting: str = "normal",
-                            seed: int = 0, progress: bool = True, overwrite: bool = False) -> list[Path]:
+def write_synthetic_dataset(
+    out: str | Path,
+    sequences: list[int],
+    frames: int,
+    height: int = 128,
+    width: int = 416,
+    texture: str = "normal",
+    lighting: str = "normal",
+    seed: int = 0,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> list[Path]:
     """Render sequences into ``out`` in KITTI odometry layout; returns the sequence folders.
 
     All options and the output folder are checked before anything is written: a non-empty
@@ -661,13 +696,23 @@ def write_synthetic_dataset(out: str | Path, sequences: list[int], frames: int, 
         with StagedFolder(out, overwrite, own_names=DATASET_NAMES) as staging:
             rel = _write_dataset(staging, seqs, frames, height, width, texture, lighting, seed, progress)
     except OSError as exc:  # a full disk, a folder made read-only meanwhile: nothing partial is left
-        raise InputError(f"could not write the dataset ({exc.strerror or exc}); the output folder is left as it "
-                         "was", out) from None
+        raise InputError(
+            f"could not write the dataset ({exc.strerror or exc}); the output folder is left as it was", out
+        ) from None
     return [Path(out) / r for r in rel]
 
 
-def _write_dataset(out: Path, seqs: list[int], frames: int, height: int, width: int, texture: str,
-                   lighting: str, seed: int, progress: bool) -> list[Path]:
+def _write_dataset(
+    out: Path,
+    seqs: list[int],
+    frames: int,
+    height: int,
+    width: int,
+    texture: str,
+    lighting: str,
+    seed: int,
+    progress: bool,
+) -> list[Path]:
     """Render into ``out`` (an empty folder); returns the sequence folders relative to ``out``."""
     from tqdm import tqdm
 

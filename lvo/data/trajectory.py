@@ -10,6 +10,7 @@ Writers print numbers with ``repr`` precision (17 significant digits), so a writ
 a read gives back the same float64 values; files are written atomically.  The formats are
 those evo's ``file_interface`` reads: ``#`` lines are comments, fields separated by spaces.
 """
+
 from __future__ import annotations
 
 import logging
@@ -117,8 +118,12 @@ def read_kitti(path: str | Path, timestamps: np.ndarray | None = None) -> Trajec
         if layout is None:
             layout = (len(vals), n)
         elif len(vals) != layout[0]:
-            raise InputError(f"{len(vals)} numbers on this line but {layout[0]} on line {layout[1]}: a KITTI "
-                             "pose file has a frame index on every line or on none", path, n)
+            raise InputError(
+                f"{len(vals)} numbers on this line but {layout[0]} on line {layout[1]}: a KITTI "
+                "pose file has a frame index on every line or on none",
+                path,
+                n,
+            )
         if len(vals) == 13:
             idx = vals[0]
             if not (idx >= 0 and float(idx).is_integer()):
@@ -127,8 +132,9 @@ def read_kitti(path: str | Path, timestamps: np.ndarray | None = None) -> Trajec
             if last is not None and idx == last[0]:
                 raise InputError(f"duplicate frame index {idx} (also on line {last[1]})", path, n)
             if last is not None and idx < last[0]:
-                raise InputError(f"frame index {idx} after {last[0]} (line {last[1]}): frame indices must "
-                                 "increase", path, n)
+                raise InputError(
+                    f"frame index {idx} after {last[0]} (line {last[1]}): frame indices must increase", path, n
+                )
             last = (idx, n)
             ids.append(idx)
             vals = vals[1:]
@@ -162,8 +168,11 @@ def check_rotations(R: np.ndarray, path: Path, lines: list[int]) -> None:
     bad = np.flatnonzero(~(err <= ROTATION_TOL) | ~(det > 0))
     if len(bad):
         k = int(bad[0])
-        why = (f"determinant {det[k]:.4f} (a reflection, not a rotation)" if det[k] <= 0 else
-               f"|R^T R - I| = {err[k]:.2e} (not orthonormal within {ROTATION_TOL:g})")
+        why = (
+            f"determinant {det[k]:.4f} (a reflection, not a rotation)"
+            if det[k] <= 0
+            else f"|R^T R - I| = {err[k]:.2e} (not orthonormal within {ROTATION_TOL:g})"
+        )
         raise InputError(f"rotation is not a rotation: {why}", path, lines[k] if k < len(lines) else None)
 
 
@@ -186,13 +195,22 @@ def read_tum(path: str | Path, duplicates: str = "refuse") -> Trajectory:
         if not np.isclose(np.linalg.norm(q), 1.0, atol=1e-3):
             raise InputError(f"quaternion is not unit length (norm {np.linalg.norm(q):.4f})", path, n)
         if last is not None and vals[0] < last[0]:
-            raise InputError(f"timestamp out of order: {float(vals[0])!r} after {float(last[0])!r} on line {last[1]} "
-                             "(TUM files must be sorted by time)", path, n)
+            raise InputError(
+                f"timestamp out of order: {float(vals[0])!r} after {float(last[0])!r} on line {last[1]} "
+                "(TUM files must be sorted by time)",
+                path,
+                n,
+            )
         if last is not None and vals[0] == last[0]:
             if duplicates == "refuse":
                 raise InputError(f"duplicate timestamp {float(vals[0])!r} (also on line {last[1]})", path, n)
-            logger.warning("%s:%d: duplicate timestamp %r (also on line %d): this line is left out", path, n,
-                           float(vals[0]), last[1])
+            logger.warning(
+                "%s:%d: duplicate timestamp %r (also on line %d): this line is left out",
+                path,
+                n,
+                float(vals[0]),
+                last[1],
+            )
             continue
         last = (vals[0], n)
         rows.append(vals)
@@ -220,8 +238,9 @@ def format_kitti(traj: Trajectory) -> str:
     """KITTI lines; with ``frame_ids`` each line starts with the frame index (13 numbers)."""
     if traj.frame_ids is None:
         return "".join(" ".join(_fmt(v) for v in T[:3, :4].ravel()) + "\n" for T in traj.poses)
-    return "".join(f"{int(i)} " + " ".join(_fmt(v) for v in T[:3, :4].ravel()) + "\n"
-                   for i, T in zip(traj.frame_ids, traj.poses))
+    return "".join(
+        f"{int(i)} " + " ".join(_fmt(v) for v in T[:3, :4].ravel()) + "\n" for i, T in zip(traj.frame_ids, traj.poses)
+    )
 
 
 def format_tum(traj: Trajectory) -> str:
@@ -244,6 +263,7 @@ def write_tum(path: str | Path, traj: Trajectory) -> None:
 
 # --- EuRoC ground truth ---------------------------------------------------------------------------
 
+
 def read_euroc_groundtruth(path: str | Path) -> Trajectory:
     """EuRoC MAV ground truth (``mav0/state_groundtruth_estimate0/data.csv``): the BODY (IMU) frame
     ``T_W_B`` at 200 Hz.  Lines ``timestamp [ns], p_x, p_y, p_z [m], q_w, q_x, q_y, q_z, ...`` (the
@@ -258,8 +278,12 @@ def read_euroc_groundtruth(path: str | Path) -> Trajectory:
     for n, s in _data_lines(path):
         fields = [f.strip() for f in s.split(",")]
         if len(fields) < 8:
-            raise InputError(f"expected at least 8 comma-separated values (timestamp, position, quaternion w x y z) "
-                             f"in a EuRoC ground-truth line, found {len(fields)}", path, n)
+            raise InputError(
+                f"expected at least 8 comma-separated values (timestamp, position, quaternion w x y z) "
+                f"in a EuRoC ground-truth line, found {len(fields)}",
+                path,
+                n,
+            )
         try:
             ns = int(fields[0])
             vals = np.array([float(f) for f in fields[1:8]], dtype=np.float64)
@@ -308,23 +332,32 @@ def read_sensor_extrinsics(path: str | Path, key: str = "T_BS") -> np.ndarray:
     if isinstance(node, dict) and (node.get("rows", 4) != 4 or node.get("cols", 4) != 4):
         raise InputError(f"{key} must be 4x4, found rows {node.get('rows')} cols {node.get('cols')}", path)
     R = T[:3, :3]
-    if (not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9)
-            or not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0):
+    if (
+        not np.all(np.isfinite(T))
+        or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9)
+        or not np.allclose(R @ R.T, np.eye(3), atol=1e-5)
+        or np.linalg.det(R) < 0
+    ):
         raise InputError(f"{key} is not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)", path)
     return T
 
 
 def camera_trajectory(body: Trajectory, T_BS: np.ndarray, name: str | None = None) -> Trajectory:
     """Camera poses ``T_W_C = T_W_B T_BS`` from body poses and the camera-to-body transform."""
-    return Trajectory(body.poses @ np.asarray(T_BS, dtype=np.float64), None if body.timestamps is None
-                      else body.timestamps.copy(), name=body.name if name is None else name, meta=dict(body.meta))
+    return Trajectory(
+        body.poses @ np.asarray(T_BS, dtype=np.float64),
+        None if body.timestamps is None else body.timestamps.copy(),
+        name=body.name if name is None else name,
+        meta=dict(body.meta),
+    )
 
 
 FORMATS = ("kitti", "tum", "euroc")
 
 
-def read_trajectory(path: str | Path, fmt: str, timestamps: np.ndarray | None = None,
-                    reference: bool = False) -> Trajectory:
+def read_trajectory(
+    path: str | Path, fmt: str, timestamps: np.ndarray | None = None, reference: bool = False
+) -> Trajectory:
     """Read a trajectory file: ``kitti`` (with or without a frame index), ``tum`` or ``euroc``
     (EuRoC ground truth, body frame: see :func:`read_euroc_groundtruth`).  ``reference``: a ground
     truth, whose repeated TUM timestamps are dropped (:func:`read_tum`) rather than refused."""

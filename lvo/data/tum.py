@@ -18,6 +18,7 @@ benchmark's published calibration of the Kinect named by the folder (``freiburg1
 :data:`TUM_CAMERAS`.  The images are undistorted with precomputed maps and so is the depth
 (nearest neighbour, staying registered); frames carry the undistorted pinhole intrinsics.
 """
+
 from __future__ import annotations
 
 import logging
@@ -39,10 +40,28 @@ TUM_DEPTH_FACTOR = 5000.0
 # The TUM RGB-D benchmark's published calibration of its three Kinects (640x480): fx fy cx cy and
 # the OpenCV distortion k1 k2 p1 p2 k3 (the freiburg3 images were undistorted at recording).
 TUM_CAMERAS = {
-    "fr1": CameraCalibration(517.3, 516.5, 318.6, 255.3, 640, 480, (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
-                             source="TUM freiburg1 defaults", key="fr1"),
-    "fr2": CameraCalibration(520.9, 521.0, 325.1, 249.7, 640, 480, (0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
-                             source="TUM freiburg2 defaults", key="fr2"),
+    "fr1": CameraCalibration(
+        517.3,
+        516.5,
+        318.6,
+        255.3,
+        640,
+        480,
+        (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+        source="TUM freiburg1 defaults",
+        key="fr1",
+    ),
+    "fr2": CameraCalibration(
+        520.9,
+        521.0,
+        325.1,
+        249.7,
+        640,
+        480,
+        (0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
+        source="TUM freiburg2 defaults",
+        key="fr2",
+    ),
     "fr3": CameraCalibration(535.4, 539.2, 320.1, 247.6, 640, 480, (), source="TUM freiburg3 defaults", key="fr3"),
 }
 TUM_INTRINSICS = {k: (c.fx, c.fy, c.cx, c.cy) for k, c in TUM_CAMERAS.items()}
@@ -82,8 +101,9 @@ def read_file_list_lines(path: str | Path) -> tuple[np.ndarray, list[str], list[
     return np.array(stamps, dtype=np.float64), names, lines
 
 
-def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.02,
-              offset: float = 0.0) -> list[tuple[int, int]]:
+def associate(
+    stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.02, offset: float = 0.0
+) -> list[tuple[int, int]]:
     """One-to-one association of two timestamp lists, closest pairs first, |Δt| <= max_diff.
 
     Returns index pairs (i, j) sorted by i.
@@ -116,8 +136,12 @@ def _check_listed(folder: Path, list_path: Path, names: list[str], lines: list[i
         if not p.is_file():
             sub = Path(name).parent
             if str(sub) not in ("", ".") and not (folder / sub).is_dir():
-                raise InputError(f"{list_path.name} lists {name} but there is no {sub}/ folder beside it: not a "
-                                 f"TUM RGB-D sequence folder, or one copied without its {what} images", list_path, line)
+                raise InputError(
+                    f"{list_path.name} lists {name} but there is no {sub}/ folder beside it: not a "
+                    f"TUM RGB-D sequence folder, or one copied without its {what} images",
+                    list_path,
+                    line,
+                )
             raise InputError(f"{what} image {name} listed here is missing", list_path, line)
         paths.append(p)
     return paths
@@ -147,8 +171,14 @@ class TumRgbdSequence(CameraSource):
 
     layout = "tum"
 
-    def __init__(self, folder: str | Path, camera: str | Path | CameraCalibration | None = None,
-                 max_diff: float = 0.02, size: tuple[int, int] | None = None, load_depth: bool = True):
+    def __init__(
+        self,
+        folder: str | Path,
+        camera: str | Path | CameraCalibration | None = None,
+        max_diff: float = 0.02,
+        size: tuple[int, int] | None = None,
+        load_depth: bool = True,
+    ):
         self.dir = Path(folder)
         if not self.dir.is_dir():
             raise InputError("TUM sequence folder not found", self.dir)
@@ -181,8 +211,10 @@ class TumRgbdSequence(CameraSource):
         if self.has_depth:
             dw, dh = check_image_sizes(self.depth_paths, "depth image")
             if (dw, dh) != (w, h):
-                raise InputError(f"depth images are {dw}x{dh} but rgb images {w}x{h}: depth must be registered to "
-                                 "the rgb image", self.depth_paths[0])
+                raise InputError(
+                    f"depth images are {dw}x{dh} but rgb images {w}x{h}: depth must be registered to the rgb image",
+                    self.depth_paths[0],
+                )
         calib = self._calibration(camera)
         self._init_camera(calib, w, h, self.rgb_paths[0])
         self.native_intrinsics = self.intrinsics
@@ -193,8 +225,9 @@ class TumRgbdSequence(CameraSource):
             check_increasing(self.groundtruth.timestamps, gt_path, _data_lines(gt_path), "ground-truth timestamps")
             self.groundtruth.name = "groundtruth"
         self.ground_truth_raw = self.groundtruth
-        self._gt = None if self.groundtruth is None else ground_truth_at(self.times, self.groundtruth, max_diff,
-                                                                         gt_path)
+        self._gt = (
+            None if self.groundtruth is None else ground_truth_at(self.times, self.groundtruth, max_diff, gt_path)
+        )
         if self.groundtruth is not None and self._gt is None:
             logger.warning("%s: no ground-truth sample within %.3f s of any frame", gt_path, max_diff)
 
@@ -212,8 +245,11 @@ class TumRgbdSequence(CameraSource):
             return read_camera_yaml(found)
         key = tum_camera_from_name(self.dir.name)
         if key is None:
-            raise InputError("no camera calibration: give --camera FILE, put camera.yaml in the folder, or keep the "
-                             "benchmark's folder name (…freiburg1/2/3…) for the Kinect defaults", self.dir)
+            raise InputError(
+                "no camera calibration: give --camera FILE, put camera.yaml in the folder, or keep the "
+                "benchmark's folder name (…freiburg1/2/3…) for the Kinect defaults",
+                self.dir,
+            )
         logger.info("%s: camera %s (the TUM benchmark's calibration)", self.dir, key)
         return TUM_CAMERAS[key]
 

@@ -25,6 +25,7 @@ worker scheduling -- which makes resumed and data-parallel runs reproducible.
 Items are dicts: ``images`` (n, 3, H, W) float32 RGB in [0, 1], ``K`` (3, 3) float32 at (H, W),
 ``source`` (int), ``start`` (int, the window's first position in the source's frame list).
 """
+
 from __future__ import annotations
 
 import logging
@@ -78,8 +79,9 @@ class FrameSource:
         return read_image(self.paths[position])
 
 
-def input_sources(inputs: Sequence[str | Path], frame_range: tuple[float, float] = (0.0, 1.0),
-                  **open_kwargs) -> list[FrameSource]:
+def input_sources(
+    inputs: Sequence[str | Path], frame_range: tuple[float, float] = (0.0, 1.0), **open_kwargs
+) -> list[FrameSource]:
     """Frame sources for inputs of any layout (:func:`lvo.data.source.open_input`; ``open_kwargs``
     go to it: ``camera``, ``topic``, ``stride``, ...).  Frames are read through the opened
     source, so they come undistorted with its pinhole intrinsics; ``frame_range`` as in
@@ -92,13 +94,17 @@ def input_sources(inputs: Sequence[str | Path], frame_range: tuple[float, float]
         n = len(seq)
         a, b = int(np.floor(frame_range[0] * n)), int(np.floor(frame_range[1] * n))
         idx = list(range(a, b))
-        out.append(FrameSource(str(seq.name), [Path(f"{seq.dir}#{i}") for i in idx], seq.intrinsics, idx, seq,
-                               through_sequence=True))
+        out.append(
+            FrameSource(
+                str(seq.name), [Path(f"{seq.dir}#{i}") for i in idx], seq.intrinsics, idx, seq, through_sequence=True
+            )
+        )
     return out
 
 
-def odometry_sources(root: str | Path, names: Sequence[str], camera: int | None = None,
-                     frame_range: tuple[float, float] = (0.0, 1.0)) -> list[FrameSource]:
+def odometry_sources(
+    root: str | Path, names: Sequence[str], camera: int | None = None, frame_range: tuple[float, float] = (0.0, 1.0)
+) -> list[FrameSource]:
     """Frame sources for KITTI-odometry-layout sequences ``names`` under ``root``.
 
     ``frame_range`` = (a, b) keeps frames ``[floor(a N), floor(b N))`` of each sequence (a
@@ -108,14 +114,16 @@ def odometry_sources(root: str | Path, names: Sequence[str], camera: int | None 
     root = Path(root)
     avail = available_sequences(root)
     if not avail:
-        raise InputError("no usable sequences: the data root has no sequences/<name>/ folders "
-                         "(render the synthetic world with `lvo-synth ROOT --sequences 00-08` or "
-                         "tools/make_demo_model.py)", root)
+        raise InputError(
+            "no usable sequences: the data root has no sequences/<name>/ folders "
+            "(render the synthetic world with `lvo-synth ROOT --sequences 00-08` or "
+            "tools/make_demo_model.py)",
+            root,
+        )
     out = []
     for name in names:
         if name not in avail:
-            raise InputError(f"sequence {name!r} not found (available: {', '.join(avail[:20])})",
-                             root / "sequences")
+            raise InputError(f"sequence {name!r} not found (available: {', '.join(avail[:20])})", root / "sequences")
         seq = KittiOdometrySequence(root, name, camera=camera)
         n = len(seq)
         a, b = int(np.floor(frame_range[0] * n)), int(np.floor(frame_range[1] * n))
@@ -163,13 +171,17 @@ def raw_list_sources(root: str | Path, list_path: str | Path) -> list[FrameSourc
         bad = [f for f in frames if not 0 <= f < len(d)]
         if bad:
             raise InputError(f"frame {bad[0]} outside {drive_path} image_{cam:02d} ({len(d)} frames)", list_path)
-        sources.append(FrameSource(f"{drive_path}/image_{cam:02d}", [d.image_paths[f] for f in frames],
-                                   d.native_intrinsics, list(frames)))
+        sources.append(
+            FrameSource(
+                f"{drive_path}/image_{cam:02d}", [d.image_paths[f] for f in frames], d.native_intrinsics, list(frames)
+            )
+        )
     return sources
 
 
-def window_starts(sources: Sequence[FrameSource], n_frames: int, stride: int = 1,
-                  where: str | Path | None = None) -> list[tuple[int, int]]:
+def window_starts(
+    sources: Sequence[FrameSource], n_frames: int, stride: int = 1, where: str | Path | None = None
+) -> list[tuple[int, int]]:
     """Every window ``(source, start)`` with ``n_frames`` frames inside its source.
 
     A source shorter than the window contributes none; if none contributes, InputError.
@@ -180,8 +192,9 @@ def window_starts(sources: Sequence[FrameSource], n_frames: int, stride: int = 1
         longest = max(longest, len(src))
         out += [(si, j) for j in range(0, len(src) - n_frames + 1, stride)]
     if not out:
-        raise InputError(f"window of {n_frames} frames is longer than every sequence "
-                         f"(longest has {longest} frames)", where)
+        raise InputError(
+            f"window of {n_frames} frames is longer than every sequence (longest has {longest} frames)", where
+        )
     return out
 
 
@@ -203,9 +216,19 @@ class WindowDataset(Dataset):
         stride: step between window starts.
     """
 
-    def __init__(self, sources: Sequence[FrameSource], n_frames: int, height: int, width: int,
-                 augment: bool = True, scale_max: float = 1.15, flip: bool = True, cache: bool = False,
-                 stride: int = 1, where: str | Path | None = None):
+    def __init__(
+        self,
+        sources: Sequence[FrameSource],
+        n_frames: int,
+        height: int,
+        width: int,
+        augment: bool = True,
+        scale_max: float = 1.15,
+        flip: bool = True,
+        cache: bool = False,
+        stride: int = 1,
+        where: str | Path | None = None,
+    ):
         self.sources = list(sources)
         self.n_frames = int(n_frames)
         self.height, self.width = int(height), int(width)
@@ -244,12 +267,12 @@ class WindowDataset(Dataset):
         if self.augment:
             frames, intr = augment_window(frames, intr, np.random.default_rng(aug_seed), self.scale_max, self.flip)
         images = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
-        return {"images": images, "K": torch.from_numpy(intr.K.astype(np.float32)),
-                "source": si, "start": start}
+        return {"images": images, "K": torch.from_numpy(intr.K.astype(np.float32)), "source": si, "start": start}
 
 
-def augment_window(frames: np.ndarray, intr: Intrinsics, rng: np.random.Generator, scale_max: float = 1.15,
-                   flip: bool = True) -> tuple[np.ndarray, Intrinsics]:
+def augment_window(
+    frames: np.ndarray, intr: Intrinsics, rng: np.random.Generator, scale_max: float = 1.15, flip: bool = True
+) -> tuple[np.ndarray, Intrinsics]:
     """Scale-crop and flip a window (n, H, W, 3) uint8 consistently; returns frames and intrinsics."""
     n, H, W = frames.shape[:3]
     scale = rng.uniform(1.0, scale_max) if scale_max > 1.0 else 1.0
@@ -261,7 +284,7 @@ def augment_window(frames: np.ndarray, intr: Intrinsics, rng: np.random.Generato
         out = np.empty_like(frames)
         for k in range(n):
             big = cv2.resize(frames[k], (sw, sh), interpolation=cv2.INTER_LINEAR)
-            out[k] = big[y0:y0 + H, x0:x0 + W]
+            out[k] = big[y0 : y0 + H, x0 : x0 + W]
         frames = out
         intr = intr.resized(sw, sh).cropped(x0, y0, W, H)
     if do_flip:
@@ -279,8 +302,9 @@ class WindowBatchSampler(Sampler):
     ``[rank::world_size]`` of every global batch.  Starts at ``start_step`` and runs for ever.
     """
 
-    def __init__(self, num_windows: int, batch_size: int, seed: int = 0, start_step: int = 0,
-                 rank: int = 0, world_size: int = 1):
+    def __init__(
+        self, num_windows: int, batch_size: int, seed: int = 0, start_step: int = 0, rank: int = 0, world_size: int = 1
+    ):
         if batch_size % world_size:
             raise ValueError(f"batch size {batch_size} is not divisible by {world_size} processes")
         self.N = int(num_windows)
@@ -302,7 +326,7 @@ class WindowBatchSampler(Sampler):
 
     def batch(self, step: int) -> list[tuple[int, int]]:
         keys = [self._key(step * self.B + j) for j in range(self.B)]
-        return keys[self.rank::self.world]
+        return keys[self.rank :: self.world]
 
     def __iter__(self) -> Iterator[list[tuple[int, int]]]:
         step = self.start_step
@@ -311,4 +335,4 @@ class WindowBatchSampler(Sampler):
             step += 1
 
     def __len__(self) -> int:  # a DataLoader asks; the stream is unbounded
-        return 2 ** 62
+        return 2**62

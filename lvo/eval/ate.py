@@ -20,6 +20,7 @@ problem; the roll about the line is free there).
 Poses are ``T_w_i`` (4, 4), metres; the error of pose i is ``||t_est,i - t_ref,i||`` after
 alignment (evo's ``PoseRelation.translation_part``).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -114,7 +115,9 @@ def associate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: fl
             if len(ref) != len(est):
                 raise InputError(
                     f"KITTI format needs equal pose counts (or a frame index on each line): the estimate has "
-                    f"{len(est)} poses, the reference {where(ref, 'reference')} has {len(ref)}", where(est))
+                    f"{len(est)} poses, the reference {where(ref, 'reference')} has {len(ref)}",
+                    where(est),
+                )
             frames = np.arange(len(ref))
             ref_ids, est_ids = frames, frames.copy()
         else:
@@ -123,9 +126,9 @@ def associate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: fl
                 raise InputError(
                     f"frame {missing[0]} of the estimate is not in the reference {where(ref, 'reference')} "
                     f"({missing.size} frame(s) missing; the reference has frames {ref.frames[0]}..{ref.frames[-1]})",
-                    where(est))
-            frames, ref_ids, est_ids = np.intersect1d(ref.frames, est.frames, assume_unique=True,
-                                                      return_indices=True)
+                    where(est),
+                )
+            frames, ref_ids, est_ids = np.intersect1d(ref.frames, est.frames, assume_unique=True, return_indices=True)
         r = Trajectory(ref.poses[ref_ids], None, ref.name).to_evo()
         e = Trajectory(est.poses[est_ids], None, est.name).to_evo()
         r.name, e.name = ref.name or "reference", est.name or "estimate"
@@ -143,8 +146,8 @@ def associate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: fl
         r, e = sync.associate_trajectories(r_full, e_full, max_diff=float(max_diff))
     except sync.SyncException:
         raise InputError(
-            f"no timestamp pairs with the reference {where(ref, 'reference')} within max-diff {max_diff} s",
-            where(est)) from None
+            f"no timestamp pairs with the reference {where(ref, 'reference')} within max-diff {max_diff} s", where(est)
+        ) from None
     assert ref.timestamps is not None and est.timestamps is not None  # checked above
     ref_ids = _ids_of(ref.timestamps, r.timestamps)
     est_ids = _ids_of(est.timestamps, e.timestamps)
@@ -242,9 +245,11 @@ def check_reference_moves(pair: EvoPair, align: str) -> None:
         return
     ref = pair.ref.positions_xyz
     if np.allclose(ref, ref[0], atol=1e-9, rtol=0):
-        raise InputError(f"the reference does not move over the {pair.pairs} matched poses: an ATE after {align} "
-                         "alignment would mean nothing (use --align none to measure the estimate's motion)",
-                         pair.ref.name or "reference")
+        raise InputError(
+            f"the reference does not move over the {pair.pairs} matched poses: an ATE after {align} "
+            "alignment would mean nothing (use --align none to measure the estimate's motion)",
+            pair.ref.name or "reference",
+        )
 
 
 def ape_result(pair: EvoPair, align: str = "sim3"):
@@ -325,28 +330,39 @@ def rpe_from_pair(pair: EvoPair, aligned_est, delta: int = 1) -> dict:
     from evo.core.metrics import PoseRelation, Unit
     from evo.core.trajectory import PosePath3D
 
-    none = {"trans_rmse": None, "trans_mean": None, "trans_max": None,
-            "rot_rmse_deg": None, "rot_mean_deg": None, "rot_max_deg": None, "pairs": 0, "delta_frames": delta}
+    none = {
+        "trans_rmse": None,
+        "trans_mean": None,
+        "trans_max": None,
+        "rot_rmse_deg": None,
+        "rot_mean_deg": None,
+        "rot_max_deg": None,
+        "pairs": 0,
+        "delta_frames": delta,
+    }
     runs = [(a, b) for a, b in frame_runs(pair.frames, pair.pairs) if b - a > delta]
     if not runs:
         return none
     out = {}
-    for rel, key, suffix in ((PoseRelation.translation_part, "trans", ""),
-                             (PoseRelation.rotation_angle_deg, "rot", "_deg")):
+    for rel, key, suffix in (
+        (PoseRelation.translation_part, "trans", ""),
+        (PoseRelation.rotation_angle_deg, "rot", "_deg"),
+    ):
         errors, stats = [], None
         for a, b in runs:
             m = metrics.RPE(rel, delta=delta, delta_unit=Unit.frames, all_pairs=False)
             if (a, b) == (0, pair.pairs):
                 m.process_data((pair.ref, aligned_est))
             else:
-                m.process_data((PosePath3D(poses_se3=pair.ref.poses_se3[a:b]),
-                                PosePath3D(poses_se3=aligned_est.poses_se3[a:b])))
+                m.process_data(
+                    (PosePath3D(poses_se3=pair.ref.poses_se3[a:b]), PosePath3D(poses_se3=aligned_est.poses_se3[a:b]))
+                )
             errors.append(np.asarray(m.error))
             stats = m.get_all_statistics()
         assert stats is not None  # runs is not empty
         if len(runs) > 1:  # pooled over the stretches
             e = np.concatenate(errors)
-            stats = {"rmse": np.sqrt(np.mean(e ** 2)), "mean": np.mean(e), "max": np.max(e)}
+            stats = {"rmse": np.sqrt(np.mean(e**2)), "mean": np.mean(e), "max": np.max(e)}
         out[f"{key}_rmse{suffix}"] = float(stats["rmse"])
         out[f"{key}_mean{suffix}"] = float(stats["mean"])
         out[f"{key}_max{suffix}"] = float(stats["max"])
@@ -355,8 +371,9 @@ def rpe_from_pair(pair: EvoPair, aligned_est, delta: int = 1) -> dict:
     return out
 
 
-def rpe(ref: Trajectory, est: Trajectory, fmt: str = "kitti", align: str = "sim3", max_diff: float = 0.01,
-        delta: int = 1) -> dict:
+def rpe(
+    ref: Trajectory, est: Trajectory, fmt: str = "kitti", align: str = "sim3", max_diff: float = 0.01, delta: int = 1
+) -> dict:
     """Per-frame RPE after the same association and alignment as :func:`ate`."""
     pair = associate(ref, est, fmt, max_diff)
     aligned, _, _ = align_pair(pair, align)

@@ -14,6 +14,7 @@ The figures are computed per image and averaged over images.  :func:`depth_metri
 numpy (for a trainer's validation); :func:`evaluate_depth_dirs` reads files and raises
 :class:`lvo.errors.InputError` naming the file for anything wrong.
 """
+
 from __future__ import annotations
 
 import logging
@@ -50,8 +51,14 @@ def resize_prediction(pred: np.ndarray, height: int, width: int) -> np.ndarray:
     return cv2.resize(pred, (width, height), interpolation=cv2.INTER_LINEAR)
 
 
-def image_depth_errors(gt: np.ndarray, pred: np.ndarray, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH,
-                       crop: bool = True, median_scaling: bool = True) -> dict:
+def image_depth_errors(
+    gt: np.ndarray,
+    pred: np.ndarray,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
+    crop: bool = True,
+    median_scaling: bool = True,
+) -> dict:
     """Eigen-protocol errors of one image: gt (H, W) metres (0 = none), pred (h, w) metres.
 
     Returns the seven metrics plus ``ratio`` (the median scale applied, 1 without scaling) and
@@ -89,8 +96,8 @@ def image_depth_errors(gt: np.ndarray, pred: np.ndarray, min_depth: float = MIN_
         "rmse": float(np.sqrt(np.mean((g - p) ** 2))),
         "rmse_log": float(np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2))),
         "a1": float(np.mean(thresh < 1.25)),
-        "a2": float(np.mean(thresh < 1.25 ** 2)),
-        "a3": float(np.mean(thresh < 1.25 ** 3)),
+        "a2": float(np.mean(thresh < 1.25**2)),
+        "a3": float(np.mean(thresh < 1.25**3)),
     }
     out["ratio"] = ratio
     out["pixels"] = int(mask.sum())
@@ -110,8 +117,9 @@ def average_errors(per_image: Iterable[dict]) -> dict:
     return out
 
 
-def depth_metrics(gt, pred, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH, crop: bool = True,
-                  median_scaling: bool = True) -> dict:
+def depth_metrics(
+    gt, pred, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH, crop: bool = True, median_scaling: bool = True
+) -> dict:
     """Eigen-protocol depth metrics, computed per image and averaged.
 
     ``gt``: one (H, W) map or a sequence / (N, H, W) stack in metres (0 = none); ``pred``: the
@@ -119,6 +127,7 @@ def depth_metrics(gt, pred, min_depth: float = MIN_DEPTH, max_depth: float = MAX
     ``crop=False`` drops the Garg crop, ``median_scaling=False`` the per-image scaling.
     Returns abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, count, ratio_median, ratio_std.
     """
+
     def as_list(x):
         if isinstance(x, np.ndarray):
             return [x] if x.ndim == 2 else list(x)
@@ -128,8 +137,9 @@ def depth_metrics(gt, pred, min_depth: float = MIN_DEPTH, max_depth: float = MAX
     gts, preds = as_list(gt), as_list(pred)
     if len(gts) != len(preds):
         raise ValueError(f"{len(gts)} ground-truth maps but {len(preds)} predictions")
-    return average_errors(image_depth_errors(g, p, min_depth, max_depth, crop, median_scaling)
-                          for g, p in zip(gts, preds))
+    return average_errors(
+        image_depth_errors(g, p, min_depth, max_depth, crop, median_scaling) for g, p in zip(gts, preds)
+    )
 
 
 # --- directories -----------------------------------------------------------------------------------
@@ -187,9 +197,16 @@ def match_depth_files(pred_dir: str | Path, gt_dir: str | Path) -> list[tuple[Pa
 DEPTH_PROTOCOLS = {"kitti": (256.0, 80.0, True), "tum": (5000.0, 10.0, False)}
 
 
-def evaluate_depth_dirs(pred_dir: str | Path, gt_dir: str | Path, min_depth: float = MIN_DEPTH,
-                        max_depth: float = MAX_DEPTH, crop: bool = True, median_scaling: bool = True,
-                        progress: bool = True, gt_per_metre: float = 256.0) -> dict:
+def evaluate_depth_dirs(
+    pred_dir: str | Path,
+    gt_dir: str | Path,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
+    crop: bool = True,
+    median_scaling: bool = True,
+    progress: bool = True,
+    gt_per_metre: float = 256.0,
+) -> dict:
     """Eigen-protocol metrics over a directory of predictions against a directory of GT PNGs.
 
     ``gt_per_metre``: the ground truth's PNG units per metre (KITTI 256; TUM RGB-D's Kinect 5000)."""

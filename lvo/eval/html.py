@@ -14,6 +14,7 @@ runs the table across them (:func:`lvo.eval.report.across_table`) comes first.
 :func:`render_report_html` takes what :func:`lvo.eval.report.render_report_md` takes, so the
 Markdown and the HTML report show the same things in the same order.
 """
+
 from __future__ import annotations
 
 import base64
@@ -76,33 +77,48 @@ def data_uri(png: bytes) -> str:
 
 
 def _verdict_html(v: rep.Verdict, slug: str) -> list[str]:
-    out = [f'<p class="sentence">{_e(v.sentence)}</p>',
-           f'<div class="scroll"><table class="verdict" id="verdict-{slug}"><thead><tr><th>estimate</th>'
-           + "".join(f"<th>{_e(c[1])}</th>" for c in v.columns) + "</tr></thead><tbody>"]
+    out = [
+        f'<p class="sentence">{_e(v.sentence)}</p>',
+        f'<div class="scroll"><table class="verdict" id="verdict-{slug}"><thead><tr><th>estimate</th>'
+        + "".join(f"<th>{_e(c[1])}</th>" for c in v.columns)
+        + "</tr></thead><tbody>",
+    ]
     for r in v.rows:
-        cells = "".join(f'<td class="best" title="the better value">{_e(v.cell(r, c[0]))}</td>' if c[0] in r.best
-                        else f"<td>{_e(v.cell(r, c[0]))}</td>" for c in v.columns)
+        cells = "".join(
+            f'<td class="best" title="the better value">{_e(v.cell(r, c[0]))}</td>'
+            if c[0] in r.best
+            else f"<td>{_e(v.cell(r, c[0]))}</td>"
+            for c in v.columns
+        )
         out.append(f'<tr data-estimate="{_e(r.name)}"><td>{_e(r.label)}</td>{cells}</tr>')
     out.append("</tbody></table></div>")
-    out.append('<p class="note">Marked: the better value of a column (lower; frames/s higher). '
-               "frames/s and frames lost are the run's, on the trajectory it made."
-               + "".join(f" {_e(n[0].upper() + n[1:])}." for n in v.notes) + "</p>")
+    out.append(
+        '<p class="note">Marked: the better value of a column (lower; frames/s higher). '
+        "frames/s and frames lost are the run's, on the trajectory it made."
+        + "".join(f" {_e(n[0].upper() + n[1:])}." for n in v.notes)
+        + "</p>"
+    )
     return out
 
 
 def _across_html(rows: list) -> list[str]:
     labels, table = rep.across_table(rows)
     several = any(n > 1 for _, _, n, _, _ in table)
-    out = ['<div class="scroll"><table class="across" id="across"><thead><tr><th>sequence</th><th>estimate</th>'
-           + ("<th>runs</th>" if several else "") + "".join(f"<th>{_e(c)}</th>" for c in labels)
-           + "</tr></thead><tbody>"]
+    out = [
+        '<div class="scroll"><table class="across" id="across"><thead><tr><th>sequence</th><th>estimate</th>'
+        + ("<th>runs</th>" if several else "")
+        + "".join(f"<th>{_e(c)}</th>" for c in labels)
+        + "</tr></thead><tbody>"
+    ]
     for seq, label, n, cells, flags in table:
         tds = "".join(f'<td class="best">{_e(c)}</td>' if b else f"<td>{_e(c)}</td>" for c, b in zip(cells, flags))
-        out.append(f"<tr><td>{_e(seq)}</td><td>{_e(label)}</td>" + (f"<td>{n}</td>" if several else "") + tds
-                   + "</tr>")
+        out.append(f"<tr><td>{_e(seq)}</td><td>{_e(label)}</td>" + (f"<td>{n}</td>" if several else "") + tds + "</tr>")
     out.append("</tbody></table></div>")
-    out.append('<p class="note">' + ("Cells: mean ± std (max) over the runs (population std). " if several else "")
-               + "Marked: the better value within a sequence.</p>")
+    out.append(
+        '<p class="note">'
+        + ("Cells: mean ± std (max) over the runs (population std). " if several else "")
+        + "Marked: the better value within a sequence.</p>"
+    )
     return out
 
 
@@ -116,8 +132,9 @@ def _figure_table_html(figs: dict) -> list[str]:
             out.append(f'<p class="note">{_e(ln.strip("_"))}</p>')
     if rows:
         head = [c.strip() for c in rows[0].strip("|").split("|")]
-        out.append('<table class="figures"><thead><tr>' + "".join(f"<th>{_e(c)}</th>" for c in head)
-                   + "</tr></thead><tbody>")
+        out.append(
+            '<table class="figures"><thead><tr>' + "".join(f"<th>{_e(c)}</th>" for c in head) + "</tr></thead><tbody>"
+        )
         for ln in rows[2:]:
             out.append("<tr>" + "".join(f"<td>{_e(c.strip())}</td>" for c in ln.strip("|").split("|")) + "</tr>")
         out.append("</tbody></table>")
@@ -125,11 +142,15 @@ def _figure_table_html(figs: dict) -> list[str]:
 
 
 def _stats_html(info: dict, slug: str) -> list[str]:
-    out = [f'<table class="stats" id="stats-{slug}"><thead><tr><th>statistic</th><th>value</th><th>meaning</th>'
-           "</tr></thead><tbody>"]
+    out = [
+        f'<table class="stats" id="stats-{slug}"><thead><tr><th>statistic</th><th>value</th><th>meaning</th>'
+        "</tr></thead><tbody>"
+    ]
     for key, label, value, meaning in rep.stat_rows(info):
-        out.append(f'<tr data-key="{_e(key)}"><td>{_e(label)}</td><td>{_e(value)}</td>'
-                   f'<td class="meaning">{_e(meaning)}</td></tr>')
+        out.append(
+            f'<tr data-key="{_e(key)}"><td>{_e(label)}</td><td>{_e(value)}</td>'
+            f'<td class="meaning">{_e(meaning)}</td></tr>'
+        )
     out.append("</tbody></table>")
     return out
 
@@ -137,10 +158,14 @@ def _stats_html(info: dict, slug: str) -> list[str]:
 def _image_html(img: rep.ReportImage, slug: str) -> str:
     ident = f"{img.kind.replace('_', '-')}-{slug}"
     if img.png is None:
-        return (f'<figure id="{ident}" class="{_e(img.kind)} missing"><figcaption>{_e(img.caption)} '
-                "(image not available)</figcaption></figure>")
-    return (f'<figure id="{ident}" class="{_e(img.kind)}"><img src="{data_uri(img.png)}" alt="{_e(img.caption)}">'
-            f"<figcaption>{_e(img.caption)}</figcaption></figure>")
+        return (
+            f'<figure id="{ident}" class="{_e(img.kind)} missing"><figcaption>{_e(img.caption)} '
+            "(image not available)</figcaption></figure>"
+        )
+    return (
+        f'<figure id="{ident}" class="{_e(img.kind)}"><img src="{data_uri(img.png)}" alt="{_e(img.caption)}">'
+        f"<figcaption>{_e(img.caption)}</figcaption></figure>"
+    )
 
 
 def _links_html(links: list[tuple[str, str]]) -> list[str]:
@@ -152,16 +177,28 @@ def _links_html(links: list[tuple[str, str]]) -> list[str]:
 
 def _subtitle(info: dict) -> str:
     bits = []
-    for key, fmt in (("mode", "mode {}"), ("frames", "{} frames"), ("keyframes", "{} keyframes"),
-                     ("depth_source", "depth: {}")):
+    for key, fmt in (
+        ("mode", "mode {}"),
+        ("frames", "{} frames"),
+        ("keyframes", "{} keyframes"),
+        ("depth_source", "depth: {}"),
+    ):
         if info.get(key) is not None:
             bits.append(fmt.format(info[key]))
     return " · ".join(bits)
 
 
-def render_report_html(figures: dict, run_info: dict | None = None, title: str = "lvo report", *,
-                       images: dict | None = None, notes: dict | None = None, extra: dict | None = None,
-                       across: list | None = None, links: dict | None = None) -> str:
+def render_report_html(
+    figures: dict,
+    run_info: dict | None = None,
+    title: str = "lvo report",
+    *,
+    images: dict | None = None,
+    notes: dict | None = None,
+    extra: dict | None = None,
+    across: list | None = None,
+    links: dict | None = None,
+) -> str:
     """The HTML page (a string): the same arguments as :func:`lvo.eval.report.render_report_md`
     (``images``' ReportImage PNG bytes embedded), and ``links`` {sequence: [(text, relative href)]}
     (e.g. each run's own report)."""
@@ -181,7 +218,7 @@ def render_report_html(figures: dict, run_info: dict | None = None, title: str =
         sub = _subtitle(info)
         if sub:
             body.append(f'<p class="sub">{_e(sub)}</p>')
-        if info and info.get("verdict", "ok") != "ok":   # the run itself says its result means nothing
+        if info and info.get("verdict", "ok") != "ok":  # the run itself says its result means nothing
             body.append(f'<p class="sentence"><strong>Not a result</strong>: {_e(info.get("verdict_reason", ""))}.</p>')
         v = rep.verdict(figs, info, seq, extra.get(seq))
         if v.rows:
@@ -200,18 +237,27 @@ def render_report_html(figures: dict, run_info: dict | None = None, title: str =
         if figs:
             body += ["<details><summary>All trajectory figures</summary>"] + _figure_table_html(figs) + ["</details>"]
         if info:
-            body += [f'<details class="run-stats" id="run-stats-{slug}"><summary>Run statistics</summary>'] \
-                + _stats_html(info, slug) + ["</details>"]
+            body += (
+                [f'<details class="run-stats" id="run-stats-{slug}"><summary>Run statistics</summary>']
+                + _stats_html(info, slug)
+                + ["</details>"]
+            )
         body.append("</section>")
-    head = ['<!DOCTYPE html>', '<html lang="en"><head><meta charset="utf-8">',
-            f'<meta http-equiv="Content-Security-Policy" content="{CSP}">',
-            '<meta name="viewport" content="width=device-width, initial-scale=1">',
-            f"<title>{_e(title)}</title>", f"<style>{_STYLE}</style>", "</head><body>"]
+    head = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f'<meta http-equiv="Content-Security-Policy" content="{CSP}">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>{_e(title)}</title>",
+        f"<style>{_STYLE}</style>",
+        "</head><body>",
+    ]
     return "\n".join(head + body + ["</body></html>", ""])
 
 
-def write_report_html(path: str | Path, figures: dict, run_info: dict | None = None, title: str = "lvo report",
-                      **options) -> Path:
+def write_report_html(
+    path: str | Path, figures: dict, run_info: dict | None = None, title: str = "lvo report", **options
+) -> Path:
     """Write :func:`render_report_html` to ``path`` atomically."""
     atomic_write_text(path, render_report_html(figures, run_info, title, **options))
     return Path(path)

@@ -37,6 +37,7 @@ Two families of alignment (``align``):
 Only the scale of an alignment changes relative motions; the re-basing and rigid parts matter for
 the toolbox's ATE only.
 """
+
 from __future__ import annotations
 
 import logging
@@ -85,9 +86,14 @@ def path_distances(poses: np.ndarray, dtype=np.float32) -> np.ndarray:
     return np.concatenate([np.zeros(1, np.float32), np.add.accumulate(steps.astype(np.float32), dtype=np.float32)])
 
 
-def segment_errors(gt_poses: np.ndarray, est_poses: np.ndarray, lengths=LENGTHS,
-                   step: int = STEP_FRAMES, present: np.ndarray | None = None,
-                   dtype=np.float32) -> dict[str, np.ndarray]:
+def segment_errors(
+    gt_poses: np.ndarray,
+    est_poses: np.ndarray,
+    lengths=LENGTHS,
+    step: int = STEP_FRAMES,
+    present: np.ndarray | None = None,
+    dtype=np.float32,
+) -> dict[str, np.ndarray]:
     """All devkit segments of equal-length pose sequences (N, 4, 4) ``T_w_i``.
 
     ``present`` (N,) bool marks the frames the estimate has (default: all); a segment counts only
@@ -128,12 +134,22 @@ def _figures(t_err: np.ndarray, r_err: np.ndarray) -> dict:
     if len(t_err) == 0:
         return {"t_err_percent": None, "r_err_deg_per_100m": None, "r_err_rad_per_m": None, "segments": 0}
     r = float(np.mean(r_err))
-    return {"t_err_percent": float(100.0 * np.mean(t_err)), "r_err_deg_per_100m": float(np.degrees(r) * 100.0),
-            "r_err_rad_per_m": r, "segments": int(len(t_err))}
+    return {
+        "t_err_percent": float(100.0 * np.mean(t_err)),
+        "r_err_deg_per_100m": float(np.degrees(r) * 100.0),
+        "r_err_rad_per_m": r,
+        "segments": int(len(t_err)),
+    }
 
 
-def kitti_metric_poses(gt_poses: np.ndarray, est_poses: np.ndarray, lengths=LENGTHS,
-                       step: int = STEP_FRAMES, present: np.ndarray | None = None, dtype=np.float32) -> dict:
+def kitti_metric_poses(
+    gt_poses: np.ndarray,
+    est_poses: np.ndarray,
+    lengths=LENGTHS,
+    step: int = STEP_FRAMES,
+    present: np.ndarray | None = None,
+    dtype=np.float32,
+) -> dict:
     """Devkit figures of two equal-length pose sequences (no alignment here); ``present`` and
     ``dtype`` as in :func:`segment_errors`.
 

@@ -10,6 +10,7 @@ path is smooth; keeping each bucket's minimum and maximum in the error curve, so
 lost), and no per-pose marker is drawn.  Every trajectory's start (open circle) and end (filled
 square) are marked, and the top view has equal axes, so a short run is read correctly too.
 """
+
 from __future__ import annotations
 
 import logging
@@ -83,8 +84,17 @@ def _aligned(ref: Trajectory, estimates: dict[str, Trajectory], fmt: str, align:
     return out
 
 
-def _draw_xz(ax, xyz: np.ndarray, budget: int, color, label: str, style: str = "-", lw: float = 1.5,
-             alpha: float = 1.0, ends: bool = True) -> None:
+def _draw_xz(
+    ax,
+    xyz: np.ndarray,
+    budget: int,
+    color,
+    label: str,
+    style: str = "-",
+    lw: float = 1.5,
+    alpha: float = 1.0,
+    ends: bool = True,
+) -> None:
     """One trajectory in the x-z plane: a decimated line, its start and end marked."""
     xyz = np.asarray(xyz, dtype=np.float64)
     if len(xyz) == 0:
@@ -101,15 +111,23 @@ def _finish_top_view(ax, title: str) -> None:
 
     ax.set_aspect("equal", adjustable="datalim")
     handles, labels = ax.get_legend_handles_labels()
-    handles += [Line2D([], [], ls="none", marker="o", ms=7, mfc="white", mec="black"),
-                Line2D([], [], ls="none", marker="s", ms=6, mfc="black", mec="black")]
+    handles += [
+        Line2D([], [], ls="none", marker="o", ms=7, mfc="white", mec="black"),
+        Line2D([], [], ls="none", marker="s", ms=6, mfc="black", mec="black"),
+    ]
     labels += ["start", "end"]
     ax.legend(handles, labels, loc="best", fontsize="small")
     ax.set_title(title)
 
 
-def top_view_figure(ref: Trajectory | None, estimates: dict[str, Trajectory], fmt: str = "kitti", align: str = "sim3",
-                    max_diff: float = 0.01, title: str | None = None):
+def top_view_figure(
+    ref: Trajectory | None,
+    estimates: dict[str, Trajectory],
+    fmt: str = "kitti",
+    align: str = "sim3",
+    max_diff: float = 0.01,
+    title: str | None = None,
+):
     """A matplotlib Figure: the reference (grey, dashed) and each aligned estimate in the x-z plane;
     with ``ref=None`` (no ground truth) the estimates are drawn as they are."""
     plot, Figure = _plot_modules()
@@ -118,8 +136,9 @@ def top_view_figure(ref: Trajectory | None, estimates: dict[str, Trajectory], fm
     budget = line_budget(fig)
     if ref is not None:
         _draw_xz(ax, ref.poses[:, :3, 3], budget, "gray", ref.name or "reference", style="--")
-        drawn = {name: aligned.positions_xyz for name, (_, aligned) in _aligned(ref, estimates, fmt, align,
-                                                                                 max_diff).items()}
+        drawn = {
+            name: aligned.positions_xyz for name, (_, aligned) in _aligned(ref, estimates, fmt, align, max_diff).items()
+        }
     else:  # no ground truth: the estimates as they are
         drawn = {name: est.poses[:, :3, 3] for name, est in estimates.items()}
     for k, (name, xyz) in enumerate(drawn.items()):
@@ -128,8 +147,14 @@ def top_view_figure(ref: Trajectory | None, estimates: dict[str, Trajectory], fm
     return fig
 
 
-def error_over_distance_figure(ref: Trajectory, estimates: dict[str, Trajectory], fmt: str = "kitti",
-                               align: str = "sim3", max_diff: float = 0.01, title: str | None = None):
+def error_over_distance_figure(
+    ref: Trajectory,
+    estimates: dict[str, Trajectory],
+    fmt: str = "kitti",
+    align: str = "sim3",
+    max_diff: float = 0.01,
+    title: str | None = None,
+):
     """A matplotlib Figure: per-pose translation ATE (m) against the reference's distance travelled (m)."""
     _, Figure = _plot_modules()
     fig = Figure(figsize=(8, 4))
@@ -148,8 +173,9 @@ def error_over_distance_figure(ref: Trajectory, estimates: dict[str, Trajectory]
     return fig
 
 
-def runs_top_view_figure(ref: Trajectory | None, groups: dict[str, list[Trajectory]], align: str = "sim3",
-                         title: str | None = None):
+def runs_top_view_figure(
+    ref: Trajectory | None, groups: dict[str, list[Trajectory]], align: str = "sim3", title: str | None = None
+):
     """A matplotlib Figure of many runs: per group (a preset and method) one colour, every run's
     trajectory drawn thin, the reference grey and dashed; each estimate ``align``-ed to the
     reference (KITTI pairing), or drawn as it is without one."""
@@ -167,10 +193,19 @@ def runs_top_view_figure(ref: Trajectory | None, groups: dict[str, list[Trajecto
                 xyz = drawn.positions_xyz
             else:
                 xyz = traj.poses[:, :3, 3]
-            _draw_xz(ax, xyz, budget, color, f"{label} ({len(trajs)} runs)" if i == 0 else "_nolegend_",
-                     lw=1.0, alpha=0.8, ends=i == 0)
-    _finish_top_view(ax, title or ("all runs, top view (x-z), "
-                                   + (f"{align} aligned" if ref is not None else "not aligned")))
+            _draw_xz(
+                ax,
+                xyz,
+                budget,
+                color,
+                f"{label} ({len(trajs)} runs)" if i == 0 else "_nolegend_",
+                lw=1.0,
+                alpha=0.8,
+                ends=i == 0,
+            )
+    _finish_top_view(
+        ax, title or ("all runs, top view (x-z), " + (f"{align} aligned" if ref is not None else "not aligned"))
+    )
     return fig
 
 
@@ -189,14 +224,27 @@ def save_figure(path: str | Path, fig) -> Path:
     return Path(path)
 
 
-def plot_top_view(path: str | Path, ref: Trajectory | None, estimates: dict[str, Trajectory], fmt: str = "kitti",
-                  align: str = "sim3", max_diff: float = 0.01, title: str | None = None) -> Path:
+def plot_top_view(
+    path: str | Path,
+    ref: Trajectory | None,
+    estimates: dict[str, Trajectory],
+    fmt: str = "kitti",
+    align: str = "sim3",
+    max_diff: float = 0.01,
+    title: str | None = None,
+) -> Path:
     """Render :func:`top_view_figure` to a PNG at ``path`` (atomic)."""
     return save_figure(path, top_view_figure(ref, estimates, fmt, align, max_diff, title))
 
 
-def plot_error_over_distance(path: str | Path, ref: Trajectory, estimates: dict[str, Trajectory],
-                             fmt: str = "kitti", align: str = "sim3", max_diff: float = 0.01,
-                             title: str | None = None) -> Path:
+def plot_error_over_distance(
+    path: str | Path,
+    ref: Trajectory,
+    estimates: dict[str, Trajectory],
+    fmt: str = "kitti",
+    align: str = "sim3",
+    max_diff: float = 0.01,
+    title: str | None = None,
+) -> Path:
     """Render :func:`error_over_distance_figure` to a PNG at ``path`` (atomic)."""
     return save_figure(path, error_over_distance_figure(ref, estimates, fmt, align, max_diff, title))

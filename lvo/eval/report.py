@@ -18,6 +18,7 @@ Figures that cannot exist (a path shorter than 100 m, fewer than 5 poses) are No
 ``write_report`` writes ``report.json`` and ``report.md`` atomically; ``format_table`` is the
 console table.  ``save_ape_results`` writes evo result archives that ``evo_res`` reads.
 """
+
 from __future__ import annotations
 
 import json
@@ -45,9 +46,17 @@ class EstimateEvaluation:
     result: object  # evo.core.result.Result
 
 
-def evaluate_one(ref: Trajectory, est: Trajectory, fmt: str = "kitti", align: str = "sim3",
-                 max_diff: float = 0.01, kitti_align: str = "none", name: str | None = None,
-                 rpe: str = "evo", delta: float | None = None) -> EstimateEvaluation:
+def evaluate_one(
+    ref: Trajectory,
+    est: Trajectory,
+    fmt: str = "kitti",
+    align: str = "sim3",
+    max_diff: float = 0.01,
+    kitti_align: str = "none",
+    name: str | None = None,
+    rpe: str = "evo",
+    delta: float | None = None,
+) -> EstimateEvaluation:
     """All figures of one estimate (see the module docstring); bad input -> InputError naming it.
 
     ``kitti_align``: the KITTI metric's protocol (:data:`lvo.eval.kitti_metric.KITTI_ALIGN_MODES`);
@@ -61,8 +70,7 @@ def evaluate_one(ref: Trajectory, est: Trajectory, fmt: str = "kitti", align: st
     result = ape_result(pair, align)
     ate_fig = {**ate_from_result(result, pair.pairs), "align": align}
     figures = {"ate": ate_fig}
-    figures["snippet_ate"] = snippet_ate_poses(ref.poses[pair.ref_ids], est.poses[pair.est_ids],
-                                               frames=pair.frames)
+    figures["snippet_ate"] = snippet_ate_poses(ref.poses[pair.ref_ids], est.poses[pair.est_ids], frames=pair.frames)
     if fmt == "kitti":
         figures["kitti"] = kitti_metric_pair(pair, kitti_align, ref.poses)
     aligned = result.trajectories[pair.est.name]
@@ -70,25 +78,44 @@ def evaluate_one(ref: Trajectory, est: Trajectory, fmt: str = "kitti", align: st
     return EstimateEvaluation(name or est.name or "estimate", figures, result)
 
 
-def evaluate_all(ref: Trajectory, estimates: dict[str, Trajectory], fmt: str = "kitti", align: str = "sim3",
-                 max_diff: float = 0.01, kitti_align: str = "none", rpe: str = "evo",
-                 delta: float | None = None) -> dict[str, EstimateEvaluation]:
+def evaluate_all(
+    ref: Trajectory,
+    estimates: dict[str, Trajectory],
+    fmt: str = "kitti",
+    align: str = "sim3",
+    max_diff: float = 0.01,
+    kitti_align: str = "none",
+    rpe: str = "evo",
+    delta: float | None = None,
+) -> dict[str, EstimateEvaluation]:
     """:func:`evaluate_one` for each estimate (dict name -> Trajectory), keeping evo's results."""
     if not estimates:
         raise InputError("no estimate to evaluate")
-    return {name: evaluate_one(ref, est, fmt, align, max_diff, kitti_align, name, rpe, delta)
-            for name, est in estimates.items()}
+    return {
+        name: evaluate_one(ref, est, fmt, align, max_diff, kitti_align, name, rpe, delta)
+        for name, est in estimates.items()
+    }
 
 
-def evaluate(ref: Trajectory, estimates: dict[str, Trajectory], fmt: str = "kitti", align: str = "sim3",
-             max_diff: float = 0.01, kitti_align: str = "none", rpe: str = "evo",
-             delta: float | None = None) -> dict[str, dict]:
+def evaluate(
+    ref: Trajectory,
+    estimates: dict[str, Trajectory],
+    fmt: str = "kitti",
+    align: str = "sim3",
+    max_diff: float = 0.01,
+    kitti_align: str = "none",
+    rpe: str = "evo",
+    delta: float | None = None,
+) -> dict[str, dict]:
     """dict name -> figures ({"ate", "snippet_ate", "kitti" (KITTI format only), "rpe"})."""
-    return {name: ev.figures
-            for name, ev in evaluate_all(ref, estimates, fmt, align, max_diff, kitti_align, rpe, delta).items()}
+    return {
+        name: ev.figures
+        for name, ev in evaluate_all(ref, estimates, fmt, align, max_diff, kitti_align, rpe, delta).items()
+    }
 
 
 # --- evo result archives ------------------------------------------------------------------------
+
 
 def _safe_stem(name: str) -> str:
     stem = Path(name).stem if Path(name).suffix in (".txt", ".tum", ".kitti", ".csv") else Path(name).name
@@ -118,6 +145,7 @@ def save_ape_results(out_dir: str | Path, evaluations: dict[str, EstimateEvaluat
 
 
 # --- formatting -----------------------------------------------------------------------------------
+
 
 def _num(v, digits: int = 4) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
@@ -169,6 +197,7 @@ def _rpe_units(rpe: dict | None) -> tuple[str, str]:
     if rpe and rpe.get("delta_unit") == "s" and rpe.get("delta") == 1.0:
         return "m/s", "deg/s"
     return "m", "deg"
+
 
 _RUN_ROWS = (
     ("fps", "frames/s"),
@@ -225,12 +254,12 @@ def _sections(figures: dict, run_info: dict | None) -> list[tuple[str | None, di
 #: one line on what each run statistic means (lvo.pipeline's RunResult.stats, and report.json's run info)
 STAT_MEANINGS = {
     "verdict": "whether the run is a result: ok, static (the camera did not move), no_geometry (no "
-               "initialization) or few_estimated (the front end estimated under half the frames)",
+    "initialization) or few_estimated (the front end estimated under half the frames)",
     "verdict_reason": "why the run is not a result, in words",
     "frames_tracked": "frames the front end localized (initializations included)",
     "frames_static": "tracked frames whose features did not move since the previous one",
     "mode": "how the networks took part: full, geometry_first (network failed the start-up check), "
-            "geometry_only (no network) or rgbd (sensor depth)",
+    "geometry_only (no network) or rgbd (sensor depth)",
     "frames": "frames the run processed",
     "seconds": "wall time of the whole run, the final graph pass included",
     "fps": "frames per second over the whole run",
@@ -246,7 +275,7 @@ STAT_MEANINGS = {
     "network_scale": "scale applied to the pose network's translations to meet the map's unit",
     "network_scale_measured": "the map-to-network scale measured from the geometry (median over tracked pairs)",
     "network_sigma_multiplier": "how much the network's between factors were loosened for their "
-                                "disagreement with the geometry (1: as configured)",
+    "disagreement with the geometry (1: as configured)",
     "domain_check": "the start-up check of the networks against two-view geometry on the first frames",
     "domain_check.in_domain": "both networks passed the check (network priors on)",
     "domain_check.pose_in_domain": "the pose network's rotation and direction agreed with the geometry",
@@ -374,14 +403,18 @@ class Verdict:
 
 def method_of(name: str, sequence: str | None) -> str:
     """``09_optimized`` -> ``optimized`` (the estimate's name without its sequence prefix)."""
-    return name[len(sequence) + 1:] if sequence is not None and name.startswith(f"{sequence}_") else name
+    return name[len(sequence) + 1 :] if sequence is not None and name.startswith(f"{sequence}_") else name
 
 
 def method_label(method: str, mode: str | None = None) -> str:
     """What a person calls the estimate: 'optimized (full)', 'raw network', 'geometry only', a file stem."""
     if method == "optimized":
-        return "optimized" + {"full": "", "geometry_first": " (geometry only: network out of domain)",
-                              "geometry_only": " (geometry only)", "rgbd": " (RGB-D)"}.get(mode or "", "")
+        return "optimized" + {
+            "full": "",
+            "geometry_first": " (geometry only: network out of domain)",
+            "geometry_only": " (geometry only)",
+            "rgbd": " (RGB-D)",
+        }.get(mode or "", "")
     if method == "raw":
         return "raw network"
     if method in ("geometry", "geometry_only"):
@@ -403,8 +436,7 @@ def _compared(a: float, b: float, whose: str) -> str:
     return f"{abs(d):.0f}% {'lower' if d < 0 else 'higher'} than {whose} {_num(b, 3)} m"
 
 
-def verdict(figures: dict, info: dict | None = None, sequence: str | None = None,
-            extra: dict | None = None) -> Verdict:
+def verdict(figures: dict, info: dict | None = None, sequence: str | None = None, extra: dict | None = None) -> Verdict:
     """The verdict of one sequence: ``figures`` {name: figures}, ``info`` the run statistics,
     ``extra`` {name: {"frames_unestimated": k, "fps": f, "frames_lost": n}} for values the figures
     do not hold (the frames a ``--compare`` file lacks; the figures of another run, such as a
@@ -419,22 +451,28 @@ def verdict(figures: dict, info: dict | None = None, sequence: str | None = None
         f = figures.get(name, {})
         method = method_of(name, sequence)
         own = method in RUN_METHODS
-        vals = {"ate": (f.get("ate") or {}).get("rmse"),
-                "snippet_ate": (f.get("snippet_ate") or {}).get("mean"),
-                "t_err": (f.get("kitti") or {}).get("t_err_percent"),
-                "r_err": (f.get("kitti") or {}).get("r_err_deg_per_100m"),
-                "fps": info.get("fps") if own else None,
-                "frames_lost": info.get("frames_lost") if own else None,
-                "unestimated": info.get("frames_interpolated") if own else None}
+        vals = {
+            "ate": (f.get("ate") or {}).get("rmse"),
+            "snippet_ate": (f.get("snippet_ate") or {}).get("mean"),
+            "t_err": (f.get("kitti") or {}).get("t_err_percent"),
+            "r_err": (f.get("kitti") or {}).get("r_err_deg_per_100m"),
+            "fps": info.get("fps") if own else None,
+            "frames_lost": info.get("frames_lost") if own else None,
+            "unestimated": info.get("frames_interpolated") if own else None,
+        }
         for key, col in (("fps", "fps"), ("frames_lost", "frames_lost"), ("frames_unestimated", "unestimated")):
             if key in extra.get(name, {}):
                 vals[col] = extra[name][key]
-        vals = {k: (None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v)
-                for k, v in vals.items()}
+        vals = {
+            k: (None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v) for k, v in vals.items()
+        }
         rows.append(VerdictRow(name, method, method_label(method, info.get("mode")), vals, set()))
     kitti = any(f.get("kitti") is not None for f in figures.values())  # KITTI figures computed (maybe none)
-    columns = [c for c in VERDICT_COLUMNS if any(r.values[c[0]] is not None for r in rows)
-               or (kitti and c[0] in ("t_err", "r_err"))]
+    columns = [
+        c
+        for c in VERDICT_COLUMNS
+        if any(r.values[c[0]] is not None for r in rows) or (kitti and c[0] in ("t_err", "r_err"))
+    ]
     for key, _, lower, _ in columns:
         have = [r for r in rows if r.values[key] is not None]
         if len(have) < 2:
@@ -459,8 +497,15 @@ def _sentence(rows: list[VerdictRow], info: dict) -> str:
         run.append(f"{info['frames_lost']} lost")
     tail = (" (" + ", ".join(run) + ")") if run else ""
     if opt is None or opt.values.get("ate") is None:
-        return ("No ground truth: no trajectory figures" if not any(r.values.get("ate") is not None for r in rows)
-                else "No optimized trajectory figures") + tail + "."
+        return (
+            (
+                "No ground truth: no trajectory figures"
+                if not any(r.values.get("ate") is not None for r in rows)
+                else "No optimized trajectory figures"
+            )
+            + tail
+            + "."
+        )
     a = float(opt.values["ate"])
     parts = []
     for r in rows:
@@ -472,17 +517,26 @@ def _sentence(rows: list[VerdictRow], info: dict) -> str:
 
 
 def _verdict_md(v: Verdict) -> list[str]:
-    lines = [v.sentence, "", "| estimate | " + " | ".join(c[1] for c in v.columns) + " |",
-             "|---|" + "---:|" * len(v.columns)]
+    lines = [
+        v.sentence,
+        "",
+        "| estimate | " + " | ".join(c[1] for c in v.columns) + " |",
+        "|---|" + "---:|" * len(v.columns),
+    ]
     for r in v.rows:
         cells = [(f"**{v.cell(r, c[0])}**" if c[0] in r.best else v.cell(r, c[0])) for c in v.columns]
         lines.append(f"| {r.label} | " + " | ".join(cells) + " |")
-    lines += ["", "_Bold: the better value of a column (lower; frames/s higher)."
-              + "".join(f" {n[0].upper()}{n[1:]}." for n in v.notes) + "_"]
+    lines += [
+        "",
+        "_Bold: the better value of a column (lower; frames/s higher)."
+        + "".join(f" {n[0].upper()}{n[1:]}." for n in v.notes)
+        + "_",
+    ]
     return lines
 
 
 # --- the table across sequences (and runs) -------------------------------------------------------
+
 
 def across_table(rows: list) -> tuple[list[str], list[tuple[str, str, int, list[str], list[bool]]]]:
     """The table across sequences from :func:`lvo.eval.table.gather_runs` rows: (column labels,
@@ -527,8 +581,11 @@ def _across_md(rows: list) -> list[str]:
         cs = [f"**{c}**" if b else c for c, b in zip(cells, flags)]
         lines.append(f"| {seq} | {label} | " + (f"{n} | " if several else "") + " | ".join(cs) + " |")
     if several:
-        lines += ["", "_Cells: mean ± std (max) over the runs (std: population, ddof 0). "
-                      "Bold: the better mean within a sequence._"]
+        lines += [
+            "",
+            "_Cells: mean ± std (max) over the runs (std: population, ddof 0). "
+            "Bold: the better mean within a sequence._",
+        ]
     else:
         lines += ["", "_Bold: the better value within a sequence._"]
     return lines
@@ -570,8 +627,11 @@ def _figure_rows(figures: dict) -> list[str]:
     for label, group, key, digits in _ROWS:
         if not any(figures[n].get(group) for n in names):
             continue
-        if group == "kitti" and all((figures[n].get("kitti") or {}).get(key) is None for n in names) \
-                and key in ("ate_rmse", "rpe_trans_mean", "rpe_rot_mean_deg"):
+        if (
+            group == "kitti"
+            and all((figures[n].get("kitti") or {}).get(key) is None for n in names)
+            and key in ("ate_rmse", "rpe_trans_mean", "rpe_rot_mean_deg")
+        ):
             continue  # kitti-odom-eval figures only where that protocol ran
         if key in units:
             stat = (first_rpe or {}).get("statistic", "rmse")
@@ -584,9 +644,17 @@ def _figure_rows(figures: dict) -> list[str]:
     return lines
 
 
-def render_report_md(figures: dict, run_info: dict | None = None, title: str = "lvo report", *,
-                     images: dict | None = None, notes: dict | None = None, extra: dict | None = None,
-                     across: list | None = None, links: dict | None = None) -> str:
+def render_report_md(
+    figures: dict,
+    run_info: dict | None = None,
+    title: str = "lvo report",
+    *,
+    images: dict | None = None,
+    notes: dict | None = None,
+    extra: dict | None = None,
+    across: list | None = None,
+    links: dict | None = None,
+) -> str:
     """A markdown report, verdict first: per sequence the verdict table (:func:`verdict`), the plots
     and images, every trajectory figure (one column per estimate), and the run statistics last.
 
@@ -607,7 +675,7 @@ def render_report_md(figures: dict, run_info: dict | None = None, title: str = "
         h = "##" if seq is None else "###"
         if seq is not None:
             lines += [f"## Sequence {seq}", ""]
-        if info and info.get("verdict", "ok") != "ok":   # the run itself says its result means nothing
+        if info and info.get("verdict", "ok") != "ok":  # the run itself says its result means nothing
             lines += [f"**Not a result**: {info.get('verdict_reason', '')}.", ""]
         v = verdict(figs, info, seq, extra.get(seq))
         if v.rows:
@@ -639,8 +707,11 @@ def format_table(figures: dict[str, dict]) -> str:
     if any(f.get("kitti") for f in figures.values()):
         cols += [("t_err %", "kitti", "t_err_percent", 3), ("r_err deg/100m", "kitti", "r_err_deg_per_100m", 3)]
     if any((f.get("kitti") or {}).get("ate_rmse") is not None for f in figures.values()):
-        cols += [("odom ATE", "kitti", "ate_rmse", 4), ("odom RPE t [m]", "kitti", "rpe_trans_mean", 4),
-                 ("odom RPE r [deg]", "kitti", "rpe_rot_mean_deg", 4)]
+        cols += [
+            ("odom ATE", "kitti", "ate_rmse", 4),
+            ("odom RPE t [m]", "kitti", "rpe_trans_mean", 4),
+            ("odom RPE r [deg]", "kitti", "rpe_rot_mean_deg", 4),
+        ]
     first_rpe = next((f.get("rpe") for f in figures.values() if f.get("rpe")), None)
     tu, ru = _rpe_units(first_rpe)
     key_t, key_r = ("trans", "rot_deg") if first_rpe and "trans" in first_rpe else ("trans_rmse", "rot_rmse_deg")
@@ -660,8 +731,11 @@ def console_table(figures: dict, run_info: dict | None = None) -> str:
     Accepts the same flat or per-sequence ``figures`` / ``run_info`` as :func:`render_report_md`."""
     out = []
     for seq, figs, info in _sections(figures, run_info):
-        bits = [f"{label} {_num(info[key], 2) if isinstance(info[key], float) else info[key]}"
-                for key, label in _RUN_ROWS if key in info]
+        bits = [
+            f"{label} {_num(info[key], 2) if isinstance(info[key], float) else info[key]}"
+            for key, label in _RUN_ROWS
+            if key in info
+        ]
         head = (f"sequence {seq}" if seq is not None else "") + (": " if seq is not None and bits else "")
         if head or bits:
             out.append(head + ", ".join(bits))
@@ -672,6 +746,7 @@ def console_table(figures: dict, run_info: dict | None = None) -> str:
 
 def to_json(obj) -> str:
     """JSON text with non-finite floats written as null (strict JSON)."""
+
     def clean(o):
         if isinstance(o, float):
             return o if math.isfinite(o) else None
@@ -682,6 +757,7 @@ def to_json(obj) -> str:
         if hasattr(o, "item") and callable(o.item):  # numpy scalars
             return clean(o.item())
         return o
+
     return json.dumps(clean(obj), indent=2, allow_nan=False) + "\n"
 
 
@@ -690,8 +766,9 @@ def write_json(path: str | Path, obj) -> Path:
     return Path(path)
 
 
-def write_report(out_dir: str | Path, figures: dict, run_info: dict | None = None,
-                 title: str = "lvo report", **md_options) -> tuple[Path, Path]:
+def write_report(
+    out_dir: str | Path, figures: dict, run_info: dict | None = None, title: str = "lvo report", **md_options
+) -> tuple[Path, Path]:
     """Write ``report.json`` ({"run": run_info, "estimates": figures}, as given: flat or per
     sequence) and ``report.md`` (:func:`render_report_md`, with ``md_options``: images, notes,
     extra, across) atomically."""

@@ -19,6 +19,7 @@ Every function returns the same keys: ``trans_rmse``, ``trans_mean``, ``trans_ma
 (the one the protocol publishes: rmse or mean), ``trans`` and ``rot_deg`` (that statistic),
 ``delta`` and ``delta_unit``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -50,14 +51,31 @@ def _figures(trans: np.ndarray, rot_rad: np.ndarray, protocol: str, delta, unit:
     stat = _STATISTIC[protocol]
     out: dict[str, Any]
     if len(trans) == 0:
-        out = {k: None for k in ("trans_rmse", "trans_mean", "trans_max", "rot_rmse_deg", "rot_mean_deg",
-                                 "rot_max_deg", "trans", "rot_deg")}
+        out = {
+            k: None
+            for k in (
+                "trans_rmse",
+                "trans_mean",
+                "trans_max",
+                "rot_rmse_deg",
+                "rot_mean_deg",
+                "rot_max_deg",
+                "trans",
+                "rot_deg",
+            )
+        }
         out["pairs"] = 0
     else:
         rot = np.degrees(rot_rad)
-        out = {"trans_rmse": float(np.sqrt(np.mean(trans ** 2))), "trans_mean": float(np.mean(trans)),
-               "trans_max": float(np.max(trans)), "rot_rmse_deg": float(np.sqrt(np.mean(rot ** 2))),
-               "rot_mean_deg": float(np.mean(rot)), "rot_max_deg": float(np.max(rot)), "pairs": int(len(trans))}
+        out = {
+            "trans_rmse": float(np.sqrt(np.mean(trans**2))),
+            "trans_mean": float(np.mean(trans)),
+            "trans_max": float(np.max(trans)),
+            "rot_rmse_deg": float(np.sqrt(np.mean(rot**2))),
+            "rot_mean_deg": float(np.mean(rot)),
+            "rot_max_deg": float(np.max(rot)),
+            "pairs": int(len(trans)),
+        }
         out["trans"], out["rot_deg"] = out[f"trans_{stat}"], out[f"rot_{stat}_deg"]
     out.update(protocol=protocol, statistic=stat, delta=delta, delta_unit=unit)
     return out
@@ -66,8 +84,14 @@ def _figures(trans: np.ndarray, rot_rad: np.ndarray, protocol: str, delta, unit:
 def rpe_evo(pair: EvoPair, aligned_est, delta: int = 1) -> dict:
     """evo's RPE (rmse) at ``delta`` frames; see :func:`lvo.eval.ate.rpe_from_pair`."""
     out = rpe_from_pair(pair, aligned_est, int(delta))
-    out.update(protocol="evo", statistic="rmse", trans=out["trans_rmse"], rot_deg=out["rot_rmse_deg"],
-               delta=int(delta), delta_unit="frames")
+    out.update(
+        protocol="evo",
+        statistic="rmse",
+        trans=out["trans_rmse"],
+        rot_deg=out["rot_rmse_deg"],
+        delta=int(delta),
+        delta_unit="frames",
+    )
     return out
 
 
@@ -118,16 +142,24 @@ def rpe_tum(ref: Trajectory, est: Trajectory, scale: float = 1.0, delta: float =
     ok = (np.abs(g_t[gi] - e_t[i]) <= max_dt) & (np.abs(g_t[gj] - e_t[j]) <= max_dt)
     i, j, gi, gj = i[ok], j[ok], gi[ok], gj[ok]
     if len(i) < 2:
-        raise InputError(f"no matching timestamp pairs {delta} s apart with the reference "
-                         f"{where(ref, 'reference')}", where(est))
+        raise InputError(
+            f"no matching timestamp pairs {delta} s apart with the reference {where(ref, 'reference')}", where(est)
+        )
     rel_est = np.linalg.inv(P[j]) @ P[i]
     rel_est[:, :3, 3] *= float(scale)
     E = np.linalg.inv(rel_est) @ (np.linalg.inv(G[gj]) @ G[gi])
     return _figures(np.linalg.norm(E[:, :3, 3], axis=1), _angles(E), "tum", float(delta), "s")
 
 
-def relative_pose_error(protocol: str, pair: EvoPair, aligned_est, ref: Trajectory, est: Trajectory,
-                        scale: float = 1.0, delta: float | None = None) -> dict:
+def relative_pose_error(
+    protocol: str,
+    pair: EvoPair,
+    aligned_est,
+    ref: Trajectory,
+    est: Trajectory,
+    scale: float = 1.0,
+    delta: float | None = None,
+) -> dict:
     """The RPE of ``protocol`` (see the module docstring).  ``pair``/``aligned_est``: the associated
     and aligned evo pair of the ATE (evo, kitti); ``ref``/``est``/``scale``: the whole trajectories
     and the alignment's scale (tum).  ``delta``: frames (evo, kitti; default 1) or seconds (tum;

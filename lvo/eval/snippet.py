@@ -11,6 +11,7 @@ sequence, so N - L + 1 snippets):
 Rotation is not scored.  The figures are the mean and the (population) std of the per-snippet
 errors, in metres.  A prediction with no motion at all (sum(pred . pred) = 0) gets s = 0.
 """
+
 from __future__ import annotations
 
 import logging
@@ -71,18 +72,19 @@ def _summary(err: np.ndarray, length: int) -> dict:
     return {"mean": float(np.mean(err)), "std": float(np.std(err)), "count": int(len(err)), "length": length}
 
 
-def snippet_ate_from_snippets(pred_snippets: Sequence[np.ndarray] | np.ndarray,
-                              gt_snippets: Sequence[np.ndarray] | np.ndarray) -> dict:
+def snippet_ate_from_snippets(
+    pred_snippets: Sequence[np.ndarray] | np.ndarray, gt_snippets: Sequence[np.ndarray] | np.ndarray
+) -> dict:
     """Snippet ATE of explicit per-snippet predictions, e.g. straight from a pose-network window.
 
     ``pred_snippets``: a list of (L, 4, 4) local poses ``T_0->k`` (or an (M, L, 4, 4) array);
     ``gt_snippets``: the matching ground truth, local or absolute.  Returns
     ``{"mean", "std", "count", "length"}`` (metres; mean/std None when there is no snippet).
     """
-    pred = np.asarray(list(pred_snippets) if not isinstance(pred_snippets, np.ndarray) else pred_snippets,
-                      dtype=np.float64)
-    gt = np.asarray(list(gt_snippets) if not isinstance(gt_snippets, np.ndarray) else gt_snippets,
-                    dtype=np.float64)
+    pred = np.asarray(
+        list(pred_snippets) if not isinstance(pred_snippets, np.ndarray) else pred_snippets, dtype=np.float64
+    )
+    gt = np.asarray(list(gt_snippets) if not isinstance(gt_snippets, np.ndarray) else gt_snippets, dtype=np.float64)
     if pred.size == 0 and gt.size == 0:
         return _summary(np.zeros(0), SNIPPET_LENGTH)
     if len(pred) != len(gt):
@@ -90,8 +92,9 @@ def snippet_ate_from_snippets(pred_snippets: Sequence[np.ndarray] | np.ndarray,
     return _summary(snippet_errors(pred, gt), pred.shape[1])
 
 
-def snippet_ate_poses(ref_poses: np.ndarray, est_poses: np.ndarray, length: int = SNIPPET_LENGTH,
-                      frames: np.ndarray | None = None) -> dict:
+def snippet_ate_poses(
+    ref_poses: np.ndarray, est_poses: np.ndarray, length: int = SNIPPET_LENGTH, frames: np.ndarray | None = None
+) -> dict:
     """Snippet ATE of two equal-length pose sequences (N, 4, 4) ``T_w_i`` (pose k matches pose k).
 
     ``frames`` (N,), the frame index of each pose (frame-indexed files with missing frames): only
@@ -103,12 +106,13 @@ def snippet_ate_poses(ref_poses: np.ndarray, est_poses: np.ndarray, length: int 
     err = snippet_errors(local_snippets(est_poses, length), local_snippets(ref_poses, length))
     if frames is not None and len(err):
         frames = np.asarray(frames)
-        err = err[frames[length - 1:] - frames[:len(err)] == length - 1]
+        err = err[frames[length - 1 :] - frames[: len(err)] == length - 1]
     return _summary(err, length)
 
 
-def snippet_ate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: float = 0.01,
-                length: int = SNIPPET_LENGTH) -> dict:
+def snippet_ate(
+    ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: float = 0.01, length: int = SNIPPET_LENGTH
+) -> dict:
     """Snippet ATE of trajectory ``est`` against ``ref`` after the same association as the ATE
     (KITTI: pose k with pose k; TUM: evo's timestamp association, snippets over matched poses).
     No global alignment: the per-snippet scale is the protocol's only alignment."""
@@ -117,6 +121,7 @@ def snippet_ate(ref: Trajectory, est: Trajectory, fmt: str = "kitti", max_diff: 
 
 
 # --- the "Mean Odom" baseline of SfMLearner's Table 3 -------------------------------------------
+
 
 def mean_motion(trajectories: Iterable[Trajectory | np.ndarray]) -> np.ndarray:
     """Mean per-frame motion T_i->i+1 (4, 4) over all adjacent pairs of the given trajectories
@@ -138,8 +143,7 @@ def constant_motion_snippets(motion: np.ndarray, count: int, length: int = SNIPP
     return np.repeat(one[None], count, axis=0)
 
 
-def mean_odometry_snippet_ate(ref: Trajectory | np.ndarray, motion: np.ndarray,
-                              length: int = SNIPPET_LENGTH) -> dict:
+def mean_odometry_snippet_ate(ref: Trajectory | np.ndarray, motion: np.ndarray, length: int = SNIPPET_LENGTH) -> dict:
     """Snippet ATE of the constant-motion baseline (``motion`` = :func:`mean_motion` of the training
     set) against every snippet of ``ref``."""
     poses = ref.poses if isinstance(ref, Trajectory) else np.asarray(ref, dtype=np.float64)

@@ -19,6 +19,7 @@ wrote (those with a trajectory file in the folder) and left empty for ``--compar
 The figures are read from ``report.json`` as the run computed them (its alignments are named in
 the table's notes); nothing is re-evaluated.
 """
+
 from __future__ import annotations
 
 import csv
@@ -120,7 +121,7 @@ def read_run_folder(path: str | Path, label: str | None = None) -> RunFolder:
 
 
 def _method(seq: str, name: str) -> str:
-    return name[len(seq) + 1:] if name.startswith(f"{seq}_") else name
+    return name[len(seq) + 1 :] if name.startswith(f"{seq}_") else name
 
 
 def _run_stat(info: dict, key: str) -> float | None:
@@ -177,16 +178,24 @@ def _cell(st: dict, digits: int = 4) -> str:
 
 def render_table_md(rows: list[TableRow], run_paths: list[Path]) -> str:
     """table.md: per sequence one markdown table, cells ``mean ± std (max)`` over the runs."""
-    lines = ["# lvo runs", "", f"{len(run_paths)} run folder(s): " + ", ".join(f"`{p}`" for p in run_paths) + ".",
-             "Cells: mean ± std (max) over the runs that have the figure; std is the population std (ddof 0). "
-             "Frames lost and frames/s are the run's, shown on the trajectories the run wrote.", ""]
+    lines = [
+        "# lvo runs",
+        "",
+        f"{len(run_paths)} run folder(s): " + ", ".join(f"`{p}`" for p in run_paths) + ".",
+        "Cells: mean ± std (max) over the runs that have the figure; std is the population std (ddof 0). "
+        "Frames lost and frames/s are the run's, shown on the trajectories the run wrote.",
+        "",
+    ]
     notes = sorted(set().union(*(r.notes for r in rows))) if rows else []
     if notes:
         lines += ["Protocols (as the runs computed them): " + "; ".join(notes) + ".", ""]
     for seq in dict.fromkeys(r.sequence for r in rows):
-        lines += [f"## Sequence {seq}", "",
-                  "| preset | method | runs | " + " | ".join(m[1] for m in METRICS) + " |",
-                  "|---|---|---:|" + "---:|" * len(METRICS)]
+        lines += [
+            f"## Sequence {seq}",
+            "",
+            "| preset | method | runs | " + " | ".join(m[1] for m in METRICS) + " |",
+            "|---|---|---:|" + "---:|" * len(METRICS),
+        ]
         for r in (r for r in rows if r.sequence == seq):
             digits = {"frames_lost_percent": 2, "fps": 2}
             cells = [_cell(r.stats(m[0]), digits.get(m[0], 4)) for m in METRICS]
@@ -199,8 +208,9 @@ def render_table_csv(rows: list[TableRow]) -> str:
     """table.csv: sequence, preset, method, runs, then <metric>_mean, _std, _max for each metric."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["sequence", "preset", "method", "runs"]
-               + [f"{m[0]}_{s}" for m in METRICS for s in ("mean", "std", "max")])
+    w.writerow(
+        ["sequence", "preset", "method", "runs"] + [f"{m[0]}_{s}" for m in METRICS for s in ("mean", "std", "max")]
+    )
     for r in rows:
         vals = []
         for m in METRICS:
@@ -210,9 +220,12 @@ def render_table_csv(rows: list[TableRow]) -> str:
     return buf.getvalue()
 
 
-def write_run_table(out_dir: str | Path, run_dirs: Sequence[str | Path | tuple[str | None, str | Path]],
-                    references: Mapping[str, Trajectory | str | Path] | None = None,
-                    align: str = "sim3") -> dict[str, Path]:
+def write_run_table(
+    out_dir: str | Path,
+    run_dirs: Sequence[str | Path | tuple[str | None, str | Path]],
+    references: Mapping[str, Trajectory | str | Path] | None = None,
+    align: str = "sim3",
+) -> dict[str, Path]:
     """Gather ``run_dirs`` (paths, or (label, path) pairs to name the preset) and write
     ``table.md``, ``table.csv`` and ``<seq>_runs_top_view.png`` into ``out_dir``.
 
@@ -237,8 +250,9 @@ def write_run_table(out_dir: str | Path, run_dirs: Sequence[str | Path | tuple[s
     for seq in dict.fromkeys(r.sequence for r in rows):
         groups = {f"{r.preset}/{r.method}": r.trajectories for r in rows if r.sequence == seq and r.trajectories}
         if groups:
-            figures[f"{seq}_runs_top_view.png"] = runs_top_view_figure(refs.get(seq), groups, align,
-                                                                       title=f"sequence {seq}: all runs")
+            figures[f"{seq}_runs_top_view.png"] = runs_top_view_figure(
+                refs.get(seq), groups, align, title=f"sequence {seq}: all runs"
+            )
     md = render_table_md(rows, [p for _, p in items])
     text_csv = render_table_csv(rows)
     out_dir = Path(out_dir)

@@ -14,6 +14,7 @@ Depth is colour-mapped on one logarithmic scale for the whole strip (near bright
 monodepth-style tools show it), between the 2nd and 98th percentile of the valid depths, so the
 frames can be compared with each other.
 """
+
 from __future__ import annotations
 
 import logging
@@ -27,8 +28,17 @@ from .plots import SAVE_DPI
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DepthView", "FeatureView", "Visuals", "pick_frames", "depth_views", "feature_views",
-           "depth_strip_figure", "features_figure", "collect_visuals"]
+__all__ = [
+    "DepthView",
+    "FeatureView",
+    "Visuals",
+    "pick_frames",
+    "depth_views",
+    "feature_views",
+    "depth_strip_figure",
+    "features_figure",
+    "collect_visuals",
+]
 
 #: the statistics key the pipeline would list its keyframe indices under
 KEYFRAMES_KEY = "keyframes_list"
@@ -96,9 +106,15 @@ def depth_views(frames: list, predictor) -> list[DepthView]:
         return []
     images = np.stack([np.asarray(f.image, np.float32) for f in frames])
     depths = np.asarray(predictor.predict_depth(images), dtype=np.float32)
-    return [DepthView(int(f.index), np.asarray(f.image), depths[i],
-                      None if getattr(f, "depth", None) is None else np.asarray(f.depth, np.float32))
-            for i, f in enumerate(frames)]
+    return [
+        DepthView(
+            int(f.index),
+            np.asarray(f.image),
+            depths[i],
+            None if getattr(f, "depth", None) is None else np.asarray(f.depth, np.float32),
+        )
+        for i, f in enumerate(frames)
+    ]
 
 
 def feature_views(pairs: list[tuple], frontend=None) -> list[FeatureView]:
@@ -114,16 +130,22 @@ def feature_views(pairs: list[tuple], frontend=None) -> list[FeatureView]:
     out = []
     for fa, fb in pairs:
         a, b = prepare_frame(fa, cfg, det), prepare_frame(fb, cfg, det)
-        m = match_descriptors(a.features.descriptors, b.features.descriptors, ratio=cfg.ratio,
-                              max_hamming=cfg.max_hamming, cross_check=cfg.cross_check)
+        m = match_descriptors(
+            a.features.descriptors,
+            b.features.descriptors,
+            ratio=cfg.ratio,
+            max_hamming=cfg.max_hamming,
+            cross_check=cfg.cross_check,
+        )
         uv_from, uv_to = a.features.uv[m[:, 0]], b.features.uv[m[:, 1]]
         _, inl = essential_ransac(uv_from, uv_to, a.intrinsics.K, threshold)
         out.append(FeatureView(int(fa.index), int(fb.index), a.gray, a.features.uv, uv_from, uv_to, inl))
     return out
 
 
-def collect_visuals(seq, stats: dict, predictor=None, frontend=None, depth_frames: int = 4,
-                    feature_frames: int = 3) -> Visuals:
+def collect_visuals(
+    seq, stats: dict, predictor=None, frontend=None, depth_frames: int = 4, feature_frames: int = 3
+) -> Visuals:
     """Read a few frames of ``seq`` again and make its :class:`Visuals`.
 
     ``stats``: the run's statistics (``frames``: how many frames the run used; ``keyframes_list``,
@@ -217,8 +239,14 @@ def depth_strip_figure(views: list[DepthView], title: str | None = None):
     for kind, m in mappables.items():
         j = kinds.index(kind)
         label = "predicted depth [network unit]" if kind == "predicted depth" else "the dataset's depth [m]"
-        fig.colorbar(m, ax=list(grid[:, j]), orientation="horizontal" if wide else "vertical",
-                     fraction=0.05, shrink=0.8, label=label)
+        fig.colorbar(
+            m,
+            ax=list(grid[:, j]),
+            orientation="horizontal" if wide else "vertical",
+            fraction=0.05,
+            shrink=0.8,
+            label=label,
+        )
     if title:
         fig.suptitle(title, fontsize=10)
     return fig
@@ -247,8 +275,11 @@ def features_figure(views: list[FeatureView], title: str | None = None):
         ax.set_ylim(h - 0.5, -0.5)
         ax.set_xticks([])
         ax.set_yticks([])
-        ax.set_title(f"frame {v.index}: {len(v.uv)} ORB features, {len(v.uv_from)} matched to frame "
-                     f"{v.next_index}, {int(v.inliers.sum())} consistent with the epipolar geometry", fontsize=9)
+        ax.set_title(
+            f"frame {v.index}: {len(v.uv)} ORB features, {len(v.uv_from)} matched to frame "
+            f"{v.next_index}, {int(v.inliers.sum())} consistent with the epipolar geometry",
+            fontsize=9,
+        )
     if title:
         fig.suptitle(title, fontsize=10)
     return fig

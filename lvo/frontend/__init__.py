@@ -2,6 +2,7 @@
 
 No torch and no gtsam here: depth enters through a plain callable (:data:`DepthFn`).
 """
+
 import logging
 
 from .depth import DepthFn, call_depth, sample_depth, sanitize_depth
@@ -30,8 +31,34 @@ from .tracker import LocalMap, NewLandmarks, Tracker, TrackerConfig, TrackResult
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DepthFn", "call_depth", "sample_depth", "sanitize_depth", "Features", "FrontendConfig", "FrontFrame",
-           "OrbDetector", "guided_match", "hamming", "match_descriptors", "prepare_frame", "essential_ransac",
-           "pnp_ransac", "pnp_refine", "project_world", "recover_pose", "refine_relative_pose", "sampson_errors",
-           "triangulate", "InitAttempt", "InitConfig", "InitResult", "Initializer",
-           "LocalMap", "NewLandmarks", "TrackResult", "Tracker", "TrackerConfig"]
+__all__ = [
+    "DepthFn",
+    "call_depth",
+    "sample_depth",
+    "sanitize_depth",
+    "Features",
+    "FrontendConfig",
+    "FrontFrame",
+    "OrbDetector",
+    "guided_match",
+    "hamming",
+    "match_descriptors",
+    "prepare_frame",
+    "essential_ransac",
+    "pnp_ransac",
+    "pnp_refine",
+    "project_world",
+    "recover_pose",
+    "refine_relative_pose",
+    "sampson_errors",
+    "triangulate",
+    "InitAttempt",
+    "InitConfig",
+    "InitResult",
+    "Initializer",
+    "LocalMap",
+    "NewLandmarks",
+    "TrackResult",
+    "Tracker",
+    "TrackerConfig",
+]

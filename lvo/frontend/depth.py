@@ -5,6 +5,7 @@
 The depth map may have any resolution; features are sampled by scaling their pixels.
 Non-finite or non-positive depth is "no depth"; a map that is not 2-D is wholly invalid.
 """
+
 from __future__ import annotations
 
 import logging
@@ -32,8 +33,9 @@ def sanitize_depth(depth) -> np.ndarray | None:
     return d
 
 
-def sample_depth(depth: np.ndarray | None, uv: np.ndarray, width: int, height: int,
-                 edge_tolerance: float | None = 0.1) -> tuple[np.ndarray, np.ndarray]:
+def sample_depth(
+    depth: np.ndarray | None, uv: np.ndarray, width: int, height: int, edge_tolerance: float | None = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth at pixels ``uv`` (N, 2) of a (height, width) image, from a map of any resolution.
 
     Nearest-neighbour sampling (no depth invented across surfaces) of the 5x5-median-filtered

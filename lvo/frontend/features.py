@@ -8,6 +8,7 @@ The front end works at its own resolution (``FrontendConfig.size``), which need 
 network's: :func:`prepare_frame` resizes the gray image and scales the intrinsics with
 :meth:`Intrinsics.resized`; feature pixels are always at the front-end resolution.
 """
+
 from __future__ import annotations
 
 import logging
@@ -45,8 +46,9 @@ class FrontendConfig:
             (the cap bounds the work of the tracker's wide first pass at 3x the radius).
     """
 
-    size: Annotated[tuple[int, int] | None,
-                    at_least(16, "(height, width) of the front end; null: each frame's own")] = None
+    size: Annotated[
+        tuple[int, int] | None, at_least(16, "(height, width) of the front end; null: each frame's own")
+    ] = None
     n_features: Annotated[int, at_least(50, "target keypoints per frame, spread over the grid")] = 1000
     grid: Annotated[tuple[int, int], at_least(1, "(rows, cols) of detection buckets")] = (4, 8)
     fast_threshold: Annotated[int, at_least(1, "FAST threshold")] = 20
@@ -61,8 +63,9 @@ class FrontendConfig:
     guided_max_hamming: Annotated[int, Check(ge=0, le=256, doc="largest Hamming distance, guided")] = 80
     guided_radius: Annotated[float, positive("guided search radius: px, or a fraction of the width if < 1")] = 0.02
     guided_max_candidates: Annotated[int, at_least(1, "nearest keypoints examined per projected landmark")] = 32
-    ransac_seed: Annotated[int, at_least(0, "0: OpenCV's fixed RANSAC sampling; k: matches shuffled with seed k "
-                                            "first (run-to-run spread)")] = 0
+    ransac_seed: Annotated[
+        int, at_least(0, "0: OpenCV's fixed RANSAC sampling; k: matches shuffled with seed k first (run-to-run spread)")
+    ] = 0
 
     def ransac_rng(self) -> np.random.Generator | None:
         """The generator of the RANSAC input order (None with ``ransac_seed`` 0)."""
@@ -153,10 +156,22 @@ class OrbDetector:
         self.config = config
         c = config
         edge = max(3, int(c.patch_size))
-        self._orb_hi = cv2.ORB.create(nfeatures=4 * c.n_features, scaleFactor=c.scale_factor, nlevels=c.n_levels,
-                                      edgeThreshold=edge, patchSize=edge, fastThreshold=c.fast_threshold)
-        self._orb_lo = cv2.ORB.create(nfeatures=4 * c.n_features, scaleFactor=c.scale_factor, nlevels=c.n_levels,
-                                      edgeThreshold=edge, patchSize=edge, fastThreshold=c.min_fast_threshold)
+        self._orb_hi = cv2.ORB.create(
+            nfeatures=4 * c.n_features,
+            scaleFactor=c.scale_factor,
+            nlevels=c.n_levels,
+            edgeThreshold=edge,
+            patchSize=edge,
+            fastThreshold=c.fast_threshold,
+        )
+        self._orb_lo = cv2.ORB.create(
+            nfeatures=4 * c.n_features,
+            scaleFactor=c.scale_factor,
+            nlevels=c.n_levels,
+            edgeThreshold=edge,
+            patchSize=edge,
+            fastThreshold=c.min_fast_threshold,
+        )
 
     def detect(self, gray: np.ndarray) -> Features:
         """Keypoints and descriptors of a uint8 gray image (h, w); an empty, flat, black or
@@ -222,8 +237,9 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.bitwise_count(np.bitwise_xor(a, b)).sum(axis=-1).astype(np.int64)
 
 
-def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8, max_hamming: int = 64,
-                      cross_check: bool = True) -> np.ndarray:
+def match_descriptors(
+    desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8, max_hamming: int = 64, cross_check: bool = True
+) -> np.ndarray:
     """Global matching (cv2.BFMatcher, Hamming): Lowe ratio test, distance cap, optional mutual check.
 
     Args:
@@ -268,9 +284,16 @@ def _unique_by_distance(pairs: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return p[first]
 
 
-def guided_match(pred_uv: np.ndarray, desc_a: np.ndarray, feats: Features, radius: float,
-                 max_hamming: int = 80, ratio: float = 0.9, valid: np.ndarray | None = None,
-                 max_candidates: int = 32) -> np.ndarray:
+def guided_match(
+    pred_uv: np.ndarray,
+    desc_a: np.ndarray,
+    feats: Features,
+    radius: float,
+    max_hamming: int = 80,
+    ratio: float = 0.9,
+    valid: np.ndarray | None = None,
+    max_candidates: int = 32,
+) -> np.ndarray:
     """Projection-guided matching: each predicted pixel takes the best keypoint within ``radius``
     (of its ``max_candidates`` nearest keypoints there).
 
@@ -298,7 +321,7 @@ def guided_match(pred_uv: np.ndarray, desc_a: np.ndarray, feats: Features, radiu
     k = min(len(feats), max_candidates)
     _, nb = cKDTree(feats.uv).query(pred_uv[idx_a], k=k, distance_upper_bound=radius)
     nb = nb.reshape(len(idx_a), k)
-    hit = nb < len(feats)          # missing neighbours come back as len(feats)
+    hit = nb < len(feats)  # missing neighbours come back as len(feats)
     if not hit.any():
         return np.zeros((0, 2), np.int64)
     qa = np.broadcast_to(idx_a[:, None], nb.shape)[hit].astype(np.int64)

@@ -5,6 +5,7 @@ OpenCV's two-view functions return ``(R, t)`` with ``x_b = R x_a + t``, i.e. T_b
 returns camera_T_world.  Everything here converts at once and hands back our convention.
 Pixels ``uv`` are (column, row); ``K`` is 3x3 at the pixels' resolution.
 """
+
 from __future__ import annotations
 
 import logging
@@ -66,8 +67,14 @@ def ransac_order(n: int, rng: np.random.Generator | None) -> np.ndarray | None:
     return None if rng is None else rng.permutation(n)
 
 
-def essential_ransac(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, threshold_px: float = 1.5, prob: float = 0.999,
-                     rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+def essential_ransac(
+    uv_a: np.ndarray,
+    uv_b: np.ndarray,
+    K: np.ndarray,
+    threshold_px: float = 1.5,
+    prob: float = 0.999,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray | None, np.ndarray]:
     """Essential matrix with RANSAC (cv2.findEssentialMat); ``rng``: see :func:`ransac_order`.
 
     Returns:
@@ -83,8 +90,14 @@ def essential_ransac(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, threshol
         out[order] = mask
         return E, out
     try:  # degenerate input (e.g. identical images: zero motion) can make OpenCV's solver assert
-        E, mask = cv2.findEssentialMat(uv_a.astype(np.float64), uv_b.astype(np.float64), K,
-                                       method=cv2.RANSAC, prob=prob, threshold=float(threshold_px))
+        E, mask = cv2.findEssentialMat(
+            uv_a.astype(np.float64),
+            uv_b.astype(np.float64),
+            K,
+            method=cv2.RANSAC,
+            prob=prob,
+            threshold=float(threshold_px),
+        )
     except cv2.error as exc:
         logger.debug("essential_ransac: OpenCV refused %d matches: %s", n, _cv_reason(exc))
         return None, np.zeros(n, bool)
@@ -97,14 +110,16 @@ def essential_ransac(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, threshol
     return E, mask.ravel().astype(bool)
 
 
-def recover_pose(E: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray,
-                 mask: np.ndarray) -> np.ndarray | None:
+def recover_pose(
+    E: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, mask: np.ndarray
+) -> np.ndarray | None:
     """Decompose E with the cheirality test (cv2.recoverPose) -> T_a->b with unit translation."""
     if mask.sum() < 5:
         return None
     try:
-        _, R, t, _ = cv2.recoverPose(E, uv_a.astype(np.float64), uv_b.astype(np.float64), K,
-                                     mask=mask.astype(np.uint8).reshape(-1, 1).copy())
+        _, R, t, _ = cv2.recoverPose(
+            E, uv_a.astype(np.float64), uv_b.astype(np.float64), K, mask=mask.astype(np.uint8).reshape(-1, 1).copy()
+        )
     except cv2.error as exc:
         logger.debug("recover_pose: OpenCV failed: %s", _cv_reason(exc))
         return None
@@ -133,8 +148,9 @@ def sampson_errors(T_a_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.
     return num / np.maximum(den, 1e-12)
 
 
-def refine_relative_pose(T_a_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray,
-                         loss_scale_px: float = 1.0) -> np.ndarray:
+def refine_relative_pose(
+    T_a_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, loss_scale_px: float = 1.0
+) -> np.ndarray:
     """Refine a unit-translation relative pose T_a->b on inlier matches: robust (Huber)
     least squares of the Sampson distances over the 5 degrees of freedom (rotation and
     translation direction; OpenCV's RANSAC does no local optimization).  Returns the input if
@@ -200,8 +216,14 @@ class Triangulation:
         views, with at least ``min_parallax_deg`` parallax; never true for non-finite points."""
         fin = np.all(np.isfinite(self.points_a), axis=1)
         with np.errstate(invalid="ignore"):
-            return (fin & (self.depth_a > 0) & (self.depth_b > 0) & (self.err_a < max_err_px)
-                    & (self.err_b < max_err_px) & (self.parallax_deg >= min_parallax_deg))
+            return (
+                fin
+                & (self.depth_a > 0)
+                & (self.depth_b > 0)
+                & (self.err_a < max_err_px)
+                & (self.err_b < max_err_px)
+                & (self.parallax_deg >= min_parallax_deg)
+            )
 
 
 def triangulate(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, T_a_b: np.ndarray) -> Triangulation:
@@ -262,9 +284,16 @@ def reprojection_errors(points_w: np.ndarray, uv: np.ndarray, T_w_c: np.ndarray,
     return np.where(np.isfinite(e), e, np.inf)
 
 
-def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px: float = 2.5,
-               iterations: int = 300, T_w_guess: np.ndarray | None = None,
-               min_inliers: int = 6, rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+def pnp_ransac(
+    points_w: np.ndarray,
+    uv: np.ndarray,
+    K: np.ndarray,
+    threshold_px: float = 2.5,
+    iterations: int = 300,
+    T_w_guess: np.ndarray | None = None,
+    min_inliers: int = 6,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray | None, np.ndarray]:
     """Camera pose from 3-D-2-D matches: cv2.solvePnPRansac with AP3P hypotheses, then
     Levenberg-Marquardt refinement on the inliers (cv2.solvePnPRefineLM) and a final inlier test.
 
@@ -286,8 +315,12 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
     if not (np.all(np.isfinite(obj)) and np.all(np.isfinite(img))):
         return none
     # AP3P hypotheses (half the time of EPnP's here); the LM refinements below polish the pose
-    kw: dict[str, Any] = dict(iterationsCount=int(iterations), reprojectionError=float(threshold_px), confidence=0.999,
-              flags=cv2.SOLVEPNP_AP3P)
+    kw: dict[str, Any] = dict(
+        iterationsCount=int(iterations),
+        reprojectionError=float(threshold_px),
+        confidence=0.999,
+        flags=cv2.SOLVEPNP_AP3P,
+    )
     order = ransac_order(n, rng)
     o_obj, o_img = (obj, img) if order is None else (obj[order], img[order])
     try:
@@ -326,9 +359,15 @@ def pnp_ransac(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px
     return T_w_c, mask
 
 
-def pnp_refine(points_w: np.ndarray, uv: np.ndarray, K: np.ndarray, T_w_guess: np.ndarray,
-               threshold_px: float = 2.5, min_inliers: int = 6,
-               schedule: tuple[float, ...] = (3.0, 2.0, 1.5, 1.0)) -> tuple[np.ndarray | None, np.ndarray]:
+def pnp_refine(
+    points_w: np.ndarray,
+    uv: np.ndarray,
+    K: np.ndarray,
+    T_w_guess: np.ndarray,
+    threshold_px: float = 2.5,
+    min_inliers: int = 6,
+    schedule: tuple[float, ...] = (3.0, 2.0, 1.5, 1.0),
+) -> tuple[np.ndarray | None, np.ndarray]:
     """Refine a nearly right pose on new matches without RANSAC: the matches within
     ``schedule[k] * threshold_px`` of their projection are the inliers of round k, on which the
     pose is Levenberg-Marquardt refined (cv2.solvePnPRefineLM); the shrinking gate lets a pose a

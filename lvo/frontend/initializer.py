@@ -35,6 +35,7 @@ consecutive frames that initialize give ``frames_used = 2``.
 Poses: ``T_ref_cur`` = T_ref->cur, frame cur expressed in frame ref (``p_ref = T_ref_cur p_cur``).
 The map's world frame is the reference camera.
 """
+
 from __future__ import annotations
 
 import logging
@@ -96,8 +97,9 @@ class InitConfig:
     parallax_rank: Annotated[int, at_least(1, "rank of the parallax test")] = 50
     min_triangulated: Annotated[int, at_least(1, "triangulated points at least (ORB-SLAM's 50)")] = 50
     min_good_fraction: Annotated[float, fraction("triangulated fraction of the matches at least")] = 0.9
-    triangulate_min_parallax_deg: Annotated[float, at_least(0, "depth-aided: triangulate instead of "
-                                                                  "depth-seeding from this parallax, deg")] = 5.0
+    triangulate_min_parallax_deg: Annotated[
+        float, at_least(0, "depth-aided: triangulate instead of depth-seeding from this parallax, deg")
+    ] = 5.0
     reset_reference: Annotated[bool, doc("replace the reference after an attempt with too few matches")] = True
     depth_edge_tolerance: Annotated[float | None, at_least(0, "depth sampling edge tolerance (null: off)")] = 0.1
     pnp_iterations: Annotated[int, at_least(1, "PnP RANSAC iterations")] = 300
@@ -189,9 +191,14 @@ class Initializer:
     over, so the same object re-initializes after tracking is lost.
     """
 
-    def __init__(self, mode: str = "depth_aided", depth_fn: DepthFn | None = None,
-                 config: InitConfig = InitConfig(), frontend: FrontendConfig = _DEFAULT_FRONTEND,
-                 detector: OrbDetector | None = None):
+    def __init__(
+        self,
+        mode: str = "depth_aided",
+        depth_fn: DepthFn | None = None,
+        config: InitConfig = InitConfig(),
+        frontend: FrontendConfig = _DEFAULT_FRONTEND,
+        detector: OrbDetector | None = None,
+    ):
         if mode not in MODES:
             raise InputError(f"initializer mode must be one of {', '.join(MODES)}, got {mode!r}")
         if mode == "depth_aided" and depth_fn is None:
@@ -233,8 +240,9 @@ class Initializer:
                 self._set_reference(cur)
                 self.last_attempt = InitAttempt(cur.index, cur.index, "reference", n_features=nfeat)
             else:
-                self.last_attempt = InitAttempt(cur.index, None, "skipped", reason="too few features for a reference",
-                                                n_features=nfeat)
+                self.last_attempt = InitAttempt(
+                    cur.index, None, "skipped", reason="too few features for a reference", n_features=nfeat
+                )
             return None
         att = InitAttempt(cur.index, self._ref.index, "attempt", n_features=nfeat)
         self.last_attempt = att
@@ -264,8 +272,9 @@ class Initializer:
         c = self.config
         fc = self.frontend
         K = cur.intrinsics.K
-        pairs = match_descriptors(ref.features.descriptors, cur.features.descriptors, fc.ratio,
-                                  fc.max_hamming, fc.cross_check)
+        pairs = match_descriptors(
+            ref.features.descriptors, cur.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check
+        )
         att.n_matches = len(pairs)
         ua = ref.features.uv[pairs[:, 0]]
         ub = cur.features.uv[pairs[:, 1]]
@@ -330,16 +339,27 @@ class Initializer:
             att.reason = f"insufficient parallax ({att.parallax_deg:.2f} deg)"
             return None
         sel = inl_pairs[landmark]
-        return self._result(ref, cur, T, "essential", "unit_baseline", tri.points_a[landmark], sel,
-                            np.full(len(sel), "triangulated", dtype="<U12"), None, att)
+        return self._result(
+            ref,
+            cur,
+            T,
+            "essential",
+            "unit_baseline",
+            tri.points_a[landmark],
+            sel,
+            np.full(len(sel), "triangulated", dtype="<U12"),
+            None,
+            att,
+        )
 
     def _reference_points(self, ref: FrontFrame):
         """Depth of the reference (cached): (depth map | None, valid feature idx, points (n,3))."""
         if self._ref_depth_cache is None or self._ref_depth_cache[0] is not ref:
             d = call_depth(self.depth_fn, ref.image)
             K = ref.intrinsics.K
-            z, valid = sample_depth(d, ref.features.uv, ref.intrinsics.width, ref.intrinsics.height,
-                                    self.config.depth_edge_tolerance)
+            z, valid = sample_depth(
+                d, ref.features.uv, ref.intrinsics.width, ref.intrinsics.height, self.config.depth_edge_tolerance
+            )
             idx = np.nonzero(valid)[0]
             pts = backproject_points(ref.features.uv[idx], z[idx], K)
             self._ref_depth_cache = (ref, d, idx, pts)
@@ -357,15 +377,21 @@ class Initializer:
         pos = np.full(len(ref.features), -1, np.int64)
         pos[vidx] = np.arange(len(vidx))
         # putative 3-D-2-D matches: the verified 2-D matches plus looser descriptor matches
-        loose = match_descriptors(ref.features.descriptors[vidx], cur.features.descriptors, fc.guided_ratio,
-                                  fc.guided_max_hamming, fc.cross_check)
+        loose = match_descriptors(
+            ref.features.descriptors[vidx],
+            cur.features.descriptors,
+            fc.guided_ratio,
+            fc.guided_max_hamming,
+            fc.cross_check,
+        )
         cands = [loose]
         if len(pairs_2d):
             p2 = pairs_2d[pos[pairs_2d[:, 0]] >= 0]
             cands.append(np.stack([pos[p2[:, 0]], p2[:, 1]], 1))
         cand = np.unique(np.concatenate(cands), axis=0)
-        T, inl = pnp_ransac(pts[cand[:, 0]], cur.features.uv[cand[:, 1]], K, c.pnp_threshold_px, c.pnp_iterations,
-                            rng=self.rng)
+        T, inl = pnp_ransac(
+            pts[cand[:, 0]], cur.features.uv[cand[:, 1]], K, c.pnp_threshold_px, c.pnp_iterations, rng=self.rng
+        )
         if T is None:
             att.reason = "PnP failed"
             return None
@@ -373,12 +399,26 @@ class Initializer:
         radius = fc.guided_radius * cur.intrinsics.width if fc.guided_radius < 1 else fc.guided_radius
         for r in (2.0 * radius, radius):  # guided search with the PnP pose, then refine
             pred, _ = project_world(pts, best_T, K)
-            g = guided_match(pred, ref.features.descriptors[vidx], cur.features, r, fc.guided_max_hamming,
-                             fc.guided_ratio, max_candidates=fc.guided_max_candidates)
+            g = guided_match(
+                pred,
+                ref.features.descriptors[vidx],
+                cur.features,
+                r,
+                fc.guided_max_hamming,
+                fc.guided_ratio,
+                max_candidates=fc.guided_max_candidates,
+            )
             if len(g) < 6:
                 break
-            T2, inl2 = pnp_ransac(pts[g[:, 0]], cur.features.uv[g[:, 1]], K, c.pnp_threshold_px,
-                                  c.pnp_iterations, T_w_guess=best_T, rng=self.rng)
+            T2, inl2 = pnp_ransac(
+                pts[g[:, 0]],
+                cur.features.uv[g[:, 1]],
+                K,
+                c.pnp_threshold_px,
+                c.pnp_iterations,
+                T_w_guess=best_T,
+                rng=self.rng,
+            )
             if T2 is None or inl2.sum() < len(best_pairs):
                 break
             best_T, best_pairs = T2, g[inl2]
@@ -402,10 +442,25 @@ class Initializer:
         ok = np.all(np.isfinite(points), axis=1)
         sel, points, source = sel[ok], points[ok], source[ok]
         return InitResult(
-            ref_index=ref.index, cur_index=cur.index, frames_used=self.frames_pushed, T_ref_cur=np.asarray(T),
-            method=method, scale=scale, points=np.asarray(points, np.float64),
-            descriptors=cur.features.descriptors[sel[:, 1]].copy(), uv_ref=ref.features.uv[sel[:, 0]].copy(),
-            uv_cur=cur.features.uv[sel[:, 1]].copy(), source=source, ref_feature_idx=sel[:, 0].copy(),
-            cur_feature_idx=sel[:, 1].copy(), intrinsics=cur.intrinsics, ref_frame=ref, cur_frame=cur,
-            ref_depth=depth, n_matches=att.n_matches, n_inliers_2d=att.n_inliers_2d, n_inliers_3d=att.n_inliers_3d,
-            parallax_deg=att.parallax_deg)
+            ref_index=ref.index,
+            cur_index=cur.index,
+            frames_used=self.frames_pushed,
+            T_ref_cur=np.asarray(T),
+            method=method,
+            scale=scale,
+            points=np.asarray(points, np.float64),
+            descriptors=cur.features.descriptors[sel[:, 1]].copy(),
+            uv_ref=ref.features.uv[sel[:, 0]].copy(),
+            uv_cur=cur.features.uv[sel[:, 1]].copy(),
+            source=source,
+            ref_feature_idx=sel[:, 0].copy(),
+            cur_feature_idx=sel[:, 1].copy(),
+            intrinsics=cur.intrinsics,
+            ref_frame=ref,
+            cur_frame=cur,
+            ref_depth=depth,
+            n_matches=att.n_matches,
+            n_inliers_2d=att.n_inliers_2d,
+            n_inliers_3d=att.n_inliers_3d,
+            parallax_deg=att.parallax_deg,
+        )

@@ -31,6 +31,7 @@ Faults (black / saturated frames, too few matches, NaN depth) give ``TrackResult
 with a reason, never an exception or a NaN; ``n_lost`` counts them, ``consecutive_failures``
 says when the pipeline should re-initialize (through the same :class:`Initializer`).
 """
+
 from __future__ import annotations
 
 import logging
@@ -68,29 +69,35 @@ class TrackerConfig:
     min_inliers: Annotated[int, at_least(6, "PnP inliers of a tracked frame at least")] = 30
     pnp_threshold_px: Annotated[float, positive("PnP inlier threshold, px")] = 2.5
     pnp_iterations: Annotated[int, at_least(1, "PnP RANSAC iterations")] = 200
-    keyframe_min_tracked_ratio: Annotated[float, fraction("keyframe when fewer of the last keyframe's "
-                                                          "landmarks are tracked")] = 0.6
+    keyframe_min_tracked_ratio: Annotated[
+        float, fraction("keyframe when fewer of the last keyframe's landmarks are tracked")
+    ] = 0.6
     keyframe_min_inliers: Annotated[int, at_least(0, "keyframe below this many tracked inliers")] = 80
-    keyframe_baseline_ratio: Annotated[float, positive("keyframe when the baseline reaches this fraction of "
-                                                       "the median landmark depth")] = 0.25
+    keyframe_baseline_ratio: Annotated[
+        float, positive("keyframe when the baseline reaches this fraction of the median landmark depth")
+    ] = 0.25
     keyframe_rotation_deg: Annotated[float, positive("keyframe after this much rotation, deg")] = 10.0
     keyframe_max_interval: Annotated[int, at_least(1, "frames between keyframes at most")] = 8
-    new_landmarks: Annotated[Literal["auto", "depth", "triangulate", "both"],
-                             doc("new landmarks: auto (both with depth, else triangulate), depth, "
-                                 "triangulate, both")] = "auto"
-    triangulate_min_parallax_deg: Annotated[float, at_least(0, "parallax a triangulated landmark needs, deg "
-                                                               "(beside depth)")] = 1.0
+    new_landmarks: Annotated[
+        Literal["auto", "depth", "triangulate", "both"],
+        doc("new landmarks: auto (both with depth, else triangulate), depth, triangulate, both"),
+    ] = "auto"
+    triangulate_min_parallax_deg: Annotated[
+        float, at_least(0, "parallax a triangulated landmark needs, deg (beside depth)")
+    ] = 1.0
     reproj_threshold_px: Annotated[float, positive("largest reprojection error of a new landmark, px")] = 2.0
     epipolar_threshold_px: Annotated[float, positive("epipolar gate of new-landmark matches, px")] = 2.0
     depth_scale_min_samples: Annotated[int, at_least(1, "samples before the map-to-depth scale is used")] = 10
-    metric_depth: Annotated[bool, doc("the depth is the map's unit (sensor depth): depth-seeded landmarks are "
-                                      "not rescaled")] = False
+    metric_depth: Annotated[
+        bool, doc("the depth is the map's unit (sensor depth): depth-seeded landmarks are not rescaled")
+    ] = False
     depth_edge_tolerance: Annotated[float | None, at_least(0, "depth sampling edge tolerance (null: off)")] = 0.1
     max_landmarks: Annotated[int, at_least(1, "landmarks kept in the tracker's map")] = 2000
     cull_after_frames: Annotated[int, at_least(1, "frames before an unproductive landmark is culled")] = 30
     cull_min_found_ratio: Annotated[float, fraction("found/visible ratio a landmark keeps at least")] = 0.25
-    refresh_descriptors: Annotated[bool, doc("a tracked landmark takes the descriptor of its latest "
-                                             "inlier match")] = True
+    refresh_descriptors: Annotated[bool, doc("a tracked landmark takes the descriptor of its latest inlier match")] = (
+        True
+    )
 
 
 @dataclass
@@ -208,8 +215,13 @@ class Tracker:
     stay unique over the whole run).
     """
 
-    def __init__(self, depth_fn: DepthFn | None = None, config: TrackerConfig = TrackerConfig(),
-                 frontend: FrontendConfig = _DEFAULT_FRONTEND, detector: OrbDetector | None = None):
+    def __init__(
+        self,
+        depth_fn: DepthFn | None = None,
+        config: TrackerConfig = TrackerConfig(),
+        frontend: FrontendConfig = _DEFAULT_FRONTEND,
+        detector: OrbDetector | None = None,
+    ):
         if config.new_landmarks not in ("auto", "depth", "triangulate", "both"):
             raise ValueError(f"new_landmarks must be auto, depth, triangulate or both, got {config.new_landmarks!r}")
         self.depth_fn = depth_fn
@@ -233,9 +245,15 @@ class Tracker:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_init(cls, init: InitResult, depth_fn: DepthFn | None = None, config: TrackerConfig = TrackerConfig(),
-                  frontend: FrontendConfig = _DEFAULT_FRONTEND, T_w_ref: np.ndarray | None = None,
-                  detector: OrbDetector | None = None) -> Tracker:
+    def from_init(
+        cls,
+        init: InitResult,
+        depth_fn: DepthFn | None = None,
+        config: TrackerConfig = TrackerConfig(),
+        frontend: FrontendConfig = _DEFAULT_FRONTEND,
+        T_w_ref: np.ndarray | None = None,
+        detector: OrbDetector | None = None,
+    ) -> Tracker:
         """A tracker whose map is ``init``'s landmarks (world = ``T_w_ref`` @ reference camera)."""
         tr = cls(depth_fn, config, frontend, detector)
         tr.reinitialize(init, T_w_ref)
@@ -265,8 +283,9 @@ class Tracker:
         self.consecutive_failures = 0
         self.n_keyframes += 1
         z_cur = (pts_w @ se3.invert(T_w_cur)[:3, :3].T + se3.invert(T_w_cur)[:3, 3])[:, 2]
-        created = NewLandmarks(ids, pts_w, init.uv_cur.copy(), z_cur, init.source.copy(), init.ref_index,
-                               init.uv_ref.copy())
+        created = NewLandmarks(
+            ids, pts_w, init.uv_cur.copy(), z_cur, init.source.copy(), init.ref_index, init.uv_ref.copy()
+        )
         mode = self._landmark_mode()
         if mode in ("depth", "both"):  # seed the first keyframe's unmatched features from depth
             inl_rows = self.map.rows(ids)
@@ -314,8 +333,21 @@ class Tracker:
     def _fail(self, ff: FrontFrame, guess: np.ndarray, reason: str, n_matches: int = 0) -> TrackResult:
         self.n_lost += 1
         self.consecutive_failures += 1
-        return TrackResult(ff.index, False, guess.copy(), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3)),
-                           n_matches, 0, False, "", NewLandmarks.empty(), ff.intrinsics, reason)
+        return TrackResult(
+            ff.index,
+            False,
+            guess.copy(),
+            np.zeros(0, np.int64),
+            np.zeros((0, 2)),
+            np.zeros((0, 3)),
+            n_matches,
+            0,
+            False,
+            "",
+            NewLandmarks.empty(),
+            ff.intrinsics,
+            reason,
+        )
 
     def track(self, frame, T_w_guess: np.ndarray | None = None) -> TrackResult:
         """Track one :class:`lvo.data.frames.Frame` against the map.
@@ -347,17 +379,29 @@ class Tracker:
                 if T_cv is not None and (T is None or inl_cv.sum() > inl.sum()):
                     pairs, T, inl = pairs_cv, T_cv, inl_cv
         if T is None or inl.sum() < c.min_inliers:  # no guess explains the matches: global descriptor matching
-            pairs = match_descriptors(self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming,
-                                      fc.cross_check)
-            T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], K, c.pnp_threshold_px,
-                                c.pnp_iterations, rng=self.rng) if len(pairs) >= 6 else (None, None)
+            pairs = match_descriptors(
+                self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check
+            )
+            T, inl = (
+                pnp_ransac(
+                    self.map.points[pairs[:, 0]],
+                    ff.features.uv[pairs[:, 1]],
+                    K,
+                    c.pnp_threshold_px,
+                    c.pnp_iterations,
+                    rng=self.rng,
+                )
+                if len(pairs) >= 6
+                else (None, None)
+            )
         if T is None:
             return self._fail(ff, guess, "PnP failed", len(pairs))
         best_T, best = T, pairs[inl]
         g, visible = self._guided(ff, best_T, radius)
         if len(g) >= c.min_inliers:
-            T2, inl2 = pnp_refine(self.map.points[g[:, 0]], ff.features.uv[g[:, 1]], K, best_T,
-                                  c.pnp_threshold_px, c.min_inliers)
+            T2, inl2 = pnp_refine(
+                self.map.points[g[:, 0]], ff.features.uv[g[:, 1]], K, best_T, c.pnp_threshold_px, c.min_inliers
+            )
             if T2 is not None and inl2.sum() >= len(best):
                 best_T, best = T2, g[inl2]
         n_matches = max(len(pairs), len(g))
@@ -372,9 +416,20 @@ class Tracker:
         self._T_prev, self._T_last = self._T_last, best_T
         self.consecutive_failures = 0
         ids = self.map.ids[best[:, 0]].copy()
-        res = TrackResult(ff.index, True, best_T.copy(), ids, ff.features.uv[best[:, 1]].copy(),
-                          self.map.points[best[:, 0]].copy(), n_matches, len(best), False, "", NewLandmarks.empty(),
-                          ff.intrinsics)
+        res = TrackResult(
+            ff.index,
+            True,
+            best_T.copy(),
+            ids,
+            ff.features.uv[best[:, 1]].copy(),
+            self.map.points[best[:, 0]].copy(),
+            n_matches,
+            len(best),
+            False,
+            "",
+            NewLandmarks.empty(),
+            ff.intrinsics,
+        )
         reason = self._keyframe_reason(best_T, len(best), best[:, 0])
         if reason:
             res.is_keyframe = True
@@ -390,8 +445,16 @@ class Tracker:
         intr = ff.intrinsics
         pred, z = project_world(self.map.points, T_w_c, intr.K)
         visible = _in_image(pred, intr.width, intr.height) & (z > 0)
-        pairs = guided_match(pred, self.map.descriptors, ff.features, radius, fc.guided_max_hamming, fc.guided_ratio,
-                             visible, fc.guided_max_candidates)
+        pairs = guided_match(
+            pred,
+            self.map.descriptors,
+            ff.features,
+            radius,
+            fc.guided_max_hamming,
+            fc.guided_ratio,
+            visible,
+            fc.guided_max_candidates,
+        )
         return pairs, visible
 
     def _localize(self, ff: FrontFrame, T_w_guess: np.ndarray, radius: float):
@@ -400,8 +463,15 @@ class Tracker:
         pairs, _ = self._guided(ff, T_w_guess, radius)
         if len(pairs) < c.min_inliers:
             return pairs, None, None
-        T, inl = pnp_ransac(self.map.points[pairs[:, 0]], ff.features.uv[pairs[:, 1]], ff.intrinsics.K,
-                            c.pnp_threshold_px, c.pnp_iterations, T_w_guess=T_w_guess, rng=self.rng)
+        T, inl = pnp_ransac(
+            self.map.points[pairs[:, 0]],
+            ff.features.uv[pairs[:, 1]],
+            ff.intrinsics.K,
+            c.pnp_threshold_px,
+            c.pnp_iterations,
+            T_w_guess=T_w_guess,
+            rng=self.rng,
+        )
         return pairs, T, inl
 
     def _keyframe_reason(self, T_w_c: np.ndarray, n_inl: int, rows: np.ndarray) -> str:
@@ -488,11 +558,19 @@ class Tracker:
         ids = self._new_ids(len(ib))
         self.map.add(ids, pts_w, ff.features.descriptors[ib], np.full(len(ib), "triangulated"), self.n_frames)
         assoc[ib] = ids
-        return NewLandmarks(ids, pts_w, ff.features.uv[ib].copy(), tri.depth_b[good].copy(),
-                            np.full(len(ib), "triangulated", dtype="<U12"), kf.index, kf.features.uv[ia].copy())
+        return NewLandmarks(
+            ids,
+            pts_w,
+            ff.features.uv[ib].copy(),
+            tri.depth_b[good].copy(),
+            np.full(len(ib), "triangulated", dtype="<U12"),
+            kf.index,
+            kf.features.uv[ia].copy(),
+        )
 
-    def _seed_from_depth(self, ff: FrontFrame, T_w_c: np.ndarray, inl_feat: np.ndarray, inl_rows: np.ndarray,
-                         assoc: np.ndarray) -> NewLandmarks:
+    def _seed_from_depth(
+        self, ff: FrontFrame, T_w_c: np.ndarray, inl_feat: np.ndarray, inl_rows: np.ndarray, assoc: np.ndarray
+    ) -> NewLandmarks:
         c = self.config
         depth = call_depth(self.depth_fn, ff.image)
         if depth is None:
@@ -533,7 +611,7 @@ class Tracker:
         keep &= ~((m.n_visible >= 5) & (m.n_found < c.cull_min_found_ratio * m.n_visible))
         if keep.sum() > c.max_landmarks:
             order = np.argsort(-m.last_seen[keep], kind="stable")
-            idx = np.nonzero(keep)[0][order[:c.max_landmarks]]
+            idx = np.nonzero(keep)[0][order[: c.max_landmarks]]
             keep = np.zeros(len(m), bool)
             keep[idx] = True
         if not keep.all():
@@ -552,10 +630,15 @@ def _in_image(uv: np.ndarray, w: int, h: int) -> np.ndarray:
 def _concat_new(a: NewLandmarks, b: NewLandmarks) -> NewLandmarks:
     prev_uv_b = b.prev_uv if len(b.prev_uv) == len(b) else b.uv
     prev_uv_a = a.prev_uv if len(a.prev_uv) == len(a) else a.uv
-    return NewLandmarks(np.concatenate([a.ids, b.ids]), np.concatenate([a.points_w, b.points_w]),
-                        np.concatenate([a.uv, b.uv]), np.concatenate([a.depth, b.depth]),
-                        np.concatenate([a.source, b.source]), a.prev_frame if len(a) else b.prev_frame,
-                        np.concatenate([prev_uv_a, prev_uv_b]))
+    return NewLandmarks(
+        np.concatenate([a.ids, b.ids]),
+        np.concatenate([a.points_w, b.points_w]),
+        np.concatenate([a.uv, b.uv]),
+        np.concatenate([a.depth, b.depth]),
+        np.concatenate([a.source, b.source]),
+        a.prev_frame if len(a) else b.prev_frame,
+        np.concatenate([prev_uv_a, prev_uv_b]),
+    )
 
 
 def _best_with_ratio(qa: np.ndarray, qb: np.ndarray, d: np.ndarray, ratio: float, max_hamming: int) -> np.ndarray:

@@ -5,6 +5,7 @@ the convention of KITTI's calibration and of OpenCV.  Scaling an image by (sx, s
 fx, cx by sx and fy, cy by sy (the convention of SfMLearner and Monodepth2; pyramid level s
 scales all four by 2^-s).
 """
+
 from __future__ import annotations
 
 import logging
@@ -40,8 +41,14 @@ class Intrinsics:
     def scaled(self, sx: float, sy: float | None = None) -> Intrinsics:
         """Intrinsics after resizing the image by factors (sx, sy)."""
         sy = sx if sy is None else sy
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy,
-                          int(round(self.width * sx)), int(round(self.height * sy)))
+        return Intrinsics(
+            self.fx * sx,
+            self.fy * sy,
+            self.cx * sx,
+            self.cy * sy,
+            int(round(self.width * sx)),
+            int(round(self.height * sy)),
+        )
 
     def resized(self, width: int, height: int) -> Intrinsics:
         """Intrinsics for the image resized to ``width`` x ``height``."""
@@ -51,8 +58,14 @@ class Intrinsics:
     def pyramid(self, level: int) -> Intrinsics:
         """Intrinsics at pyramid level ``level`` (resolution divided by 2^level)."""
         f = 2.0 ** (-level)
-        return Intrinsics(self.fx * f, self.fy * f, self.cx * f, self.cy * f,
-                          max(1, self.width >> level), max(1, self.height >> level))
+        return Intrinsics(
+            self.fx * f,
+            self.fy * f,
+            self.cx * f,
+            self.cy * f,
+            max(1, self.width >> level),
+            max(1, self.height >> level),
+        )
 
     def cropped(self, x0: float, y0: float, width: int, height: int) -> Intrinsics:
         """Intrinsics of the crop whose top-left pixel is (x0, y0) of this image."""
@@ -116,8 +129,7 @@ def check_focal(fx, fy, cx, cy, where, key: str | None = None, line: int | None 
         if not finite:
             raise InputError(f"calibration{tag}: {name} = {value} is not a finite number", where, line)
     if not fx > 0 or not fy > 0:
-        raise InputError(f"calibration{tag}: focal lengths must be positive, got fx = {fx:g}, fy = {fy:g}",
-                         where, line)
+        raise InputError(f"calibration{tag}: focal lengths must be positive, got fx = {fx:g}, fy = {fy:g}", where, line)
 
 
 def check_intrinsics(intr: Intrinsics, where, key: str | None = None, line: int | None = None) -> Intrinsics:
@@ -132,13 +144,17 @@ def check_intrinsics(intr: Intrinsics, where, key: str | None = None, line: int 
 
     check_focal(intr.fx, intr.fy, intr.cx, intr.cy, where, key, line)
     tag = f" ({key})" if key else ""
-    if not (int(intr.width) == intr.width and int(intr.height) == intr.height and intr.width > 0
-            and intr.height > 0):
-        raise InputError(f"calibration{tag}: image size must be positive integers, got "
-                         f"{intr.width}x{intr.height}", where, line)
+    if not (int(intr.width) == intr.width and int(intr.height) == intr.height and intr.width > 0 and intr.height > 0):
+        raise InputError(
+            f"calibration{tag}: image size must be positive integers, got {intr.width}x{intr.height}", where, line
+        )
     if not (-0.5 <= intr.cx <= intr.width - 0.5 and -0.5 <= intr.cy <= intr.height - 0.5):
-        raise InputError(f"calibration{tag}: principal point ({intr.cx:g}, {intr.cy:g}) lies outside the "
-                         f"{intr.width}x{intr.height} image", where, line)
+        raise InputError(
+            f"calibration{tag}: principal point ({intr.cx:g}, {intr.cy:g}) lies outside the "
+            f"{intr.width}x{intr.height} image",
+            where,
+            line,
+        )
     return intr
 
 
@@ -201,5 +217,6 @@ class Undistorter:
             return depth
         import cv2
 
-        return cv2.remap(depth, self.map_x, self.map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=0)
+        return cv2.remap(
+            depth, self.map_x, self.map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )

@@ -34,9 +34,19 @@ class GroundPlane:
     inliers: float
 
 
-def camera_height(depth: np.ndarray, K: np.ndarray, *, lower: float = 0.55, step: int = 4,
-                  max_depth_ratio: float = 6.0, rel_tol: float = 0.02, max_tilt_deg: float = 25.0,
-                  min_inliers: float = 0.3, iterations: int = 200, seed: int = 0) -> GroundPlane | None:
+def camera_height(
+    depth: np.ndarray,
+    K: np.ndarray,
+    *,
+    lower: float = 0.55,
+    step: int = 4,
+    max_depth_ratio: float = 6.0,
+    rel_tol: float = 0.02,
+    max_tilt_deg: float = 25.0,
+    min_inliers: float = 0.3,
+    iterations: int = 200,
+    seed: int = 0,
+) -> GroundPlane | None:
     """The ground plane in the lower ``1 - lower`` of a depth map (H, W) with intrinsics ``K``, or None.
 
     ``step``: pixel subsampling; ``max_depth_ratio``: points farther than this many times the median
@@ -47,7 +57,7 @@ def camera_height(depth: np.ndarray, K: np.ndarray, *, lower: float = 0.55, step
     if d.ndim != 2 or d.shape[0] < 8 or d.shape[1] < 8:
         return None
     H = d.shape[0]
-    pts = backproject(d, K)[int(H * lower)::step, ::step].reshape(-1, 3)
+    pts = backproject(d, K)[int(H * lower) :: step, ::step].reshape(-1, 3)
     z = pts[:, 2]
     ok = np.isfinite(pts).all(1) & (z > 0)
     if ok.sum() < 50:
@@ -73,7 +83,7 @@ def camera_height(depth: np.ndarray, K: np.ndarray, *, lower: float = 0.55, step
             nrm = -nrm
         if nrm @ down < cos_tilt:
             continue
-        off = float(a[k] @ nrm)                 # the plane: {p : p . nrm = off}
+        off = float(a[k] @ nrm)  # the plane: {p : p . nrm = off}
         count = int((np.abs(pts @ nrm - off) < tol).sum())
         if count > best_count:
             best, best_off, best_count = nrm, off, count

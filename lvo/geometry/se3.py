@@ -17,6 +17,7 @@ The Lie-group maps come from the libraries; only plain matrix algebra is written
 ``make``, ``invert``, ``compose``, ``relative``, ``transform_points``, ``chain`` and ``skew`` are
 numpy matrix algebra.
 """
+
 from __future__ import annotations
 
 import logging
@@ -29,7 +30,7 @@ logger = logging.getLogger(__name__)
 
 
 def _check_trailing(a: np.ndarray, shape: tuple[int, ...], name: str) -> None:
-    if a.shape[-len(shape):] != shape:
+    if a.shape[-len(shape) :] != shape:
         raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}), got {a.shape}")
 
 

@@ -2,6 +2,7 @@
 
 Shapes: poses ``(..., 4, 4)``, pose vectors ``(..., 6)`` = ``[tx ty tz rx ry rz]``.
 """
+
 from __future__ import annotations
 
 import logging

@@ -8,6 +8,7 @@ projects to ``K p_s``.  The source is sampled there bilinearly
 :mod:`lvo.geometry.camera`).  The validity mask is false where the point falls behind the
 source camera or outside the source image.
 """
+
 from __future__ import annotations
 
 import logging
@@ -24,8 +25,9 @@ _MIN_DEPTH = 1e-3
 
 def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> torch.Tensor:
     """(3, H*W) homogeneous pixel coordinates (u, v, 1), row-major."""
-    v, u = torch.meshgrid(torch.arange(height, dtype=dtype, device=device),
-                          torch.arange(width, dtype=dtype, device=device), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=dtype, device=device), torch.arange(width, dtype=dtype, device=device), indexing="ij"
+    )
     return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)], 0)
 
 
@@ -45,8 +47,13 @@ def project_points(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor,
     return pix, z
 
 
-def inverse_warp(source: torch.Tensor, target_depth: torch.Tensor, T_target_source: torch.Tensor,
-                 K: torch.Tensor, padding_mode: str = "zeros") -> tuple[torch.Tensor, torch.Tensor]:
+def inverse_warp(
+    source: torch.Tensor,
+    target_depth: torch.Tensor,
+    T_target_source: torch.Tensor,
+    K: torch.Tensor,
+    padding_mode: str = "zeros",
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp ``source`` (B, C, H, W) into the target view.
 
     Args:

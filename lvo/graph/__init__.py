@@ -16,6 +16,7 @@ This room knows poses and factors (numpy, gtsam), never torch.
 Conventions: ``T_w_i`` camera -> world; ``T_i->j = T_w_i^-1 T_w_j`` (the measurement of
 ``BetweenFactorPose3(X(i), X(j))``); sigma 6-vectors are gtsam's ``[rot]*3 + [trans]*3``.
 """
+
 import logging
 
 from lvo.graph.factors import depth_prior_error, depth_prior_factor, depth_sigma
@@ -34,9 +35,23 @@ from lvo.graph.window import (
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "GraphConfig", "KeyframeGraph", "SegmentedGraph", "clean_pose", "to_calibration",
-    "compose_window_gtsam", "window_pairs", "window_graph", "optimize_window_graph", "window_consistency",
-    "between_sigmas", "make_robust", "ROBUST_KERNELS",
-    "depth_prior_factor", "depth_prior_error", "depth_sigma",
-    "scale_ratio", "scale_translation", "ScaleTracker",
+    "GraphConfig",
+    "KeyframeGraph",
+    "SegmentedGraph",
+    "clean_pose",
+    "to_calibration",
+    "compose_window_gtsam",
+    "window_pairs",
+    "window_graph",
+    "optimize_window_graph",
+    "window_consistency",
+    "between_sigmas",
+    "make_robust",
+    "ROBUST_KERNELS",
+    "depth_prior_factor",
+    "depth_prior_error",
+    "depth_sigma",
+    "scale_ratio",
+    "scale_translation",
+    "ScaleTracker",
 ]

@@ -14,6 +14,7 @@ The noise is a 1-D Gaussian with
 depth error), optionally wrapped in a robust kernel.  The Jacobians are always filled when gtsam
 asks for them: an unfilled Jacobian in a Python ``CustomFactor`` crashes the optimizer.
 """
+
 from __future__ import annotations
 
 import logging
@@ -52,9 +53,17 @@ def depth_prior_error(depth: float, this: gtsam.CustomFactor, values: gtsam.Valu
     return np.array([p_cam[2] - depth], dtype=np.float64)
 
 
-def depth_prior_factor(pose_key: int, point_key: int, depth: float, sigma: float | None = None, *,
-                       a: float = 0.05, b: float = 0.01, kernel: str | None = None,
-                       kernel_param: float | None = None) -> gtsam.CustomFactor:
+def depth_prior_factor(
+    pose_key: int,
+    point_key: int,
+    depth: float,
+    sigma: float | None = None,
+    *,
+    a: float = 0.05,
+    b: float = 0.01,
+    kernel: str | None = None,
+    kernel_param: float | None = None,
+) -> gtsam.CustomFactor:
     """A depth-prior ``CustomFactor`` on ``(pose_key, point_key)``.
 
     ``depth``: the network's depth (> 0, finite) at the pixel where the pose's camera sees the

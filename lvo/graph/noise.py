@@ -5,6 +5,7 @@ All 6-vectors of sigmas are in gtsam's tangent order ``[rot_x, rot_y, rot_z, t_x
 depends on the norm of the whole whitened residual, so the kernel parameter ``k`` is in
 units of "sigmas of the whole vector" (a 6-D inlier has a whitened norm around sqrt(6) = 2.4).
 """
+
 from __future__ import annotations
 
 import logging
@@ -69,6 +70,9 @@ def make_robust(base: gtsam.noiseModel.Base, kernel: str | None = "cauchy", k: f
         raise ValueError(f"robust kernel parameter must be finite and > 0, got {k}")
     est = gtsam.noiseModel.mEstimator
     create: dict[str, Callable[[float], gtsam.noiseModel.mEstimator.Base]] = {
-        "cauchy": est.Cauchy.Create, "huber": est.Huber.Create, "tukey": est.Tukey.Create,
-        "gemanmcclure": est.GemanMcClure.Create}
+        "cauchy": est.Cauchy.Create,
+        "huber": est.Huber.Create,
+        "tukey": est.Tukey.Create,
+        "gemanmcclure": est.GemanMcClure.Create,
+    }
     return gtsam.noiseModel.Robust.Create(create[name](k), base)

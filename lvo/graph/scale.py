@@ -16,6 +16,7 @@ Rotations are scale-free and are never touched.
 Pairs whose motion is tiny (below ``min_norm`` in either estimate) carry no scale information
 and are skipped; outliers are removed with a median-absolute-deviation test.
 """
+
 from __future__ import annotations
 
 import logging

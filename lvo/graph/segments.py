@@ -26,8 +26,8 @@ class SegmentedGraph:
         self.config = config
         self.overlap = max(int(overlap), 2)
         self.current = KeyframeGraph(config)
-        self.start = 0                                # first frame of the live segment
-        self.closed: dict[int, np.ndarray] = {}       # frame -> pose from segments already closed
+        self.start = 0  # first frame of the live segment
+        self.closed: dict[int, np.ndarray] = {}  # frame -> pose from segments already closed
         self._closed_stats: list[dict] = []
 
     def pose_of(self, node_id: int) -> np.ndarray | None:

@@ -73,8 +73,9 @@ class GraphConfig:
 
     rot_sigma: Annotated[float, positive("rad, one adjacent network prediction (x sqrt(k) over k steps)")] = 0.01
     trans_sigma: Annotated[float, positive("m, one adjacent network prediction")] = 0.05
-    sigma_growth: Annotated[Literal["sqrt", "linear", "none"],
-                            doc("sigma of a pose composed over k steps: x sqrt(k), x k, or constant")] = "sqrt"
+    sigma_growth: Annotated[
+        Literal["sqrt", "linear", "none"], doc("sigma of a pose composed over k steps: x sqrt(k), x k, or constant")
+    ] = "sqrt"
     kernel: Annotated[Kernel, doc("robust kernel of the network between factors")] = "cauchy"
     kernel_param: Annotated[float | None, positive("its parameter (null: lvo.graph.noise's default)")] = None
     prior_rot_sigma: Annotated[float, positive("rad, prior on the first node")] = 1e-4
@@ -88,16 +89,18 @@ class GraphConfig:
     depth_kernel_param: Annotated[float | None, positive("its parameter (null: default)")] = None
     relinearize_threshold: Annotated[float, positive("iSAM2 relinearization threshold")] = 0.1
     relinearize_skip: Annotated[int, at_least(1, "iSAM2 relinearizes every N updates")] = 10
-    factorization: Annotated[Literal["QR", "CHOLESKY"], doc("iSAM2 factorization (Cholesky fails on long "
-                                                             "chains)")] = "QR"
+    factorization: Annotated[Literal["QR", "CHOLESKY"], doc("iSAM2 factorization (Cholesky fails on long chains)")] = (
+        "QR"
+    )
     batch_max_iterations: Annotated[int, at_least(1, "Levenberg-Marquardt iterations of --batch-lm")] = 100
     batch_ordering: Annotated[Literal["COLAMD", "METIS"], doc("Levenberg-Marquardt ordering")] = "COLAMD"
     orthonormal_tol: Annotated[float, positive("|R^T R - I| above this: re-orthonormalized")] = 1e-6
     orthonormal_reject: Annotated[float, positive("|R^T R - I| above this: rejected")] = 1e-2
     min_pose_projections: Annotated[int, at_least(1, "projections to known landmarks that determine a pose")] = 3
     min_landmark_projections: Annotated[int, at_least(1, "projections that determine a landmark")] = 2
-    segment_frames: Annotated[int, Check(ge=0, doc="close the graph every N frames and continue from its last "
-                                                   "poses (0: one graph)")] = 100
+    segment_frames: Annotated[
+        int, Check(ge=0, doc="close the graph every N frames and continue from its last poses (0: one graph)")
+    ] = 100
 
 
 def clean_pose(T, tol: float = 1e-6, reject: float = 1e-2):
@@ -123,8 +126,11 @@ def clean_pose(T, tol: float = 1e-6, reject: float = 1e-2):
     D[1, 1] -= 1.0
     D[2, 2] -= 1.0
     err = math.sqrt(float((D * D).sum()))
-    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
-           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
+    det = (
+        R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1])
+        - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+        + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0])
+    )
     if err > reject or det <= 0:
         return None, "not_rotation"
     if err > tol:
@@ -192,8 +198,9 @@ class BetweenRecord(_Record):
     kind = "between"
 
     def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
-        noise = make_robust(gtsam.noiseModel.Diagonal.Sigmas(self.sigmas * self.sigma_scale), self.kernel,
-                            self.kernel_param)
+        noise = make_robust(
+            gtsam.noiseModel.Diagonal.Sigmas(self.sigmas * self.sigma_scale), self.kernel, self.kernel_param
+        )
         return gtsam.BetweenFactorPose3(self.keys[0], self.keys[1], Pose3(self.T), noise)
 
 
@@ -219,8 +226,14 @@ class DepthRecord(_Record):
 
     def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
         cfg = graph.config
-        return depth_prior_factor(self.keys[0], self.keys[1], self.depth, self.sigma, kernel=cfg.depth_kernel,
-                                  kernel_param=cfg.depth_kernel_param)
+        return depth_prior_factor(
+            self.keys[0],
+            self.keys[1],
+            self.depth,
+            self.sigma,
+            kernel=cfg.depth_kernel,
+            kernel_param=cfg.depth_kernel_param,
+        )
 
 
 @dataclass(eq=False, kw_only=True)
@@ -255,11 +268,11 @@ class KeyframeGraph:
         self.calibration = None if calibration is None else to_calibration(calibration)
         self._isam = self._new_isam()
         self._initial: dict[int, Pose3 | np.ndarray] = {}  # gtsam key -> Pose3 / (3,) point
-        self._committed: set[int] = set()            # keys inside iSAM2
-        self._nodes: dict[int, int] = {}             # node id -> key (insertion order)
-        self._landmarks: dict[int, int] = {}         # landmark id -> key
-        self._factors: dict[int, _Record] = {}       # handle -> record (live factors)
-        self._pending: dict[int, _Record] = {}       # handle -> record waiting for iSAM2
+        self._committed: set[int] = set()  # keys inside iSAM2
+        self._nodes: dict[int, int] = {}  # node id -> key (insertion order)
+        self._landmarks: dict[int, int] = {}  # landmark id -> key
+        self._factors: dict[int, _Record] = {}  # handle -> record (live factors)
+        self._pending: dict[int, _Record] = {}  # handle -> record waiting for iSAM2
         self._var_factors: dict[int, set[int]] = {}  # key -> handles touching it
         self._next_handle = 0
         self._newest_pose: np.ndarray | None = None
@@ -374,9 +387,20 @@ class KeyframeGraph:
             return None
         return self._add(PriorRecord, (key,), T=Tc, sigmas=s)
 
-    def add_between(self, i: int, j: int, T_i_j, sigmas=None, *, steps: int = 1, sigma_scale: float = 1.0,
-                    kernel: str | None = None, kernel_param: float | None = None,
-                    source: str = "network", _clean: bool = False) -> int | None:
+    def add_between(
+        self,
+        i: int,
+        j: int,
+        T_i_j,
+        sigmas=None,
+        *,
+        steps: int = 1,
+        sigma_scale: float = 1.0,
+        kernel: str | None = None,
+        kernel_param: float | None = None,
+        source: str = "network",
+        _clean: bool = False,
+    ) -> int | None:
         """A ``BetweenFactorPose3(X(i), X(j), T_i->j)``; returns its handle, or None if rejected.
 
         ``T_i_j``: 4x4, frame j expressed in frame i.  ``sigmas``: (6,) ``[rot]*3 + [trans]*3``;
@@ -406,11 +430,29 @@ class KeyframeGraph:
         except (ValueError, TypeError):
             self._reject("bad_kernel")
             return None
-        return self._add(BetweenRecord, (ki, kj), T=Tc, sigmas=s, sigma_scale=float(sigma_scale), kernel=kern,
-                         kernel_param=param, source=source)
+        return self._add(
+            BetweenRecord,
+            (ki, kj),
+            T=Tc,
+            sigmas=s,
+            sigma_scale=float(sigma_scale),
+            kernel=kern,
+            kernel_param=param,
+            source=source,
+        )
 
-    def add_window(self, ids, adjacent, sigmas=None, *, sigma_scale: float = 1.0, translation_scale: float = 1.0,
-                   pairs: str = "all", kernel: str | None = None, source: str = "network") -> list[int | None]:
+    def add_window(
+        self,
+        ids,
+        adjacent,
+        sigmas=None,
+        *,
+        sigma_scale: float = 1.0,
+        translation_scale: float = 1.0,
+        pairs: str = "all",
+        kernel: str | None = None,
+        source: str = "network",
+    ) -> list[int | None]:
         """One pose-network window over nodes ``ids`` (n ids, in window order).
 
         ``adjacent``: ``(n-1, 4, 4)`` predictions ``T_ids[k]->ids[k+1]``.  Adds a between factor
@@ -456,12 +498,24 @@ class KeyframeGraph:
                 T[:3, 3] *= translation_scale
             s = None if base is None else base * between_sigmas(b - a, 1.0, 1.0, self.config.sigma_growth)
             # composed from validated rotations: re-checking each product is not needed
-            out.append(self.add_between(ids[a], ids[b], T, s, steps=b - a, sigma_scale=sigma_scale,
-                                        kernel=kernel, source=source, _clean=True))
+            out.append(
+                self.add_between(
+                    ids[a],
+                    ids[b],
+                    T,
+                    s,
+                    steps=b - a,
+                    sigma_scale=sigma_scale,
+                    kernel=kernel,
+                    source=source,
+                    _clean=True,
+                )
+            )
         return out
 
-    def add_projection(self, node_id: int, landmark_id: int, uv, pixel_sigma: float | None = None, *,
-                       kernel: str | None = None) -> int | None:
+    def add_projection(
+        self, node_id: int, landmark_id: int, uv, pixel_sigma: float | None = None, *, kernel: str | None = None
+    ) -> int | None:
         """A ``GenericProjectionFactorCal3_S2`` of landmark ``landmark_id`` seen at pixel ``uv`` (u, v)
         by node ``node_id``; pixel sigma and kernel default to the config."""
         if self.calibration is None:
@@ -480,8 +534,10 @@ class KeyframeGraph:
             return None
         # cheirality: rejected only when the point is behind the camera both for the caller's initial
         # guesses and for the current estimates (either may be stale or unconverged)
-        if (self._initial_pose(kx).transformTo(self._initial_point(kl))[2] <= 1e-6
-                and self._current_pose(kx).transformTo(self._current_point(kl))[2] <= 1e-6):
+        if (
+            self._initial_pose(kx).transformTo(self._initial_point(kl))[2] <= 1e-6
+            and self._current_pose(kx).transformTo(self._current_point(kl))[2] <= 1e-6
+        ):
             self._reject("behind_camera")
             return None
         kern = self.config.projection_kernel if kernel is None else kernel
@@ -634,8 +690,11 @@ class KeyframeGraph:
         """Rebuild iSAM2 from the previously committed factors; drop the failed batch."""
         self._counts.failed_updates += 1
         self.errors.append(f"{type(exc).__name__}: {exc}")
-        logger.warning("graph: iSAM2 update failed, %d new factors dropped and the graph rebuilt: %s",
-                       len(ready), str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+        logger.warning(
+            "graph: iSAM2 update failed, %d new factors dropped and the graph rebuilt: %s",
+            len(ready),
+            str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__,
+        )
         try:  # the linearization point: the last accepted state (the failed step's delta is not trusted)
             est = self._isam.getLinearizationPoint()
         except Exception:
@@ -672,8 +731,11 @@ class KeyframeGraph:
                 key = _named_key(str(again))
                 if key is None or key not in committed:
                     key = None
-                culprits = [r for r in keep if key is not None and key in r.keys and
-                            (r.kind in ("projection", "depth") or not _is_pose(key))]
+                culprits = [
+                    r
+                    for r in keep
+                    if key is not None and key in r.keys and (r.kind in ("projection", "depth") or not _is_pose(key))
+                ]
                 if not culprits:  # nothing identifiable: fall back to the pose chain alone
                     culprits = [r for r in keep if r.kind in ("projection", "depth")]
                     if not culprits:
@@ -814,11 +876,16 @@ class KeyframeGraph:
 
     def landmarks(self, source: str = "isam") -> tuple[np.ndarray, np.ndarray]:
         """``(ids (M,), points (M, 3))`` of all landmarks from iSAM2 (or ``source="batch"``)."""
-        vals = self._batch if source == "batch" and self._batch is not None else (
-            self._safe_estimate() if self._committed else gtsam.Values())
+        vals = (
+            self._batch
+            if source == "batch" and self._batch is not None
+            else (self._safe_estimate() if self._committed else gtsam.Values())
+        )
         ids = np.array(self.landmark_ids(), dtype=np.int64)
-        pts = [vals.atPoint3(self._landmarks[i]) if vals.exists(self._landmarks[i])
-               else self._initial[self._landmarks[i]] for i in ids]
+        pts = [
+            vals.atPoint3(self._landmarks[i]) if vals.exists(self._landmarks[i]) else self._initial[self._landmarks[i]]
+            for i in ids
+        ]
         return ids, np.array(pts, dtype=np.float64).reshape(-1, 3)
 
     @property

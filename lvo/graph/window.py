@@ -15,6 +15,7 @@ well direct non-adjacent estimates agree with composed ones.
 Shapes: ``adjacent`` is ``(n-1, 4, 4)`` (a list of 4x4 arrays works too) or, for the batched
 functions, ``(B, n-1, 4, 4)``.  Poses are float64 numpy arrays; nothing here imports torch.
 """
+
 from __future__ import annotations
 
 import logging
@@ -91,8 +92,9 @@ def window_pairs(adjacent) -> dict[tuple[int, int], np.ndarray]:
     return out
 
 
-def window_graph(adjacent, rot_sigma: float = 0.01, trans_sigma: float = 0.05,
-                 prior_sigma: float = 1e-6) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+def window_graph(
+    adjacent, rot_sigma: float = 0.01, trans_sigma: float = 0.05, prior_sigma: float = 1e-6
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The window's pose graph over window-local frames X(0..n-1).
 
     A ``PriorFactorPose3`` fixes X(0) at the identity (the window's own frame), and each

@@ -20,21 +20,42 @@ from ..graph.smoother import GraphConfig
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["TrackingConfig", "FusionConfig", "LandmarkConfig", "WeightingConfig", "DomainConfig", "RunConfig",
-           "load_run_config", "config_yaml", "default_yaml"]
+__all__ = [
+    "TrackingConfig",
+    "FusionConfig",
+    "LandmarkConfig",
+    "WeightingConfig",
+    "DomainConfig",
+    "RunConfig",
+    "load_run_config",
+    "config_yaml",
+    "default_yaml",
+]
 
 
 @dataclass(frozen=True)
 class TrackingConfig:
     """How the pipeline drives the front end (:mod:`lvo.pipeline.frontend`)."""
 
-    reinit_after_failures: Annotated[int, at_least(1, "tracking failures in a row before Algorithm 1 "
-                                                      "re-initializes")] = 3
-    nominal_depth: Annotated[float, positive("m: median landmark depth of a street scene; translation sigmas "
-                                             "are scaled by median initial depth / this (the map unit)")] = 15.0
-    parallax_without_depth_deg: Annotated[float, at_least(0, "triangulation parallax without depth seeding "
-                                                             "(geometry first/only), replacing "
-                                                             "tracker.triangulate_min_parallax_deg")] = 0.3
+    reinit_after_failures: Annotated[
+        int, at_least(1, "tracking failures in a row before Algorithm 1 re-initializes")
+    ] = 3
+    nominal_depth: Annotated[
+        float,
+        positive(
+            "m: median landmark depth of a street scene; translation sigmas "
+            "are scaled by median initial depth / this (the map unit)"
+        ),
+    ] = 15.0
+    parallax_without_depth_deg: Annotated[
+        float,
+        at_least(
+            0,
+            "triangulation parallax without depth seeding "
+            "(geometry first/only), replacing "
+            "tracker.triangulate_min_parallax_deg",
+        ),
+    ] = 0.3
 
 
 @dataclass(frozen=True)
@@ -43,18 +64,23 @@ class FusionConfig:
 
     use_network_poses: Annotated[bool, doc("pose-network windows as between factors")] = True
     use_depth_priors: Annotated[bool, doc("learned depth priors on landmarks")] = True
-    network_scale_frames: Annotated[int, at_least(0, ">0: rescale network translations by |t_PnP|/|t_net| "
-                                                     "measured over N frames (0: trust the joint training)")] = 0
+    network_scale_frames: Annotated[
+        int,
+        at_least(
+            0,
+            ">0: rescale network translations by |t_PnP|/|t_net| measured over N frames (0: trust the joint training)",
+        ),
+    ] = 0
     feedback_landmarks: Annotated[bool, doc("optimized landmarks go back into the tracker's map")] = True
-    keyframe_pose_from_graph: Annotated[bool, doc("the next PnP relative pose starts from the optimized "
-                                                  "keyframe")] = False
-    geometry_rot_sigma: Annotated[float, positive("rad: PnP relative pose between consecutive tracked "
-                                                  "frames")] = 0.01
+    keyframe_pose_from_graph: Annotated[bool, doc("the next PnP relative pose starts from the optimized keyframe")] = (
+        False
+    )
+    geometry_rot_sigma: Annotated[float, positive("rad: PnP relative pose between consecutive tracked frames")] = 0.01
     geometry_trans_sigma: Annotated[float, positive("m (map units): the same, geometry alone")] = 0.05
-    geometry_trans_sigma_fused: Annotated[float, positive("m: the same beside the networks (the PnP translation "
-                                                          "carries the map's drifting scale)")] = 1.0
-    bridge_rot_sigma: Annotated[float, positive("rad: constant-velocity bridge over lost frames (no "
-                                                "network)")] = 0.2
+    geometry_trans_sigma_fused: Annotated[
+        float, positive("m: the same beside the networks (the PnP translation carries the map's drifting scale)")
+    ] = 1.0
+    bridge_rot_sigma: Annotated[float, positive("rad: constant-velocity bridge over lost frames (no network)")] = 0.2
     bridge_trans_sigma: Annotated[float, positive("m: the same")] = 2.0
 
 
@@ -65,8 +91,7 @@ class LandmarkConfig:
     max_new: Annotated[int, at_least(0, "landmarks entering the graph per keyframe")] = 60
     max_projections: Annotated[int, at_least(0, "reprojection factors per keyframe")] = 150
     prior_ratio: Annotated[float, positive("weak point prior on each landmark: sigma = ratio x its depth")] = 1.0
-    prior_ratio_without_depth: Annotated[float, positive("the same without depth priors: a regularizer "
-                                                         "only")] = 100.0
+    prior_ratio_without_depth: Annotated[float, positive("the same without depth priors: a regularizer only")] = 100.0
 
 
 @dataclass(frozen=True)
@@ -76,8 +101,7 @@ class WeightingConfig:
     window: Annotated[int, at_least(1, "frames in the running medians of disagreement")] = 30
     min_samples: Annotated[int, at_least(1, "disagreements before the multiplier departs from 1")] = 5
     max_multiplier: Annotated[float, Check(ge=1, doc="largest sigma multiplier")] = 1000.0
-    depth_min_samples: Annotated[int, at_least(1, "depth disagreements before depth sigmas are "
-                                                  "inflated")] = 20
+    depth_min_samples: Annotated[int, at_least(1, "depth disagreements before depth sigmas are inflated")] = 20
 
 
 @dataclass(frozen=True)
@@ -87,8 +111,9 @@ class DomainConfig:
     pairs: Annotated[int, at_least(0, "frame pairs whose network pose is compared (0: no check)")] = 6
     rot_deg: Annotated[float, positive("median rotation disagreement above this: out of domain, deg")] = 2.0
     dir_deg: Annotated[float, positive("median translation-direction disagreement above this, deg")] = 30.0
-    depth_inlier_fraction: Annotated[float, fraction("PnP-consistent fraction of depth-seeded matches below "
-                                                     "this: out of domain")] = 0.65
+    depth_inlier_fraction: Annotated[
+        float, fraction("PnP-consistent fraction of depth-seeded matches below this: out of domain")
+    ] = 0.65
     depth_gap: Annotated[int, at_least(1, "frames between the two views of the depth check")] = 2
     depth_pairs: Annotated[int, at_least(0, "view pairs of the depth check")] = 8
     min_matches: Annotated[int, at_least(8, "matches a view pair needs to be compared")] = 30
@@ -101,22 +126,25 @@ class DomainConfig:
 class RunConfig:
     """Settings of a run (YAML: ``configs/run_default.yaml``; every section optional)."""
 
-    camera: Annotated[int | None, Check(ge=0, le=3, doc="KITTI camera: 2 (colour), 0 (gray); null: 2 if "
-                                                        "present, else 0")] = None
-    batch_lm: Annotated[bool, doc("a batch Levenberg-Marquardt pass over the last graph segment at the "
-                                  "end")] = False
+    camera: Annotated[
+        int | None, Check(ge=0, le=3, doc="KITTI camera: 2 (colour), 0 (gray); null: 2 if present, else 0")
+    ] = None
+    batch_lm: Annotated[bool, doc("a batch Levenberg-Marquardt pass over the last graph segment at the end")] = False
     frontend: Annotated[FrontendConfig, doc("ORB detection and matching (lvo.frontend.FrontendConfig)")] = field(
-        default_factory=FrontendConfig)
+        default_factory=FrontendConfig
+    )
     init: Annotated[InitConfig, doc("Algorithm 1 (lvo.frontend.InitConfig)")] = field(default_factory=InitConfig)
     tracker: Annotated[TrackerConfig, doc("tracking and keyframes (lvo.frontend.TrackerConfig)")] = field(
-        default_factory=TrackerConfig)
+        default_factory=TrackerConfig
+    )
     graph: Annotated[GraphConfig, doc("the keyframe graph (lvo.graph.GraphConfig)")] = field(
-        default_factory=GraphConfig)
+        default_factory=GraphConfig
+    )
     tracking: Annotated[TrackingConfig, doc("the pipeline's use of the front end")] = field(
-        default_factory=TrackingConfig)
+        default_factory=TrackingConfig
+    )
     fusion: Annotated[FusionConfig, doc("the factors beside the networks")] = field(default_factory=FusionConfig)
-    landmarks: Annotated[LandmarkConfig, doc("landmark admission per keyframe")] = field(
-        default_factory=LandmarkConfig)
+    landmarks: Annotated[LandmarkConfig, doc("landmark admission per keyframe")] = field(default_factory=LandmarkConfig)
     weighting: Annotated[WeightingConfig, doc("weighting by agreement")] = field(default_factory=WeightingConfig)
     domain: Annotated[DomainConfig, doc("the start-up domain check")] = field(default_factory=DomainConfig)
 

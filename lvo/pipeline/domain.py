@@ -43,8 +43,7 @@ def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
 
 def _essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_matches: int, rng=None):
     """Matched pixels of a and b with the essential-matrix RANSAC's E and inlier mask, or None."""
-    pairs = match_descriptors(a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming,
-                              fc.cross_check)
+    pairs = match_descriptors(a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check)
     if len(pairs) < min_matches:
         return None
     uva, uvb = a.features.uv[pairs[:, 0]], b.features.uv[pairs[:, 1]]
@@ -54,8 +53,14 @@ def _essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_mat
     return E, mask, uva, uvb
 
 
-def network_in_domain(seq: Sequence[Frame], predictor: Predictor, frontend: FrontendConfig, cfg: DomainConfig,
-                      start: int = 0, depth_of: Callable[[Frame], np.ndarray] | None = None) -> dict:
+def network_in_domain(
+    seq: Sequence[Frame],
+    predictor: Predictor,
+    frontend: FrontendConfig,
+    cfg: DomainConfig,
+    start: int = 0,
+    depth_of: Callable[[Frame], np.ndarray] | None = None,
+) -> dict:
     """Compare the networks with two-view geometry on the first frames of ``seq``.
 
     ``depth_of``: where the depth comes from (default: the depth network; the sensor's in RGB-D mode).
@@ -65,8 +70,15 @@ def network_in_domain(seq: Sequence[Frame], predictor: Predictor, frontend: Fron
     n = predictor.n_frames
     gap = cfg.depth_gap
     k = min(cfg.pairs, len(seq) - n + 1 - start)
-    out: dict[str, Any] = {"in_domain": True, "pose_in_domain": True, "depth_in_domain": True, "rot_deg": None,
-                           "dir_deg": None, "depth_inlier_fraction": None, "pairs": 0}
+    out: dict[str, Any] = {
+        "in_domain": True,
+        "pose_in_domain": True,
+        "depth_in_domain": True,
+        "rot_deg": None,
+        "dir_deg": None,
+        "depth_inlier_fraction": None,
+        "pairs": 0,
+    }
     if cfg.pairs <= 0 or k <= 0:
         return out
     det = OrbDetector(frontend)
@@ -104,14 +116,16 @@ def network_in_domain(seq: Sequence[Frame], predictor: Predictor, frontend: Fron
             continue
         _, mask, uva, uvb = res
         uva, uvb = uva[mask], uvb[mask]
-        depth = sanitize_depth(predictor.predict_depth(frames[i].image[None])[0] if depth_of is None
-                               else depth_of(frames[i]))
+        depth = sanitize_depth(
+            predictor.predict_depth(frames[i].image[None])[0] if depth_of is None else depth_of(frames[i])
+        )
         z, ok = sample_depth(depth, uva, fa.intrinsics.width, fa.intrinsics.height)
         if ok.sum() < cfg.min_depth_points:
             continue
         pts = backproject_points(uva[ok], z[ok], fa.intrinsics.K)
-        T, inliers = pnp_ransac(pts, uvb[ok], fa.intrinsics.K, threshold_px=cfg.pnp_threshold_px,
-                                iterations=cfg.pnp_iterations, rng=rng)
+        T, inliers = pnp_ransac(
+            pts, uvb[ok], fa.intrinsics.K, threshold_px=cfg.pnp_threshold_px, iterations=cfg.pnp_iterations, rng=rng
+        )
         fractions.append(0.0 if T is None else float(inliers.sum()) / float(ok.sum()))
     if fractions:
         out["depth_inlier_fraction"] = float(np.median(fractions))
@@ -122,7 +136,12 @@ def network_in_domain(seq: Sequence[Frame], predictor: Predictor, frontend: Fron
     out["pose_in_domain"] = not (bad_rot or bad_dir)
     out["depth_in_domain"] = not bad_depth
     out["in_domain"] = not (bad_rot or bad_dir or bad_depth)
-    logger.info("domain check: rotation %s deg, direction %s deg, depth inliers %s over %d pairs: %s",
-                out["rot_deg"], out["dir_deg"], frac, out["pairs"],
-                "in domain" if out["in_domain"] else "out of domain")
+    logger.info(
+        "domain check: rotation %s deg, direction %s deg, depth inliers %s over %d pairs: %s",
+        out["rot_deg"],
+        out["dir_deg"],
+        frac,
+        out["pairs"],
+        "in domain" if out["in_domain"] else "out of domain",
+    )
     return out

@@ -39,23 +39,32 @@ def _rescale_init(init: InitResult, length: float) -> InitResult:
 class Tracking:
     """Initializer and tracker; remembers the front end's pose of every tracked frame."""
 
-    def __init__(self, cfg: TrackingConfig, frontend: FrontendConfig, init: InitConfig, tracker: TrackerConfig,
-                 depth_fn: DepthFn | None, depth_aided: bool, guided: bool):
+    def __init__(
+        self,
+        cfg: TrackingConfig,
+        frontend: FrontendConfig,
+        init: InitConfig,
+        tracker: TrackerConfig,
+        depth_fn: DepthFn | None,
+        depth_aided: bool,
+        guided: bool,
+    ):
         self.cfg, self.guided = cfg, guided
         self.initializer = Initializer("depth_aided" if depth_aided else "orb_only", depth_fn, init, frontend)
         self.tracker = Tracker(depth_fn, tracker, frontend, self.initializer.detector)
         self.initialized = False
-        self.tracked: dict[int, np.ndarray] = {}   # frame -> front-end (PnP) pose, map frame
-        self.init_frames: list[int] = []            # frames each initialization consumed
-        self.lost: list[int] = []                   # frames lost after the first initialization
-        self.min_flow_px = init.min_flow_px          # "no motion": the initializer's own criterion
-        self.static_frames: list[int] = []          # tracked frames whose features did not move
+        self.tracked: dict[int, np.ndarray] = {}  # frame -> front-end (PnP) pose, map frame
+        self.init_frames: list[int] = []  # frames each initialization consumed
+        self.lost: list[int] = []  # frames lost after the first initialization
+        self.min_flow_px = init.min_flow_px  # "no motion": the initializer's own criterion
+        self.static_frames: list[int] = []  # tracked frames whose features did not move
         self.init_attempts = 0
-        self.init_no_motion = 0                     # initialization attempts that found no motion
-        self._last_uv: dict[int, np.ndarray] = {}   # landmark -> pixel in the previous tracked frame
+        self.init_no_motion = 0  # initialization attempts that found no motion
+        self._last_uv: dict[int, np.ndarray] = {}  # landmark -> pixel in the previous tracked frame
 
-    def step(self, t: int, frame, motion: np.ndarray | None,
-             pose_of: Callable[[int], np.ndarray]) -> FrontendResult | None:
+    def step(
+        self, t: int, frame, motion: np.ndarray | None, pose_of: Callable[[int], np.ndarray]
+    ) -> FrontendResult | None:
         """Frame ``t`` through the front end: a :class:`FrontendResult`, or None when it gave no pose.
 
         ``motion``: the network's ``T_t-1->t`` in map units (a tracking guess where ``guided``), or None.
@@ -105,11 +114,27 @@ class Tracking:
         self.tracked[init.ref_index] = T_w_ref
         self.tracked[t] = T_w_ref @ init.T_ref_cur
         self._last_uv = {int(i): uv for i, uv in zip(created.ids, created.uv)}
-        logger.info("frame %d: map initialized from frames %d-%d (%d landmarks, %s)", t, init.ref_index,
-                    init.cur_index, len(created), init.scale)
-        return FrontendResult(FrameKind.INIT, self.tracked[t], init.intrinsics, created, created.ids, created.uv,
-                              created.points_w, ref_index=init.ref_index, T_ref_cur=init.T_ref_cur,
-                              n_two_view=len(init), init_depths=init.points[:, 2] if first else None)
+        logger.info(
+            "frame %d: map initialized from frames %d-%d (%d landmarks, %s)",
+            t,
+            init.ref_index,
+            init.cur_index,
+            len(created),
+            init.scale,
+        )
+        return FrontendResult(
+            FrameKind.INIT,
+            self.tracked[t],
+            init.intrinsics,
+            created,
+            created.ids,
+            created.uv,
+            created.points_w,
+            ref_index=init.ref_index,
+            T_ref_cur=init.T_ref_cur,
+            n_two_view=len(init),
+            init_depths=init.points[:, 2] if first else None,
+        )
 
     def _recent_speed(self) -> float:
         ks = sorted(self.tracked)[-6:]

@@ -46,10 +46,11 @@ def spread_order(uv: np.ndarray, width: int, height: int, cells=(4, 8)) -> np.nd
 class LandmarkAdmission:
     """Which of a keyframe's observations and new landmarks enter the graph, and with which priors."""
 
-    def __init__(self, cfg: LandmarkConfig, weighting: Weighting, depth_priors: bool,
-                 pose_of: Callable[[int], np.ndarray]):
+    def __init__(
+        self, cfg: LandmarkConfig, weighting: Weighting, depth_priors: bool, pose_of: Callable[[int], np.ndarray]
+    ):
         self.cfg, self.weighting, self.depth_priors, self.pose_of = cfg, weighting, depth_priors, pose_of
-        self.first_seen: dict[int, tuple] = {}     # landmark -> (keyframe, uv, network depth) until a 2nd view
+        self.first_seen: dict[int, tuple] = {}  # landmark -> (keyframe, uv, network depth) until a 2nd view
 
     def keep_first_seen_at(self, frames: set[int]) -> None:
         """A new graph segment holds only ``frames``: forget first sightings elsewhere."""
@@ -61,8 +62,11 @@ class LandmarkAdmission:
         intr, T_w_c = res.intrinsics, res.T_w_c
         ids, uvs, pts = res.landmark_ids, res.uv, res.points_w
         Tc = se3.invert(T_w_c)
-        z_net, ok_net = (sample_depth(depth_map, uvs, intr.width, intr.height) if depth_map is not None
-                         else (np.zeros(len(ids)), np.zeros(len(ids), bool)))
+        z_net, ok_net = (
+            sample_depth(depth_map, uvs, intr.width, intr.height)
+            if depth_map is not None
+            else (np.zeros(len(ids)), np.zeros(len(ids), bool))
+        )
         order = spread_order(uvs, intr.width, intr.height)
         n_proj = n_new = 0
         for j in order:
@@ -89,16 +93,20 @@ class LandmarkAdmission:
             self.first_seen.pop(lid, None)
         # landmarks created here: remember the first sighting (with the network's depth there)
         if len(nl):
-            z_new, ok_new = (sample_depth(depth_map, nl.uv, intr.width, intr.height) if depth_map is not None
-                             else (np.zeros(len(nl)), np.zeros(len(nl), bool)))
+            z_new, ok_new = (
+                sample_depth(depth_map, nl.uv, intr.width, intr.height)
+                if depth_map is not None
+                else (np.zeros(len(nl)), np.zeros(len(nl), bool))
+            )
             prev = nl.prev_frame if g.has_node(nl.prev_frame) else None
             n_both = res.n_two_view if res.kind is FrameKind.INIT else 0
             for j, lid in enumerate(nl.ids):
                 d = float(z_new[j]) if ok_new[j] else None
                 two_view = prev is not None and prev != t and (j < n_both or nl.source[j] == "triangulated")
                 if two_view and n_new < self.cfg.max_new:
-                    if self._add_landmark(g, int(lid), nl.points_w[j], [(prev, nl.prev_uv[j]), (t, nl.uv[j])], None,
-                                          depth_at=(t, d)):
+                    if self._add_landmark(
+                        g, int(lid), nl.points_w[j], [(prev, nl.prev_uv[j]), (t, nl.uv[j])], None, depth_at=(t, d)
+                    ):
                         n_new += 1
                         continue
                 self.first_seen[int(lid)] = (t, nl.uv[j], d)

@@ -36,8 +36,8 @@ class MetricScale:
     def __init__(self, height: float):
         self.height = float(height)
         self.frames: list[int] = []
-        self.map_scales: list[float] = []     # metres per map unit, per keyframe
-        self.depth_scales: list[float] = []   # metres per depth unit, per keyframe
+        self.map_scales: list[float] = []  # metres per map unit, per keyframe
+        self.depth_scales: list[float] = []  # metres per depth unit, per keyframe
         self.attempts = 0
 
     def observe(self, t: int, depth: np.ndarray, intrinsics: Intrinsics, front: FrontendResult) -> None:
@@ -79,6 +79,10 @@ class MetricScale:
 
     def stats(self) -> dict:
         ms = np.asarray(self.map_scales)
-        return {"camera_height_m": self.height, "metric_keyframes": len(self), "metric_attempts": self.attempts,
-                "metric_scale": float(np.median(ms)) if len(ms) else None,
-                "metric_scale_spread": float(np.percentile(ms, 90) / np.percentile(ms, 10)) if len(ms) > 2 else None}
+        return {
+            "camera_height_m": self.height,
+            "metric_keyframes": len(self),
+            "metric_attempts": self.attempts,
+            "metric_scale": float(np.median(ms)) if len(ms) else None,
+            "metric_scale_spread": float(np.percentile(ms, 90) / np.percentile(ms, 10)) if len(ms) > 2 else None,
+        }

@@ -57,8 +57,16 @@ from .weighting import Weighting
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Pipeline", "run_sequence", "open_sequence", "load_predictor", "render_demo_sequence",
-           "peak_memory_mb", "DEMO_SEQUENCE", "DEMO_FRAMES"]
+__all__ = [
+    "Pipeline",
+    "run_sequence",
+    "open_sequence",
+    "load_predictor",
+    "render_demo_sequence",
+    "peak_memory_mb",
+    "DEMO_SEQUENCE",
+    "DEMO_FRAMES",
+]
 
 
 def peak_memory_mb() -> float:
@@ -77,9 +85,17 @@ class Pipeline:
     graph estimate per frame).
     """
 
-    def __init__(self, predictor: Predictor | None, config: RunConfig | None = None, *, name: str = "seq",
-                 mode: Mode | None = None, report_updates: bool = False, depth_source: str = "network",
-                 camera_height: float | None = None):
+    def __init__(
+        self,
+        predictor: Predictor | None,
+        config: RunConfig | None = None,
+        *,
+        name: str = "seq",
+        mode: Mode | None = None,
+        report_updates: bool = False,
+        depth_source: str = "network",
+        camera_height: float | None = None,
+    ):
         self.config = config if config is not None else load_run_config()
         validate(self.config, "run config")
         if depth_source not in ("network", "sensor"):
@@ -110,15 +126,16 @@ class Pipeline:
         """The stages for ``mode``; ``pose_ok``: the pose network passed the start-up check."""
         cfg = self.config
         self.mode = mode
-        depth_on = mode in (Mode.FULL, Mode.RGBD)     # depth-aided initialization, seeded landmarks, priors
-        self.guided = pose_ok and self.predictor is not None   # network motion as guesses and weights
+        depth_on = mode in (Mode.FULL, Mode.RGBD)  # depth-aided initialization, seeded landmarks, priors
+        self.guided = pose_ok and self.predictor is not None  # network motion as guesses and weights
         self.depth_priors = depth_on and cfg.fusion.use_depth_priors
         self.use_net = self.guided and cfg.fusion.use_network_poses
         tracker_cfg = cfg.tracker
-        if not depth_on:   # without depth seeding, triangulation is the only source of landmarks
+        if not depth_on:  # without depth seeding, triangulation is the only source of landmarks
             tracker_cfg = dataclasses.replace(
-                tracker_cfg, triangulate_min_parallax_deg=float(cfg.tracking.parallax_without_depth_deg))
-        if mode is Mode.RGBD:   # the sensor's depth is metric: it sets the map's unit, it is not rescaled to it
+                tracker_cfg, triangulate_min_parallax_deg=float(cfg.tracking.parallax_without_depth_deg)
+            )
+        if mode is Mode.RGBD:  # the sensor's depth is metric: it sets the map's unit, it is not rescaled to it
             tracker_cfg = dataclasses.replace(tracker_cfg, metric_depth=True)
         self.depth_fn: DepthCache | SensorDepth | None = None
         if mode is Mode.RGBD:
@@ -128,19 +145,22 @@ class Pipeline:
         # the metric scale reads depth even where the run does not use it (geometry first)
         self.metric_depth: DepthCache | SensorDepth | None = None
         if self.metric is not None:
-            self.metric_depth = self.depth_fn if self.depth_fn is not None or self.predictor is None \
-                else DepthCache(self.predictor)
+            self.metric_depth = (
+                self.depth_fn if self.depth_fn is not None or self.predictor is None else DepthCache(self.predictor)
+            )
         self.windows = PoseWindows(self.predictor) if self.predictor is not None else None
         self.n_win = self.predictor.n_frames if self.predictor is not None else 0
-        self.tracking = Tracking(cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on,
-                                 self.guided)
-        self.weighting = Weighting(cfg.weighting, cfg.graph, cfg.fusion, self.guided, self.use_net,
-                                   running_scale=mode is Mode.RGBD)
+        self.tracking = Tracking(
+            cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on, self.guided
+        )
+        self.weighting = Weighting(
+            cfg.weighting, cfg.graph, cfg.fusion, self.guided, self.use_net, running_scale=mode is Mode.RGBD
+        )
         self.graph = SegmentedGraph(cfg.graph, self.n_win)
         self.landmarks = LandmarkAdmission(cfg.landmarks, self.weighting, self.depth_priors, self.pose_of)
         self.keyframes: list[int] = []
         self.last_pose = np.eye(4)
-        self.metric_unit = mode is not Mode.RGBD    # sensor depth: the map is metric from the start
+        self.metric_unit = mode is not Mode.RGBD  # sensor depth: the map is metric from the start
         logger.info("%s: mode %s%s", self.name, mode.value, ", network poses" if self.use_net else "")
 
     def _decide_mode(self) -> None:
@@ -160,7 +180,7 @@ class Pipeline:
     def push(self, frame: Frame) -> PoseEstimate:
         """Process the next frame; its pose (a guess while the start-up check holds the first frames)."""
         t = len(self.times)
-        if frame.index != t:   # the stages index frames by their position in the stream
+        if frame.index != t:  # the stages index frames by their position in the stream
             frame = dataclasses.replace(frame, index=t)
         if self._t0 is None:
             self._t0 = time.perf_counter()
@@ -211,8 +231,9 @@ class Pipeline:
         T = self.graph.pose_of(t)
         return T if T is not None else self.tracking.tracked.get(t, self.last_pose)
 
-    def _graph_step(self, t: int, frame: Frame, adj: np.ndarray | None, motion: np.ndarray | None,
-                    front: FrontendResult | None) -> None:
+    def _graph_step(
+        self, t: int, frame: Frame, adj: np.ndarray | None, motion: np.ndarray | None, front: FrontendResult | None
+    ) -> None:
         g = self.graph.current
         w, fu = self.weighting, self.config.fusion
         tracked = self.tracking.tracked
@@ -234,8 +255,13 @@ class Pipeline:
         net_factors = self.use_net and w.scale_ready()
         if adj is not None and net_factors:
             gc = self.config.graph
-            g.add_window(list(range(t - self.n_win + 1, t + 1)), adj, sigmas=w.sigmas(gc.rot_sigma, gc.trans_sigma),
-                         sigma_scale=w.net_multiplier(), translation_scale=w.net_scale())
+            g.add_window(
+                list(range(t - self.n_win + 1, t + 1)),
+                adj,
+                sigmas=w.sigmas(gc.rot_sigma, gc.trans_sigma),
+                sigma_scale=w.net_multiplier(),
+                translation_scale=w.net_scale(),
+            )
         # geometry between consecutive tracked frames
         if T_geo is not None:
             # beside the networks the PnP translation carries the map's drifting scale; a sensor-depth map
@@ -245,16 +271,26 @@ class Pipeline:
             g.add_between(t - 1, t, T_geo, sigmas=w.sigmas(fu.geometry_rot_sigma, trans), source="geometry")
         elif not net_factors and t > 0 and g.has_node(t - 1) and t not in tracked:
             # no network: bridge an untracked frame with constant velocity, loosely
-            g.add_between(t - 1, t, self._velocity(t), sigmas=w.sigmas(fu.bridge_rot_sigma, fu.bridge_trans_sigma),
-                          source="bridge")
+            g.add_between(
+                t - 1,
+                t,
+                self._velocity(t),
+                sigmas=w.sigmas(fu.bridge_rot_sigma, fu.bridge_trans_sigma),
+                source="bridge",
+            )
         if front is not None and init:
             # the initialization's relative pose: with the first prior it fixes the map's gauge and scale
             if g.calibration is None:
                 g.set_calibration(front.intrinsics.K)
             ref = front.ref_index
             if ref is not None and g.has_node(ref) and ref != t:
-                g.add_between(ref, t, front.T_ref_cur, sigmas=w.sigmas(fu.geometry_rot_sigma, fu.geometry_trans_sigma),
-                              source="geometry")
+                g.add_between(
+                    ref,
+                    t,
+                    front.T_ref_cur,
+                    sigmas=w.sigmas(fu.geometry_rot_sigma, fu.geometry_trans_sigma),
+                    source="geometry",
+                )
         if front is not None and front.is_keyframe:
             self.keyframes.append(t)
             depth_map = sanitize_depth(self.depth_fn(frame.image)) if self.depth_priors and self.depth_fn else None
@@ -290,8 +326,9 @@ class Pipeline:
         return np.eye(4)
 
     # ------------------------------------------------------------------ the end
-    def finish(self, ground_truth: Trajectory | None = None, evaluation: str = "frames",
-               max_diff: float = 0.02) -> RunResult:
+    def finish(
+        self, ground_truth: Trajectory | None = None, evaluation: str = "frames", max_diff: float = 0.02
+    ) -> RunResult:
         """Close the run: the optimized and raw trajectories (one pose per pushed frame, the first the
         identity) and the run statistics.  ``ground_truth`` is attached: with ``evaluation="frames"``
         one pose per frame (cut to the frames pushed), with ``"timestamps"`` as it is (associated by
@@ -309,13 +346,13 @@ class Pipeline:
             est = np.tile(np.eye(4), (n, 1, 1))
         else:
             est = se3.interpolate(times[known], np.array([final[i] for i in known]), times)
-        est = se3.invert(est[0]) @ est   # first pose is the identity (KITTI convention)
+        est = se3.invert(est[0]) @ est  # first pose is the identity (KITTI convention)
         verdict, why = self._verdict(n)
-        if verdict == "static":          # the images say the camera stood still, whatever the network chained
+        if verdict == "static":  # the images say the camera stood still, whatever the network chained
             logger.warning("%s: %s; the optimized trajectory is the camera at rest", self.name, why)
             est = np.tile(np.eye(4), (n, 1, 1))
         raw_poses = self.windows.raw_chain(n) if self.windows is not None else None
-        if self.metric is not None:      # map (and network) units -> metres
+        if self.metric is not None:  # map (and network) units -> metres
             est = self.metric.apply(est, "map")
             if raw_poses is not None:
                 raw_poses = self.metric.apply(raw_poses, "depth")
@@ -327,8 +364,9 @@ class Pipeline:
         gt = ground_truth
         if gt is not None and evaluation == "frames" and len(gt) != n:
             gt = Trajectory(gt.poses[:n], gt.timestamps[:n] if gt.timestamps is not None else times, name=gt.name)
-        return RunResult(self.name, raw, optimized, gt, self._stats(n, len(known), seconds, seconds_online),
-                         evaluation, max_diff)
+        return RunResult(
+            self.name, raw, optimized, gt, self._stats(n, len(known), seconds, seconds_online), evaluation, max_diff
+        )
 
     def _verdict(self, n: int) -> tuple[str, str]:
         """Whether the run means anything: "ok", "static" (the camera did not move), "no_geometry" (no
@@ -336,14 +374,18 @@ class Pipeline:
         tr = self.tracking
         if not tr.init_frames:
             if tr.init_attempts and tr.init_no_motion >= 0.9 * tr.init_attempts:
-                return "static", (f"the camera did not move: {tr.init_no_motion} of {tr.init_attempts} "
-                                  "initialization attempts found no motion")
+                return "static", (
+                    f"the camera did not move: {tr.init_no_motion} of {tr.init_attempts} "
+                    "initialization attempts found no motion"
+                )
             return "no_geometry", f"the geometry never started: no initialization in {n} frames"
         if tr.tracked and len(tr.static_frames) >= 0.9 * len(tr.tracked):
             return "static", f"the camera did not move: {len(tr.static_frames)} of {len(tr.tracked)} frames static"
         if len(tr.tracked) < MIN_ESTIMATED * n:
-            return "few_estimated", (f"the front end estimated {len(tr.tracked)} of {n} frames (under "
-                                     f"{MIN_ESTIMATED:.0%}); the rest are interpolated or guessed")
+            return "few_estimated", (
+                f"the front end estimated {len(tr.tracked)} of {n} frames (under "
+                f"{MIN_ESTIMATED:.0%}); the rest are interpolated or guessed"
+            )
         return "ok", ""
 
     def _stats(self, n: int, n_known: int, seconds: float, seconds_online: float) -> dict:
@@ -388,9 +430,16 @@ class Pipeline:
 #: below this fraction of frames estimated by the front end a run is not reported as a result
 MIN_ESTIMATED = 0.5
 
-def run_sequence(seq: Sequence, predictor: Predictor | None, config: RunConfig | None = None,
-                 max_frames: int | None = None, progress: bool = True, depth_source: str = "network",
-                 camera_height: float | None = None) -> RunResult:
+
+def run_sequence(
+    seq: Sequence,
+    predictor: Predictor | None,
+    config: RunConfig | None = None,
+    max_frames: int | None = None,
+    progress: bool = True,
+    depth_source: str = "network",
+    camera_height: float | None = None,
+) -> RunResult:
     """Run the pipeline over a sequence (``len``, ``[i] -> Frame``, ``name``, ``times``,
     ``ground_truth``).  ``predictor`` None: the geometry-only pipeline (ORB initialization,
     PnP, reprojection factors; no network factors, no depth priors).  ``depth_source`` and
@@ -420,8 +469,16 @@ def run_sequence(seq: Sequence, predictor: Predictor | None, config: RunConfig |
 
 
 # --------------------------------------------------------------------------- inputs
-def open_sequence(root: str | Path, name: str, config: RunConfig | None = None, *, stride: int = 1, start: int = 0,
-                  end: int | None = None, depth: bool = False) -> Sequence:
+def open_sequence(
+    root: str | Path,
+    name: str,
+    config: RunConfig | None = None,
+    *,
+    stride: int = 1,
+    start: int = 0,
+    end: int | None = None,
+    depth: bool = False,
+) -> Sequence:
     """A KITTI-layout sequence at its native resolution (the front end picks its own size), every
     image header checked; its depth maps only with ``depth`` (``--depth-source sensor``);
     frames ``start, start + stride, ...`` before ``end``."""
@@ -457,6 +514,15 @@ def render_demo_sequence(out: Path, frames: int = DEMO_FRAMES, progress: bool = 
     """Render synthetic sequence 09 (held out from the demo model's training) for ``lvo-run --demo``."""
     from ..data.synthetic import sequence_name, write_synthetic_dataset
 
-    write_synthetic_dataset(out, [DEMO_SEQUENCE], frames=frames, height=128, width=416,
-                            texture="normal", lighting="normal", seed=0, progress=progress)
+    write_synthetic_dataset(
+        out,
+        [DEMO_SEQUENCE],
+        frames=frames,
+        height=128,
+        width=416,
+        texture="normal",
+        lighting="normal",
+        seed=0,
+        progress=progress,
+    )
     return out, [sequence_name(DEMO_SEQUENCE)]

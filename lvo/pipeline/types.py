@@ -70,7 +70,7 @@ class FrontendResult:
     T_ref_cur: np.ndarray | None = None
     n_two_view: int = 0
     init_depths: np.ndarray | None = None
-    static: bool = False   # the features did not move since the previous tracked frame
+    static: bool = False  # the features did not move since the previous tracked frame
 
     @property
     def is_keyframe(self) -> bool:
@@ -78,8 +78,15 @@ class FrontendResult:
 
     @classmethod
     def from_track(cls, res: TrackResult) -> FrontendResult:
-        return cls(FrameKind.KEYFRAME if res.is_keyframe else FrameKind.FRAME, res.T_w_c, res.intrinsics,
-                   res.new_landmarks, res.landmark_ids, res.uv, res.points_w)
+        return cls(
+            FrameKind.KEYFRAME if res.is_keyframe else FrameKind.FRAME,
+            res.T_w_c,
+            res.intrinsics,
+            res.new_landmarks,
+            res.landmark_ids,
+            res.uv,
+            res.points_w,
+        )
 
 
 @dataclass
@@ -109,7 +116,7 @@ class RunResult:
     TUM RGB-D and EuRoC benchmarks do)."""
 
     sequence: str
-    raw: Trajectory | None          # chained network poses (None without a network)
+    raw: Trajectory | None  # chained network poses (None without a network)
     optimized: Trajectory
     ground_truth: Trajectory | None
     stats: dict

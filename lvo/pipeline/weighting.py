@@ -48,10 +48,17 @@ class RunningMedian:
 class Weighting:
     """Sigma multipliers and depth sigmas from measured disagreement; the network translation scale."""
 
-    def __init__(self, cfg: WeightingConfig, graph: GraphConfig, fusion: FusionConfig, full: bool, use_net: bool,
-                 running_scale: bool = False):
+    def __init__(
+        self,
+        cfg: WeightingConfig,
+        graph: GraphConfig,
+        fusion: FusionConfig,
+        full: bool,
+        use_net: bool,
+        running_scale: bool = False,
+    ):
         self.cfg, self.graph, self.full = cfg, graph, full
-        self.unit = 1.0                            # map units per metre (set at the first initialization)
+        self.unit = 1.0  # map units per metre (set at the first initialization)
         self.rot_dis, self.trans_dis = RunningMedian(cfg.window), RunningMedian(cfg.window)
         self.depth_dis = RunningMedian(cfg.window * 10)
         n_scale = fusion.network_scale_frames

@@ -35,8 +35,16 @@ from . import protocol as P
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["StreamOptions", "StreamResult", "StreamError", "CameraDevice", "session_url", "stream",
-           "stream_async", "frame_reader"]
+__all__ = [
+    "StreamOptions",
+    "StreamResult",
+    "StreamError",
+    "CameraDevice",
+    "session_url",
+    "stream",
+    "stream_async",
+    "frame_reader",
+]
 
 RATES = ("source", "max")
 
@@ -53,14 +61,14 @@ class StreamError(Exception):
 class StreamOptions:
     server: str = "ws://127.0.0.1:8765"
     token: str | None = None
-    rate: str = "source"            # "source": the source's own frame times; "max": as fast as possible
-    speed: float = 1.0              # with rate "source": play faster (2.0) or slower (0.5)
+    rate: str = "source"  # "source": the source's own frame times; "max": as fast as possible
+    speed: float = 1.0  # with rate "source": play faster (2.0) or slower (0.5)
     encoding: str = "png"
     jpeg_quality: int = 95
-    name: str | None = None         # the session's name (default: the source's)
+    name: str | None = None  # the session's name (default: the source's)
     max_frames: int | None = None
-    in_flight: int | None = None    # with rate "max": frames sent ahead of the last answer (None: the
-                                    # server's queue length + 1: one being processed, a full queue behind it)
+    in_flight: int | None = None  # with rate "max": frames sent ahead of the last answer (None: the
+    # server's queue length + 1: one being processed, a full queue behind it)
     connect_timeout_s: float = 30.0
     result_timeout_s: float = 900.0  # after the last frame, for the result
     progress: bool = False
@@ -70,16 +78,16 @@ class StreamOptions:
 class StreamResult:
     """What a stream brought back (see the module docstring)."""
 
-    run: Any                         # lvo.pipeline.types.RunResult, or None when the server gave none
+    run: Any  # lvo.pipeline.types.RunResult, or None when the server gave none
     session: str
     frames_sent: int
-    poses: dict[int, np.ndarray]     # the latest pose each frame was given while streaming
+    poses: dict[int, np.ndarray]  # the latest pose each frame was given while streaming
     kinds: dict[int, str]
-    latency_s: dict[int, float]      # send -> pose, per frame
+    latency_s: dict[int, float]  # send -> pose, per frame
     dropped: list[int]
     refused: list[dict]
     seconds: float
-    shutdown: bool = False           # the server stopped during the stream
+    shutdown: bool = False  # the server stopped during the stream
     errors: list[dict] = field(default_factory=list)
 
     @property
@@ -173,6 +181,7 @@ def frame_reader(source, max_frames: int | None = None) -> tuple[Callable[[int],
 
     def read(i: int):
         return source[i] if i < n else None
+
     return read, n
 
 
@@ -248,7 +257,7 @@ async def _receive(ws, st: _Stream) -> None:
     finally:
         st.closed.set()
         st.answer_event.set()
-        st.got_result.set()   # nothing more will come
+        st.got_result.set()  # nothing more will come
 
 
 async def _send(ws, read, n: int | None, opts: StreamOptions, st: _Stream, first, window: int) -> int:
@@ -270,7 +279,7 @@ async def _send(ws, read, n: int | None, opts: StreamOptions, st: _Stream, first
             break
         ts, data = item
         nxt = loop.run_in_executor(None, prepare, i + 1) if n is None or i + 1 < n else None
-        if opts.rate == "max":   # as fast as the server takes them, at most ``window`` unanswered
+        if opts.rate == "max":  # as fast as the server takes them, at most ``window`` unanswered
             while sent - st.answered >= window and not st.closed.is_set():
                 st.answer_event.clear()
                 await st.answer_event.wait()
@@ -322,18 +331,26 @@ async def stream_async(source, opts: StreamOptions, report: Callable[[Any], dict
     timeout = aiohttp.ClientTimeout(total=None, connect=opts.connect_timeout_s, sock_connect=opts.connect_timeout_s)
     async with aiohttp.ClientSession(timeout=timeout) as http:
         try:
-            ws = await http.ws_connect(url, headers=headers, max_msg_size=1 << 30, autoping=True, heartbeat=None,
-                                       compress=0)
+            ws = await http.ws_connect(
+                url, headers=headers, max_msg_size=1 << 30, autoping=True, heartbeat=None, compress=0
+            )
         except aiohttp.WSServerHandshakeError as exc:
-            what = {401: "the server refused the token (give the server's --token-file)",
-                    403: "the server refused the session", 503: "the server is full or stopping"}
-            raise InputError(f"{what.get(exc.status, 'the server refused the connection')} "
-                             f"(HTTP {exc.status})", url) from None
+            what = {
+                401: "the server refused the token (give the server's --token-file)",
+                403: "the server refused the session",
+                503: "the server is full or stopping",
+            }
+            raise InputError(
+                f"{what.get(exc.status, 'the server refused the connection')} (HTTP {exc.status})", url
+            ) from None
         except (TimeoutError, aiohttp.ClientConnectionError, OSError) as exc:
             raise InputError(f"cannot reach the server ({exc.__class__.__name__}: {exc})", url) from None
         async with ws:
-            await ws.send_str(P.dumps({"type": "open", "protocol": P.PROTOCOL, "name": name,
-                                       "camera": P.camera_to_wire(first.intrinsics)}))
+            await ws.send_str(
+                P.dumps(
+                    {"type": "open", "protocol": P.PROTOCOL, "name": name, "camera": P.camera_to_wire(first.intrinsics)}
+                )
+            )
             ready = await _first_reply(ws, opts.connect_timeout_s)
             sid = ready["session"]
             st = _Stream(opts.progress, n)
@@ -348,11 +365,28 @@ async def stream_async(source, opts: StreamOptions, report: Callable[[Any], dict
                 except TimeoutError:
                     raise StreamError("timeout", f"no result within {opts.result_timeout_s:g} s") from None
                 seconds = time.perf_counter() - t_start
-                out = StreamResult(None, sid, sent, st.poses, st.kinds, st.latency, st.dropped, st.refused,
-                                   seconds, st.shutdown, st.errors)
+                out = StreamResult(
+                    None,
+                    sid,
+                    sent,
+                    st.poses,
+                    st.kinds,
+                    st.latency,
+                    st.dropped,
+                    st.refused,
+                    seconds,
+                    st.shutdown,
+                    st.errors,
+                )
                 if st.result is None:
-                    f = st.fatal or (st.errors[-1] if st.errors else {
-                        "code": "closed", "message": f"the server closed the session (WebSocket code {ws.close_code})"})
+                    f = st.fatal or (
+                        st.errors[-1]
+                        if st.errors
+                        else {
+                            "code": "closed",
+                            "message": f"the server closed the session (WebSocket code {ws.close_code})",
+                        }
+                    )
                     raise StreamError(str(f.get("code")), str(f.get("message")))
                 out.run = result_to_run(st.result, source, out, url)
                 if report is not None:
@@ -361,7 +395,7 @@ async def stream_async(source, opts: StreamOptions, report: Callable[[Any], dict
                         try:
                             await ws.send_str(P.dumps({"type": "figures", "figures": figures}))
                         except (ConnectionError, RuntimeError):
-                            pass   # the server has closed the session (it is stopping)
+                            pass  # the server has closed the session (it is stopping)
                 return out
             finally:
                 if st.bar is not None:
@@ -401,7 +435,7 @@ def _ground_truth(source, frames: np.ndarray, times: np.ndarray, contiguous: boo
     if gt is None:
         return None
     n = len(frames)
-    if contiguous:   # as the pipeline's finish() cuts it, so the report equals lvo-run's
+    if contiguous:  # as the pipeline's finish() cuts it, so the report equals lvo-run's
         if len(gt) != n:
             gt = Trajectory(gt.poses[:n], gt.timestamps[:n] if gt.timestamps is not None else times, name=gt.name)
         return gt
@@ -431,11 +465,23 @@ def result_to_run(msg: dict, source, streamed: StreamResult, url: str = ""):
 
     stats = dict(msg.get("stats") or {})
     med, p95 = streamed.latency_ms()
-    stats.update({
-        "server": url, "session": streamed.session, "frames_sent": streamed.frames_sent,
-        "frames_dropped": len(streamed.dropped), "frames_refused": len(streamed.refused),
-        "stream_fps": streamed.fps, "latency_median_ms": med, "latency_p95_ms": p95,
-        "stopped_by_server": streamed.shutdown,
-    })
-    return RunResult(name, traj(msg.get("raw"), "raw"), traj(msg["optimized"], "optimized"),
-                     _ground_truth(source, frames, times, contiguous), stats)
+    stats.update(
+        {
+            "server": url,
+            "session": streamed.session,
+            "frames_sent": streamed.frames_sent,
+            "frames_dropped": len(streamed.dropped),
+            "frames_refused": len(streamed.refused),
+            "stream_fps": streamed.fps,
+            "latency_median_ms": med,
+            "latency_p95_ms": p95,
+            "stopped_by_server": streamed.shutdown,
+        }
+    )
+    return RunResult(
+        name,
+        traj(msg.get("raw"), "raw"),
+        traj(msg["optimized"], "optimized"),
+        _ground_truth(source, frames, times, contiguous),
+        stats,
+    )

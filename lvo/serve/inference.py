@@ -39,7 +39,7 @@ class SharedPredictor:
         self.calls = 0
         self.seconds = 0.0
 
-    def __getattr__(self, name: str) -> Any:   # height, width, device, architecture, ...
+    def __getattr__(self, name: str) -> Any:  # height, width, device, architecture, ...
         if name == "predictor":
             raise AttributeError(name)
         return getattr(self.predictor, name)
@@ -131,7 +131,7 @@ class BatchingPredictor(SharedPredictor):
 
     def predict_depth(self, images: np.ndarray) -> np.ndarray:
         images = np.asarray(images, dtype=np.float32)
-        if images.ndim != 4 or len(images) != 1:   # already a batch: run it as it is
+        if images.ndim != 4 or len(images) != 1:  # already a batch: run it as it is
             return self._call(self.predictor.predict_depth, images)
         return self._submit("depth", images)
 
@@ -170,7 +170,7 @@ class BatchingPredictor(SharedPredictor):
                         t0 = time.perf_counter()
                         if key[0] == "depth":
                             out = self.predictor.predict_depth(np.concatenate([r.arg for r in reqs]))
-                            results = [out[i:i + 1] for i in range(len(reqs))]
+                            results = [out[i : i + 1] for i in range(len(reqs))]
                         else:
                             out = _poses_prepared_batch(self.predictor, [r.arg for r in reqs])
                             results = [out[i] for i in range(len(reqs))]
@@ -180,15 +180,21 @@ class BatchingPredictor(SharedPredictor):
                     self.batched_requests += len(reqs)
                     for r, res in zip(reqs, results):
                         r.future.set_result(res)
-                except BaseException as exc:   # every waiting session gets the error, the worker goes on
+                except BaseException as exc:  # every waiting session gets the error, the worker goes on
                     for r in reqs:
                         if not r.future.done():
                             r.future.set_exception(exc)
 
     def stats(self) -> dict:
         mean = self.batched_requests / self.batches if self.batches else None
-        return {"kind": "batch", "calls": self.calls, "seconds": self.seconds, "batches": self.batches,
-                "mean_batch": mean, "max_batch": self.max_batch}
+        return {
+            "kind": "batch",
+            "calls": self.calls,
+            "seconds": self.seconds,
+            "batches": self.batches,
+            "mean_batch": mean,
+            "max_batch": self.max_batch,
+        }
 
     def close(self) -> None:
         if not self._closed:
@@ -197,8 +203,9 @@ class BatchingPredictor(SharedPredictor):
             self._thread.join(timeout=5)
 
 
-def share_predictor(predictor: Any | None, batch: str = "auto", max_batch: int = 8,
-                    wait_s: float = 0.002) -> SharedPredictor | None:
+def share_predictor(
+    predictor: Any | None, batch: str = "auto", max_batch: int = 8, wait_s: float = 0.002
+) -> SharedPredictor | None:
     """Wrap ``predictor`` for many sessions: ``batch`` "on", "off" or "auto" (on where the
     networks run on a GPU)."""
     if predictor is None:

@@ -54,7 +54,7 @@ logger = logging.getLogger(__name__)
 PROTOCOL = 1
 FRAME_MAGIC = b"LVOF"
 _HEADER_LEN = struct.Struct(">I")
-MAX_FRAME_HEADER = 4096          # bytes of a frame's JSON header
+MAX_FRAME_HEADER = 4096  # bytes of a frame's JSON header
 SESSION_PATH = "/session"
 
 # WebSocket close codes (RFC 6455 section 7.4.1)
@@ -66,15 +66,15 @@ CLOSE_TOO_BIG = 1009
 CLOSE_TRY_AGAIN = 1013
 
 # error codes
-E_MALFORMED = "malformed"            # not JSON, no type, bad field
+E_MALFORMED = "malformed"  # not JSON, no type, bad field
 E_UNKNOWN_TYPE = "unknown_type"
-E_NOT_OPEN = "not_open"              # a frame or finish before open
+E_NOT_OPEN = "not_open"  # a frame or finish before open
 E_ALREADY_OPEN = "already_open"
 E_BAD_CAMERA = "bad_camera"
 E_FRAME_TOO_LARGE = "frame_too_large"
-E_BAD_FRAME = "bad_frame"            # undecodable image, wrong size, index or time not increasing
+E_BAD_FRAME = "bad_frame"  # undecodable image, wrong size, index or time not increasing
 E_TOO_MANY_FRAMES = "too_many_frames"
-E_FINISHED = "finished"              # a frame after finish
+E_FINISHED = "finished"  # a frame after finish
 E_SERVER_FULL = "server_full"
 E_UNAUTHORIZED = "unauthorized"
 E_SHUTDOWN = "shutdown"
@@ -117,7 +117,7 @@ def _clean(o: Any) -> Any:
 
 def dumps(msg: dict) -> str:
     """A message as strict JSON (numpy values converted, non-finite floats as null)."""
-    try:   # the common case, plain and finite, without the walk through the message
+    try:  # the common case, plain and finite, without the walk through the message
         return json.dumps(msg, allow_nan=False, separators=(",", ":"))
     except (TypeError, ValueError):
         return json.dumps(_clean(msg), allow_nan=False, separators=(",", ":"))
@@ -155,8 +155,14 @@ def pose_from_wire(v: Any, what: str = "pose") -> np.ndarray:
 
 # --------------------------------------------------------------------------- camera
 def camera_to_wire(intr) -> dict:
-    return {"fx": float(intr.fx), "fy": float(intr.fy), "cx": float(intr.cx), "cy": float(intr.cy),
-            "width": int(intr.width), "height": int(intr.height)}
+    return {
+        "fx": float(intr.fx),
+        "fy": float(intr.fy),
+        "cx": float(intr.cx),
+        "cy": float(intr.cy),
+        "width": int(intr.width),
+        "height": int(intr.height),
+    }
 
 
 def camera_from_wire(d: Any, max_side: int):
@@ -175,10 +181,17 @@ def camera_from_wire(d: Any, max_side: int):
         vals[key] = v
     for key in ("width", "height"):
         if vals[key] != int(vals[key]) or not 8 <= vals[key] <= max_side:
-            raise ProtocolError(E_BAD_CAMERA, f"camera.{key}: an integer from 8 to {max_side} expected, "
-                                f"got {vals[key]!r}", fatal=True)
-    intr = Intrinsics(float(vals["fx"]), float(vals["fy"]), float(vals["cx"]), float(vals["cy"]),
-                      int(vals["width"]), int(vals["height"]))
+            raise ProtocolError(
+                E_BAD_CAMERA, f"camera.{key}: an integer from 8 to {max_side} expected, got {vals[key]!r}", fatal=True
+            )
+    intr = Intrinsics(
+        float(vals["fx"]),
+        float(vals["fy"]),
+        float(vals["cx"]),
+        float(vals["cy"]),
+        int(vals["width"]),
+        int(vals["height"]),
+    )
     try:
         check_intrinsics(intr, "camera")
     except InputError as exc:
@@ -210,7 +223,7 @@ def unpack_frame(payload: bytes) -> FrameMessage:
     if n > MAX_FRAME_HEADER or 8 + n > len(payload):
         raise ProtocolError(E_MALFORMED, f"frame header length {n} is out of range")
     try:
-        header = json.loads(payload[8:8 + n])
+        header = json.loads(payload[8 : 8 + n])
     except (ValueError, UnicodeDecodeError):
         raise ProtocolError(E_MALFORMED, "frame header is not JSON") from None
     if not isinstance(header, dict):
@@ -220,7 +233,7 @@ def unpack_frame(payload: bytes) -> FrameMessage:
         raise ProtocolError(E_MALFORMED, f"frame index: a non-negative integer expected, got {index!r}")
     if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not math.isfinite(ts):
         raise ProtocolError(E_MALFORMED, f"frame timestamp: a finite number expected, got {ts!r}", index=index)
-    return FrameMessage(index, float(ts), payload[8 + n:])
+    return FrameMessage(index, float(ts), payload[8 + n :])
 
 
 # --------------------------------------------------------------------------- images
@@ -248,8 +261,12 @@ def frame_pixels(frame) -> np.ndarray:
     Exact: frames hold uint8 / 255 in float32."""
     rgb = np.rint(np.asarray(frame.image, dtype=np.float32) * 255.0).astype(np.uint8)
     g = frame.gray
-    if g is not None and np.array_equal(rgb[..., 0], g) and np.array_equal(rgb[..., 1], g) \
-            and np.array_equal(rgb[..., 2], g):
+    if (
+        g is not None
+        and np.array_equal(rgb[..., 0], g)
+        and np.array_equal(rgb[..., 1], g)
+        and np.array_equal(rgb[..., 2], g)
+    ):
         return np.ascontiguousarray(g)
     return rgb
 

@@ -60,8 +60,8 @@ class ServeOptions:
     limits: Limits = field(default_factory=Limits)
     backpressure: str = "block"
     shutdown_grace_s: float = 30.0
-    history: int = 16            # closed sessions the live view keeps
-    batch: str = "auto"          # share the networks: "auto", "on" (batch across sessions), "off" (a lock)
+    history: int = 16  # closed sessions the live view keeps
+    batch: str = "auto"  # share the networks: "auto", "on" (batch across sessions), "off" (a lock)
     heartbeat_s: float = 20.0
 
 
@@ -80,8 +80,9 @@ def check_bind(host: str, token: str | None) -> None:
     from ..errors import InputError
 
     if not is_loopback(host) and token is None:
-        raise InputError(f"listening on {host} (beyond localhost) needs a shared token: give --token-file FILE",
-                         "--host")
+        raise InputError(
+            f"listening on {host} (beyond localhost) needs a shared token: give --token-file FILE", "--host"
+        )
 
 
 def read_token(path) -> str:
@@ -101,8 +102,11 @@ def read_token(path) -> str:
         raise InputError(f"token file unreadable ({exc.__class__.__name__})", p) from None
     token = text.strip()
     if len(token) < MIN_TOKEN_CHARS or any(c.isspace() for c in token):
-        raise InputError(f"the token must be one word of at least {MIN_TOKEN_CHARS} characters "
-                         "(e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))')", p)
+        raise InputError(
+            f"the token must be one word of at least {MIN_TOKEN_CHARS} characters "
+            "(e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))')",
+            p,
+        )
     try:
         if os.stat(p).st_mode & 0o077:
             logger.warning("%s: the token file is readable by other users (chmod 600 it)", p)
@@ -174,8 +178,10 @@ class LvoServer:
         if not self._authorized(request):
             logger.warning("refused %s %s from %s: no or wrong token", request.method, request.path, request.remote)
             return web.json_response(
-                P.ProtocolError(P.E_UNAUTHORIZED, "a valid token is required").to_message(), status=401,
-                headers={"WWW-Authenticate": 'Basic realm="lvo", charset="UTF-8"'})
+                P.ProtocolError(P.E_UNAUTHORIZED, "a valid token is required").to_message(),
+                status=401,
+                headers={"WWW-Authenticate": 'Basic realm="lvo", charset="UTF-8"'},
+            )
         resp = await handler(request)
         if not resp.prepared:
             resp.headers.setdefault("X-Content-Type-Options", "nosniff")
@@ -189,6 +195,7 @@ class LvoServer:
     def _asset(text: str, content_type: str):
         async def handler(request: web.Request) -> web.Response:
             return web.Response(text=text, content_type=content_type)
+
         return handler
 
     def _all_sessions(self) -> list[Session]:
@@ -196,8 +203,9 @@ class LvoServer:
 
     async def _api_sessions(self, request: web.Request) -> web.Response:
         views = [s.view() for s in self._all_sessions()]
-        return web.Response(text=P.dumps({"sessions": views, "server": self._health()}),
-                            content_type="application/json")
+        return web.Response(
+            text=P.dumps({"sessions": views, "server": self._health()}), content_type="application/json"
+        )
 
     async def _api_frame(self, request: web.Request) -> web.Response:
         sid = request.match_info["sid"]
@@ -211,9 +219,15 @@ class LvoServer:
 
     def _health(self) -> dict:
         shared = self.predictor.stats() if self.predictor is not None else None
-        return {"ok": not self.stopping, "sessions": len(self.sessions), "connections": self._slots,
-                "max_sessions": self.options.limits.max_sessions, "backpressure": self.options.backpressure,
-                "networks": shared, "protocol": P.PROTOCOL}
+        return {
+            "ok": not self.stopping,
+            "sessions": len(self.sessions),
+            "connections": self._slots,
+            "max_sessions": self.options.limits.max_sessions,
+            "backpressure": self.options.backpressure,
+            "networks": shared,
+            "protocol": P.PROTOCOL,
+        }
 
     async def _api_health(self, request: web.Request) -> web.Response:
         return web.Response(text=P.dumps(self._health()), content_type="application/json")
@@ -222,22 +236,27 @@ class LvoServer:
     async def _session(self, request: web.Request) -> web.StreamResponse:
         origin = request.headers.get("Origin")
         if origin is not None and not _same_origin(origin, request.host):
-            return web.json_response(P.ProtocolError(P.E_UNAUTHORIZED, "cross-origin sessions are refused")
-                                     .to_message(), status=403)
+            return web.json_response(
+                P.ProtocolError(P.E_UNAUTHORIZED, "cross-origin sessions are refused").to_message(), status=403
+            )
         limits = self.options.limits
         if self.stopping:
             return web.json_response(P.ProtocolError(P.E_SHUTDOWN, "the server is stopping").to_message(), status=503)
         if self._slots >= limits.max_sessions:
-            return web.json_response(P.ProtocolError(
-                P.E_SERVER_FULL, f"the server has {limits.max_sessions} sessions open; try again later").to_message(),
-                status=503)
+            return web.json_response(
+                P.ProtocolError(
+                    P.E_SERVER_FULL, f"the server has {limits.max_sessions} sessions open; try again later"
+                ).to_message(),
+                status=503,
+            )
         self._slots += 1
         task = asyncio.current_task()
         if task is not None:
             self._handlers.add(task)
         try:
-            ws = web.WebSocketResponse(max_msg_size=limits.max_message_bytes, heartbeat=self.options.heartbeat_s,
-                                       compress=False)
+            ws = web.WebSocketResponse(
+                max_msg_size=limits.max_message_bytes, heartbeat=self.options.heartbeat_s, compress=False
+            )
             await ws.prepare(request)
             await self._run_session(ws, request)
             return ws
@@ -273,16 +292,21 @@ class LvoServer:
                 try:
                     msg = await ws.receive(timeout=limits.idle_timeout_s)
                 except TimeoutError:
-                    await refuse(P.ProtocolError("idle", f"nothing received for {limits.idle_timeout_s:g} s",
-                                                 fatal=True))
+                    await refuse(
+                        P.ProtocolError("idle", f"nothing received for {limits.idle_timeout_s:g} s", fatal=True)
+                    )
                     break
                 if msg.type in (WSMsgType.CLOSE, WSMsgType.CLOSING, WSMsgType.CLOSED):
                     break
-                if msg.type == WSMsgType.ERROR:   # e.g. a message over max_message_bytes: closed with 1009
+                if msg.type == WSMsgType.ERROR:  # e.g. a message over max_message_bytes: closed with 1009
                     sid = session.id if session else "-"
                     if getattr(msg.data, "code", None) == P.CLOSE_TOO_BIG:
-                        logger.warning("session %s: a message over the %d-byte limit: closed (1009): %s", sid,
-                                       limits.max_message_bytes, msg.data)
+                        logger.warning(
+                            "session %s: a message over the %d-byte limit: closed (1009): %s",
+                            sid,
+                            limits.max_message_bytes,
+                            msg.data,
+                        )
                     else:
                         logger.warning("session %s: connection error: %s", sid, msg.data)
                     break
@@ -310,8 +334,10 @@ class LvoServer:
     async def _control(self, text: str, session: Session | None, send, ws, remote: str) -> Session | None:
         limits = self.options.limits
         if len(text) > limits.max_control_bytes:
-            raise P.ProtocolError(P.E_MALFORMED, f"control message of {len(text)} characters; at most "
-                                  f"{limits.max_control_bytes} are accepted")
+            raise P.ProtocolError(
+                P.E_MALFORMED,
+                f"control message of {len(text)} characters; at most {limits.max_control_bytes} are accepted",
+            )
         msg = P.loads(text)
         kind = msg["type"]
         if kind not in ("open", "finish", "figures"):
@@ -320,29 +346,47 @@ class LvoServer:
             if session is not None:
                 raise P.ProtocolError(P.E_ALREADY_OPEN, "the session is already open")
             if msg.get("protocol") != P.PROTOCOL:
-                raise P.ProtocolError(P.E_VERSION, f"this server speaks protocol {P.PROTOCOL}, the client "
-                                      f"{msg.get('protocol')!r}", fatal=True)
+                raise P.ProtocolError(
+                    P.E_VERSION,
+                    f"this server speaks protocol {P.PROTOCOL}, the client {msg.get('protocol')!r}",
+                    fatal=True,
+                )
             intr = P.camera_from_wire(msg.get("camera"), limits.max_side)
             name = msg.get("name", "stream")
-            if not isinstance(name, str) or not name or len(name) > 80 or not name.isprintable() \
-                    or any(c in name for c in "/\\"):
-                raise P.ProtocolError(P.E_MALFORMED, "name: a printable string of 1 to 80 characters without "
-                                      "slashes", fatal=True)
+            if (
+                not isinstance(name, str)
+                or not name
+                or len(name) > 80
+                or not name.isprintable()
+                or any(c in name for c in "/\\")
+            ):
+                raise P.ProtocolError(
+                    P.E_MALFORMED, "name: a printable string of 1 to 80 characters without slashes", fatal=True
+                )
             if self.stopping:
                 raise P.ProtocolError(P.E_SHUTDOWN, "the server is stopping", fatal=True)
             sid = f"{next(self._ids)}-{secrets.token_hex(3)}"
+
             async def close() -> None:
                 if not ws.closed:
                     await ws.close(code=P.CLOSE_POLICY, message=P.E_RUN_FAILED.encode())
 
-            session = Session(sid, name, intr, self.predictor, self.config, limits, self.options.backpressure,
-                              send, remote, close)
+            session = Session(
+                sid, name, intr, self.predictor, self.config, limits, self.options.backpressure, send, remote, close
+            )
             self.sessions[sid] = session
             self._sockets[sid] = ws
-            await send({"type": "ready", "session": sid, "protocol": P.PROTOCOL, "limits": limits.to_wire(),
-                        "backpressure": self.options.backpressure,
-                        "networks": self.predictor is not None,
-                        "window": self.predictor.n_frames if self.predictor is not None else 0})
+            await send(
+                {
+                    "type": "ready",
+                    "session": sid,
+                    "protocol": P.PROTOCOL,
+                    "limits": limits.to_wire(),
+                    "backpressure": self.options.backpressure,
+                    "networks": self.predictor is not None,
+                    "window": self.predictor.n_frames if self.predictor is not None else 0,
+                }
+            )
             session.start()
             logger.info("session %s (%s) opened from %s, %dx%d", sid, name, remote, intr.width, intr.height)
             return session
@@ -397,8 +441,9 @@ class LvoServer:
             for w in pending:
                 w.cancel()
             if pending:
-                logger.warning("%d session(s) not finished within %.0f s: closed", len(pending),
-                               self.options.shutdown_grace_s)
+                logger.warning(
+                    "%d session(s) not finished within %.0f s: closed", len(pending), self.options.shutdown_grace_s
+                )
         for ws in list(self._sockets.values()):
             if not ws.closed:
                 await ws.close(code=P.CLOSE_GOING_AWAY, message=b"server stopping")
@@ -417,8 +462,10 @@ def run_server(server: LvoServer, announce=print) -> int:
         port = await server.start()
         host = server.options.host
         shown = f"[{host}]" if ":" in host else host
-        announce(f"lvo-serve listening on http://{shown}:{port}/ (live view); sessions at ws://{shown}:{port}"
-                 f"{P.SESSION_PATH}")
+        announce(
+            f"lvo-serve listening on http://{shown}:{port}/ (live view); sessions at ws://{shown}:{port}"
+            f"{P.SESSION_PATH}"
+        )
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):

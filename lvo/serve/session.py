@@ -48,9 +48,16 @@ class Limits:
     idle_timeout_s: float = 120.0
 
     def to_wire(self) -> dict:
-        return {"max_sessions": self.max_sessions, "queue": self.queue, "max_frame_bytes": self.max_frame_bytes,
-                "max_message_bytes": self.max_message_bytes, "max_control_bytes": self.max_control_bytes,
-                "max_side": self.max_side, "max_frames": self.max_frames, "idle_timeout_s": self.idle_timeout_s}
+        return {
+            "max_sessions": self.max_sessions,
+            "queue": self.queue,
+            "max_frame_bytes": self.max_frame_bytes,
+            "max_message_bytes": self.max_message_bytes,
+            "max_control_bytes": self.max_control_bytes,
+            "max_side": self.max_side,
+            "max_frames": self.max_frames,
+            "idle_timeout_s": self.idle_timeout_s,
+        }
 
 
 _FINISH = object()
@@ -124,8 +131,19 @@ class Session:
     """One session (see the module docstring).  ``send``: an async callable that sends one
     message (a dict, or its JSON text) to the client, and does nothing once the connection is gone."""
 
-    def __init__(self, sid: str, name: str, intrinsics, predictor, config, limits: Limits, backpressure: str,
-                 send, remote: str = "", close=None):
+    def __init__(
+        self,
+        sid: str,
+        name: str,
+        intrinsics,
+        predictor,
+        config,
+        limits: Limits,
+        backpressure: str,
+        send,
+        remote: str = "",
+        close=None,
+    ):
         from ..pipeline import Pipeline
 
         if backpressure not in BACKPRESSURE:
@@ -133,23 +151,23 @@ class Session:
         self.id, self.name, self.intrinsics = sid, name, intrinsics
         self.limits, self.backpressure, self.remote = limits, backpressure, remote
         self._send = send
-        self._close = close                  # async callable: end the connection (after a fatal error)
+        self._close = close  # async callable: end the connection (after a fatal error)
         self.pipe = Pipeline(predictor, config, name=name, report_updates=True)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"lvo-session-{sid}")
         self.queue = FrameQueue(limits.queue)
-        self.indices: list[int] = []         # pipeline index -> client index
-        self.last_index = -1                 # of the last frame accepted
+        self.indices: list[int] = []  # pipeline index -> client index
+        self.last_index = -1  # of the last frame accepted
         self.last_timestamp = -np.inf
-        self.state = "open"                  # open, finishing, finished, disconnected, failed, closed
+        self.state = "open"  # open, finishing, finished, disconnected, failed, closed
         self.frames_received = 0
         self.dropped = 0
         self.refused = 0
         self.kinds: Counter = Counter()
-        self.positions: dict[int, np.ndarray] = {}   # client index -> camera position (world)
+        self.positions: dict[int, np.ndarray] = {}  # client index -> camera position (world)
         self.latencies_ms: deque = deque(maxlen=200)
-        self.decode_s = 0.0                  # seconds spent decoding frames, and in the pipeline
+        self.decode_s = 0.0  # seconds spent decoding frames, and in the pipeline
         self.push_s = 0.0
-        self.waited_for_frames = 0           # times the pipeline found no frame waiting
+        self.waited_for_frames = 0  # times the pipeline found no frame waiting
         self.started = time.time()
         self.t_first: float | None = None
         self.t_last: float | None = None
@@ -170,7 +188,7 @@ class Session:
 
     async def _fail(self, message: str) -> None:
         self.state = "failed"
-        await self.queue.stop_frames()   # a receive loop waiting for room goes on (and sees the close)
+        await self.queue.stop_frames()  # a receive loop waiting for room goes on (and sees the close)
         await self.send(P.ProtocolError(P.E_RUN_FAILED, message, fatal=True).to_message())
         if self._close is not None:
             await self._close()
@@ -182,17 +200,23 @@ class Session:
             code = P.E_SHUTDOWN if self.state == "finishing" and not self.result_sent.is_set() else P.E_FINISHED
             raise P.ProtocolError(code, "the session takes no more frames", index=msg.index)
         if len(msg.data) > self.limits.max_frame_bytes:
-            raise P.ProtocolError(P.E_FRAME_TOO_LARGE, f"frame of {len(msg.data)} bytes; at most "
-                                  f"{self.limits.max_frame_bytes} are accepted", index=msg.index)
+            raise P.ProtocolError(
+                P.E_FRAME_TOO_LARGE,
+                f"frame of {len(msg.data)} bytes; at most {self.limits.max_frame_bytes} are accepted",
+                index=msg.index,
+            )
         if len(self.indices) + self.queue.frames_waiting() >= self.limits.max_frames:
-            raise P.ProtocolError(P.E_TOO_MANY_FRAMES, f"a session takes at most {self.limits.max_frames} frames",
-                                  index=msg.index)
+            raise P.ProtocolError(
+                P.E_TOO_MANY_FRAMES, f"a session takes at most {self.limits.max_frames} frames", index=msg.index
+            )
         if msg.index <= self.last_index:
-            raise P.ProtocolError(P.E_BAD_FRAME, f"frame index {msg.index} does not follow {self.last_index}",
-                                  index=msg.index)
+            raise P.ProtocolError(
+                P.E_BAD_FRAME, f"frame index {msg.index} does not follow {self.last_index}", index=msg.index
+            )
         if not msg.timestamp > self.last_timestamp:
-            raise P.ProtocolError(P.E_BAD_FRAME, f"timestamp {msg.timestamp!r} does not follow "
-                                  f"{self.last_timestamp!r}", index=msg.index)
+            raise P.ProtocolError(
+                P.E_BAD_FRAME, f"timestamp {msg.timestamp!r} does not follow {self.last_timestamp!r}", index=msg.index
+            )
         msg_t = (msg, time.perf_counter())
         queued, dropped = await self.queue.put_frame(msg_t, self.backpressure)
         for old, _ in dropped:
@@ -212,8 +236,11 @@ class Session:
     async def shutdown(self) -> None:
         """The server is stopping: take no more frames, finish with those received."""
         if self.state == "open":
-            await self.send(P.ProtocolError(P.E_SHUTDOWN, "the server is stopping: the session is finished with "
-                                            "the frames received so far").to_message())
+            await self.send(
+                P.ProtocolError(
+                    P.E_SHUTDOWN, "the server is stopping: the session is finished with the frames received so far"
+                ).to_message()
+            )
             await self.finish()
 
     # ------------------------------------------------------------------ the worker
@@ -229,8 +256,9 @@ class Session:
         if size is None:
             raise P.ProtocolError(P.E_BAD_FRAME, "not a PNG or JPEG image", index=msg.index)
         if size != (w, h):
-            raise P.ProtocolError(P.E_BAD_FRAME, f"frame is {size[0]}x{size[1]} but the session's camera is {w}x{h}",
-                                  index=msg.index)
+            raise P.ProtocolError(
+                P.E_BAD_FRAME, f"frame is {size[0]}x{size[1]} but the session's camera is {w}x{h}", index=msg.index
+            )
         img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None or img.shape[:2] != (h, w):
             raise P.ProtocolError(P.E_BAD_FRAME, "the image could not be decoded", index=msg.index)
@@ -269,18 +297,25 @@ class Session:
                 self.refused += 1
                 await self.send(exc.to_message())
                 continue
-            except Exception as exc:   # a failure inside the pipeline ends this session only
+            except Exception as exc:  # a failure inside the pipeline ends this session only
                 logger.exception("session %s: frame %d failed", self.id, msg.index)
                 await self._fail(f"the run failed on frame {msg.index}: {type(exc).__name__}: {exc}")
                 return
             self._record(est, gray, msg.index)
             ms = (time.perf_counter() - t_in) * 1000.0
             self.latencies_ms.append(ms)
-            await self.send({
-                "type": "pose", "index": msg.index, "timestamp": est.timestamp, "T_w": P.pose_to_wire(est.T_w),
-                "estimated": bool(est.estimated), "kind": est.kind,
-                "updated": {str(self.indices[i]): P.pose_to_wire(T) for i, T in est.updated.items()},
-                "server_ms": ms})
+            await self.send(
+                {
+                    "type": "pose",
+                    "index": msg.index,
+                    "timestamp": est.timestamp,
+                    "T_w": P.pose_to_wire(est.T_w),
+                    "estimated": bool(est.estimated),
+                    "kind": est.kind,
+                    "updated": {str(self.indices[i]): P.pose_to_wire(T) for i, T in est.updated.items()},
+                    "server_ms": ms,
+                }
+            )
 
     def _record(self, est, gray: np.ndarray, index: int) -> None:
         now = time.perf_counter()
@@ -297,7 +332,7 @@ class Session:
         try:
             await self._result(loop)
         finally:
-            self.result_sent.set()   # also when it failed: nothing more will come
+            self.result_sent.set()  # also when it failed: nothing more will come
 
     async def _result(self, loop) -> None:
         from ..errors import InputError
@@ -313,15 +348,23 @@ class Session:
             return
         self.final_stats = dict(res.stats)
         self.positions = {self.indices[k]: T[:3, 3].copy() for k, T in enumerate(res.optimized.poses)}
-        msg = {"type": "result", "session": self.id, "name": self.name, "frames": list(self.indices),
-               "timestamps": [float(t) for t in res.optimized.timestamps],
-               "optimized": [P.pose_to_wire(T) for T in res.optimized.poses],
-               "raw": None if res.raw is None else [P.pose_to_wire(T) for T in res.raw.poses],
-               "stats": res.stats, "dropped": self.dropped, "refused": self.refused}
-        await self._send(await loop.run_in_executor(None, P.dumps, msg))   # a long text: encoded off the loop
+        msg = {
+            "type": "result",
+            "session": self.id,
+            "name": self.name,
+            "frames": list(self.indices),
+            "timestamps": [float(t) for t in res.optimized.timestamps],
+            "optimized": [P.pose_to_wire(T) for T in res.optimized.poses],
+            "raw": None if res.raw is None else [P.pose_to_wire(T) for T in res.raw.poses],
+            "stats": res.stats,
+            "dropped": self.dropped,
+            "refused": self.refused,
+        }
+        await self._send(await loop.run_in_executor(None, P.dumps, msg))  # a long text: encoded off the loop
         self.state = "finished"
-        logger.info("session %s (%s): finished, %d frames, %d dropped", self.id, self.name, len(self.indices),
-                    self.dropped)
+        logger.info(
+            "session %s (%s): finished, %d frames, %d dropped", self.id, self.name, len(self.indices), self.dropped
+        )
 
     # ------------------------------------------------------------------ closing
     def close(self, state: str | None = None) -> None:
@@ -353,18 +396,34 @@ class Session:
             mode = str(self.pipe.mode.value)
         stats = None
         if self.final_stats is not None:
-            stats = {k: self.final_stats.get(k) for k in ("frames", "fps", "keyframes", "frames_lost",
-                                                           "initializations", "frames_interpolated", "mode")}
-        return {"id": self.id, "name": self.name, "state": self.state, "remote": self.remote,
-                "camera": {"width": self.intrinsics.width, "height": self.intrinsics.height},
-                "frames_received": self.frames_received, "frames_processed": n, "dropped": self.dropped,
-                "refused": self.refused, "mode": mode,
-                "kinds": {k: int(self.kinds.get(k, 0)) for k in ("held", "init", "keyframe", "frame", "lost")},
-                "fps": fps, "latency_ms": {"median": statistics.median(lat) if lat else None,
-                                           "p95": _percentile(lat, 95)},
-                "decode_s": self.decode_s, "pipeline_s": self.push_s, "waited_for_frames": self.waited_for_frames,
-                "queue_max": self.queue.max_seen, "frame_index": self.latest_index, "track": track, "stats": stats,
-                "figures": self.client_figures, "started": self.started}
+            stats = {
+                k: self.final_stats.get(k)
+                for k in ("frames", "fps", "keyframes", "frames_lost", "initializations", "frames_interpolated", "mode")
+            }
+        return {
+            "id": self.id,
+            "name": self.name,
+            "state": self.state,
+            "remote": self.remote,
+            "camera": {"width": self.intrinsics.width, "height": self.intrinsics.height},
+            "frames_received": self.frames_received,
+            "frames_processed": n,
+            "dropped": self.dropped,
+            "refused": self.refused,
+            "mode": mode,
+            "kinds": {k: int(self.kinds.get(k, 0)) for k in ("held", "init", "keyframe", "frame", "lost")},
+            "fps": fps,
+            "latency_ms": {"median": statistics.median(lat) if lat else None, "p95": _percentile(lat, 95)},
+            "decode_s": self.decode_s,
+            "pipeline_s": self.push_s,
+            "waited_for_frames": self.waited_for_frames,
+            "queue_max": self.queue.max_seen,
+            "frame_index": self.latest_index,
+            "track": track,
+            "stats": stats,
+            "figures": self.client_figures,
+            "started": self.started,
+        }
 
     def frame_jpeg(self) -> bytes | None:
         """The latest frame with its keypoints (rendered once per frame, on demand)."""

@@ -25,9 +25,9 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["PAGE_HTML", "VIEW_JS", "VIEW_CSS", "render_frame", "TRACK_COLOUR", "FEATURE_COLOUR"]
 
-TRACK_COLOUR = "#d62728"     # the trajectory's stroke (a test looks for it in a screenshot)
+TRACK_COLOUR = "#d62728"  # the trajectory's stroke (a test looks for it in a screenshot)
 FEATURE_COLOUR = (0, 255, 0)  # keypoints, RGB
-VIEW_WIDTH = 480              # the frame is downscaled to at most this width
+VIEW_WIDTH = 480  # the frame is downscaled to at most this width
 
 
 def render_frame(gray: np.ndarray, width: int = VIEW_WIDTH, n_features: int = 300, quality: int = 80) -> bytes:
@@ -42,12 +42,20 @@ def render_frame(gray: np.ndarray, width: int = VIEW_WIDTH, n_features: int = 30
     orb = cv2.ORB.create(nfeatures=int(n_features))
     keypoints = orb.detect(g, None)
     img = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
-    colour = tuple(int(c) for c in FEATURE_COLOUR[::-1])   # BGR
+    colour = tuple(int(c) for c in FEATURE_COLOUR[::-1])  # BGR
     for kp in keypoints:
         cv2.circle(img, (int(round(kp.pt[0])), int(round(kp.pt[1]))), 3, colour, 1, cv2.LINE_AA)
     # 4:4:4 chroma: the thin coloured circles keep their colour
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality),
-                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
+    ok, buf = cv2.imencode(
+        ".jpg",
+        img,
+        [
+            cv2.IMWRITE_JPEG_QUALITY,
+            int(quality),
+            cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+            cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
+        ],
+    )
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return buf.tobytes()
@@ -74,7 +82,8 @@ PAGE_HTML = """<!DOCTYPE html>
 </html>
 """
 
-VIEW_CSS = """
+VIEW_CSS = (
+    """
 body { font-family: system-ui, sans-serif; margin: 0; background: #f4f4f4; color: #222; }
 header { display: flex; gap: 1.5em; align-items: baseline; padding: 0.6em 1em; background: #1f2933; color: #fff; }
 header h1 { font-size: 1.2em; margin: 0; }
@@ -89,7 +98,9 @@ section.session h2 { font-size: 1.05em; margin: 0 0 0.5em 0; }
 .panels { display: grid; grid-template-columns: 322px minmax(0, 1fr); gap: 1em; align-items: start; }
 .right { display: flex; flex-wrap: wrap; gap: 1em; align-items: flex-start; }
 svg.top-view { width: 320px; height: 320px; background: #fafafa; border: 1px solid #ddd; }
-svg.top-view polyline.track { fill: none; stroke: """ + TRACK_COLOUR + """; stroke-width: 2.5;
+svg.top-view polyline.track { fill: none; stroke: """
+    + TRACK_COLOUR
+    + """; stroke-width: 2.5;
   vector-effect: non-scaling-stroke; stroke-linejoin: round; }
 svg.top-view circle.current { fill: #1f77b4; }
 svg.top-view line.axis { stroke: #bbb; stroke-width: 1; vector-effect: non-scaling-stroke; }
@@ -99,6 +110,7 @@ table.figures { border-collapse: collapse; font-size: 0.9em; }
 table.figures td, table.figures th { padding: 0.15em 0.6em; border-bottom: 1px solid #eee; text-align: left; }
 table.figures td.value { text-align: right; font-variant-numeric: tabular-nums; }
 """
+)
 
 VIEW_JS = r"""
 "use strict";
