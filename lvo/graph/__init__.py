@@ -7,6 +7,8 @@ This room knows poses and factors (numpy, gtsam), never torch.
 * :mod:`lvo.graph.smoother`: :class:`KeyframeGraph` (X(id) nodes, L(id) landmarks),
   prior/between/window/projection/depth-prior/point-prior factors, robust kernels, validation
   before gtsam, iSAM2 (QR) and a batch LM pass.
+* :mod:`lvo.graph.config`: :class:`GraphConfig`; :mod:`lvo.graph.records`: pose validation and one
+  record type per factor kind.
 * :mod:`lvo.graph.segments`: :class:`SegmentedGraph`, a run's graph closed every
   ``segment_frames`` frames and continued from its last poses.
 * :mod:`lvo.graph.noise`: sigmas of composed poses; robust kernels by name.

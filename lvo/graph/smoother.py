@@ -12,8 +12,8 @@ What goes in
     non-adjacent pairs, so overlapping windows constrain each relative pose several times),
     ``add_landmark``, ``add_projection`` (``GenericProjectionFactorCal3_S2``), ``add_depth_prior``
     (:mod:`lvo.graph.factors`) and ``add_point_prior`` (a weak ``PriorFactorPoint3``).  Each
-    factor kind has its own small record type (:class:`PriorRecord`, ...), which builds the gtsam
-    factor when it enters iSAM2.
+    factor kind has its own small record type (:mod:`lvo.graph.records`), which builds the gtsam
+    factor when it enters iSAM2; the settings are :class:`lvo.graph.config.GraphConfig`.
 
 Noise
     Network between factors get ``GraphConfig`` sigmas growing with the number of composed
@@ -54,10 +54,20 @@ import numpy as np
 from gtsam import Pose3
 from gtsam.symbol_shorthand import L, X
 
-from lvo.config import Annotated, Check, at_least, doc, positive, validate
-from lvo.geometry import se3
-from lvo.graph.factors import depth_prior_factor, depth_sigma
+from lvo.config import validate
+from lvo.graph.config import GraphConfig
+from lvo.graph.factors import depth_sigma
 from lvo.graph.noise import between_sigmas, make_robust
+from lvo.graph.records import (
+    BetweenRecord,
+    DepthRecord,
+    PointPriorRecord,
+    PriorRecord,
+    ProjectionRecord,
+    _Record,
+    clean_pose,
+    to_calibration,
+)
 from lvo.graph.window import window_pairs
 
 logger = logging.getLogger(__name__)
@@ -65,92 +75,6 @@ logger = logging.getLogger(__name__)
 __all__ = ["GraphConfig", "KeyframeGraph", "clean_pose", "to_calibration"]
 
 Kernel = Literal["cauchy", "huber", "tukey", "gemanmcclure", "none"]
-
-
-@dataclass(frozen=True)
-class GraphConfig:
-    """Settings of the keyframe graph (SI units; translations in map units in a run)."""
-
-    rot_sigma: Annotated[float, positive("rad, one adjacent network prediction (x sqrt(k) over k steps)")] = 0.01
-    trans_sigma: Annotated[float, positive("m, one adjacent network prediction")] = 0.05
-    sigma_growth: Annotated[
-        Literal["sqrt", "linear", "none"], doc("sigma of a pose composed over k steps: x sqrt(k), x k, or constant")
-    ] = "sqrt"
-    kernel: Annotated[Kernel, doc("robust kernel of the network between factors")] = "cauchy"
-    kernel_param: Annotated[float | None, positive("its parameter (null: lvo.graph.noise's default)")] = None
-    prior_rot_sigma: Annotated[float, positive("rad, prior on the first node")] = 1e-4
-    prior_trans_sigma: Annotated[float, positive("m, prior on the first node")] = 1e-4
-    pixel_sigma: Annotated[float, positive("px, reprojection factors")] = 1.0
-    projection_kernel: Annotated[Kernel, doc("robust kernel of the reprojection factors")] = "huber"
-    projection_kernel_param: Annotated[float | None, positive("its parameter (null: default)")] = None
-    depth_sigma_a: Annotated[float, positive("m, depth prior sigma = a + b d^2")] = 0.05
-    depth_sigma_b: Annotated[float, at_least(0, "1/m, depth prior sigma = a + b d^2")] = 0.003
-    depth_kernel: Annotated[Kernel, doc("robust kernel of the depth priors")] = "huber"
-    depth_kernel_param: Annotated[float | None, positive("its parameter (null: default)")] = None
-    relinearize_threshold: Annotated[float, positive("iSAM2 relinearization threshold")] = 0.1
-    relinearize_skip: Annotated[int, at_least(1, "iSAM2 relinearizes every N updates")] = 10
-    factorization: Annotated[Literal["QR", "CHOLESKY"], doc("iSAM2 factorization (Cholesky fails on long chains)")] = (
-        "QR"
-    )
-    batch_max_iterations: Annotated[int, at_least(1, "Levenberg-Marquardt iterations of --batch-lm")] = 100
-    batch_ordering: Annotated[Literal["COLAMD", "METIS"], doc("Levenberg-Marquardt ordering")] = "COLAMD"
-    orthonormal_tol: Annotated[float, positive("|R^T R - I| above this: re-orthonormalized")] = 1e-6
-    orthonormal_reject: Annotated[float, positive("|R^T R - I| above this: rejected")] = 1e-2
-    min_pose_projections: Annotated[int, at_least(1, "projections to known landmarks that determine a pose")] = 3
-    min_landmark_projections: Annotated[int, at_least(1, "projections that determine a landmark")] = 2
-    segment_frames: Annotated[
-        int, Check(ge=0, doc="close the graph every N frames and continue from its last poses (0: one graph)")
-    ] = 100
-
-
-def clean_pose(T, tol: float = 1e-6, reject: float = 1e-2):
-    """Validate a 4x4 rigid transform.  Returns ``(T_clean, status)``.
-
-    ``status`` is "ok", "orthonormalized" (rotation drift in (tol, reject] re-projected onto
-    SO(3) by SVD) or a rejection reason ("bad_shape", "non_finite", "not_rigid",
-    "not_rotation"), in which case ``T_clean`` is None.
-    """
-    try:
-        A = np.asarray(T, dtype=np.float64)
-    except (TypeError, ValueError):
-        return None, "bad_shape"
-    if A.shape != (4, 4):
-        return None, "bad_shape"
-    if not np.isfinite(A).all():
-        return None, "non_finite"
-    if abs(A[3, 0]) > 1e-6 or abs(A[3, 1]) > 1e-6 or abs(A[3, 2]) > 1e-6 or abs(A[3, 3] - 1.0) > 1e-6:
-        return None, "not_rigid"
-    R = A[:3, :3]
-    D = R.T @ R
-    D[0, 0] -= 1.0
-    D[1, 1] -= 1.0
-    D[2, 2] -= 1.0
-    err = math.sqrt(float((D * D).sum()))
-    det = (
-        R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1])
-        - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
-        + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0])
-    )
-    if err > reject or det <= 0:
-        return None, "not_rotation"
-    if err > tol:
-        out = A.copy()
-        out[:3, :3] = se3.orthonormalize(R)
-        out[3] = [0.0, 0.0, 0.0, 1.0]
-        return out, "orthonormalized"
-    return A, "ok"
-
-
-def to_calibration(c) -> gtsam.Cal3_S2:
-    """A ``gtsam.Cal3_S2`` from an ``Intrinsics`` (lvo.geometry.camera), a 3x3 K or a Cal3_S2."""
-    if isinstance(c, gtsam.Cal3_S2):
-        return c
-    if hasattr(c, "fx") and hasattr(c, "cy"):
-        return gtsam.Cal3_S2(float(c.fx), float(c.fy), 0.0, float(c.cx), float(c.cy))
-    K = np.asarray(c, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"calibration must be Intrinsics, a finite 3x3 K or Cal3_S2, got shape {K.shape}")
-    return gtsam.Cal3_S2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2])
 
 
 def _named_key(message: str) -> int | None:
@@ -161,89 +85,6 @@ def _named_key(message: str) -> int | None:
 
 def _is_pose(key: int) -> bool:
     return gtsam.Symbol(key).chr() == ord("x")
-
-
-# ---------------------------------------------------------------------------- factor records
-@dataclass(eq=False, kw_only=True)
-class _Record:
-    """A validated factor kept in Python: its keys and, once committed, its index in iSAM2."""
-
-    handle: int
-    keys: tuple[int, ...]
-    isam_index: int | None = None
-    kind = ""
-
-    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
-        raise NotImplementedError
-
-
-@dataclass(eq=False, kw_only=True)
-class PriorRecord(_Record):
-    T: np.ndarray
-    sigmas: np.ndarray
-    kind = "prior"
-
-    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
-        return gtsam.PriorFactorPose3(self.keys[0], Pose3(self.T), gtsam.noiseModel.Diagonal.Sigmas(self.sigmas))
-
-
-@dataclass(eq=False, kw_only=True)
-class BetweenRecord(_Record):
-    T: np.ndarray
-    sigmas: np.ndarray
-    sigma_scale: float
-    kernel: str
-    kernel_param: float | None
-    source: str
-    kind = "between"
-
-    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
-        noise = make_robust(
-            gtsam.noiseModel.Diagonal.Sigmas(self.sigmas * self.sigma_scale), self.kernel, self.kernel_param
-        )
-        return gtsam.BetweenFactorPose3(self.keys[0], self.keys[1], Pose3(self.T), noise)
-
-
-@dataclass(eq=False, kw_only=True)
-class ProjectionRecord(_Record):
-    uv: np.ndarray
-    sigma: float
-    kernel: str
-    kernel_param: float | None
-    kind = "projection"
-
-    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
-        noise = make_robust(gtsam.noiseModel.Isotropic.Sigma(2, self.sigma), self.kernel, self.kernel_param)
-        assert graph.calibration is not None  # add_projection refuses without one; it is never unset
-        return gtsam.GenericProjectionFactorCal3_S2(self.uv, noise, self.keys[0], self.keys[1], graph.calibration)
-
-
-@dataclass(eq=False, kw_only=True)
-class DepthRecord(_Record):
-    depth: float
-    sigma: float
-    kind = "depth"
-
-    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
-        cfg = graph.config
-        return depth_prior_factor(
-            self.keys[0],
-            self.keys[1],
-            self.depth,
-            self.sigma,
-            kernel=cfg.depth_kernel,
-            kernel_param=cfg.depth_kernel_param,
-        )
-
-
-@dataclass(eq=False, kw_only=True)
-class PointPriorRecord(_Record):
-    point: np.ndarray
-    sigma: float
-    kind = "point_prior"
-
-    def build(self, graph: KeyframeGraph) -> gtsam.NonlinearFactor:
-        return gtsam.PriorFactorPoint3(self.keys[0], self.point, gtsam.noiseModel.Isotropic.Sigma(3, self.sigma))
 
 
 @dataclass
