@@ -27,21 +27,11 @@ import numpy as np
 from ..errors import InputError
 from .calibration import CameraCalibration, read_camera_yaml
 from .frames import read_depth_png, read_image
-from .source import CameraSource, check_image_sizes, check_increasing, find_camera_yaml, list_images
-from .trajectory import read_times
+from .source import CameraSource, check_image_sizes, find_camera_yaml, list_images, read_frame_times
 
 logger = logging.getLogger(__name__)
 
 NOMINAL_FRAME_INTERVAL = 0.1  # s, when neither times.txt nor an fps says otherwise (as for KITTI without times.txt)
-
-
-def _data_lines(path: Path) -> list[int]:
-    out = []
-    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
-        st = line.strip()
-        if st and not st.startswith("#"):
-            out.append(n)
-    return out
 
 
 class ImageFolderSequence(CameraSource):
@@ -84,12 +74,7 @@ class ImageFolderSequence(CameraSource):
         self._init_camera(calib, w, h, self.image_paths[0])
         times_path = self.dir / "times.txt"
         if times_path.is_file():
-            self.times = read_times(times_path)
-            if len(self.times) != len(self.image_paths):
-                raise InputError(
-                    f"{len(self.times)} timestamps but {len(self.image_paths)} images in the folder", times_path
-                )
-            check_increasing(self.times, times_path, _data_lines(times_path))
+            self.times = read_frame_times(times_path, len(self.image_paths), "in the folder")
         else:
             fps = self.calibration.fps
             if fps is not None and not (np.isfinite(fps) and fps > 0):

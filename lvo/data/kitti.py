@@ -39,8 +39,8 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.camera import Intrinsics, check_intrinsics
 from .frames import Frame, make_frame, read_depth_png, read_image
-from .source import check_image_sizes, check_increasing
-from .trajectory import Trajectory, read_kitti, read_times
+from .source import check_image_sizes, check_increasing, read_frame_times
+from .trajectory import Trajectory, read_kitti
 
 logger = logging.getLogger(__name__)
 
@@ -85,16 +85,6 @@ def _list_images(folder: Path) -> list[Path]:
     if not folder.is_dir():
         raise InputError("image folder not found", folder)
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in _IMG_EXT)
-
-
-def _data_line_numbers(path: Path) -> list[int]:
-    """The 1-based line numbers of a text file's data lines (not blank, not ``#``)."""
-    out = []
-    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
-        st = line.strip()
-        if st and not st.startswith("#"):
-            out.append(n)
-    return out
 
 
 def available_sequences(root: str | Path) -> list[str]:
@@ -189,12 +179,7 @@ class KittiOdometrySequence:
         self.intrinsics = self.native_intrinsics if size is None else self.native_intrinsics.resized(size[1], size[0])
         times_path = self.dir / "times.txt"
         if times_path.is_file():
-            self.times = read_times(times_path)
-            if len(self.times) != len(self.image_paths):
-                raise InputError(
-                    f"{len(self.times)} timestamps but {len(self.image_paths)} images in {self.image_dir}", times_path
-                )
-            check_increasing(self.times, times_path, _data_line_numbers(times_path))
+            self.times = read_frame_times(times_path, len(self.image_paths), f"in {self.image_dir}")
         else:
             self.times = np.arange(len(self.image_paths)) * 0.1
         self.pose_path = pose_path

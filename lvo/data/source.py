@@ -47,7 +47,7 @@ from ..errors import InputError
 from ..geometry import se3
 from .calibration import CameraCalibration, read_camera_yaml
 from .frames import Frame, make_frame
-from .trajectory import Trajectory
+from .trajectory import Trajectory, data_line_numbers, read_times
 
 logger = logging.getLogger(__name__)
 
@@ -129,6 +129,16 @@ def check_image_sizes(paths, what: str = "image", unreadable: str = "raise") -> 
                 p,
             )
     return first
+
+
+def read_frame_times(path: Path, n_frames: int, where: str) -> np.ndarray:
+    """A ``times.txt`` of one timestamp per frame: as many as the ``n_frames`` images ``where``, strictly
+    increasing; InputError naming the file (and line)."""
+    times = read_times(path)
+    if len(times) != n_frames:
+        raise InputError(f"{len(times)} timestamps but {n_frames} images {where}", path)
+    check_increasing(times, path, data_line_numbers(path))
+    return times
 
 
 def check_increasing(times, path, lines=None, what: str = "timestamps") -> np.ndarray:

@@ -88,6 +88,11 @@ def _numbers(path: Path, lineno: int, text: str, expected: tuple[int, ...], what
     return vals
 
 
+def data_line_numbers(path: str | Path) -> list[int]:
+    """The 1-based numbers of a text file's data lines (not blank, not ``#``)."""
+    return [n for n, _ in _data_lines(Path(path))]
+
+
 def _data_lines(path: Path):
     try:
         text = Path(path).read_text()
