@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import InputError
 from .calibration import CameraCalibration, read_camera_yaml
 from .source import CameraSource, check_image_sizes, check_increasing, find_camera_yaml, ground_truth_at
-from .trajectory import Trajectory, read_tum
+from .trajectory import Trajectory, data_line_numbers, read_tum
 
 logger = logging.getLogger(__name__)
 
@@ -147,15 +147,6 @@ def _check_listed(folder: Path, list_path: Path, names: list[str], lines: list[i
     return paths
 
 
-def _data_lines(path: Path) -> list[int]:
-    out = []
-    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
-        st = line.strip()
-        if st and not st.startswith("#"):
-            out.append(n)
-    return out
-
-
 class TumRgbdSequence(CameraSource):
     """A TUM RGB-D sequence: RGB frames (with an associated depth image where there is ``depth.txt``),
     undistorted, with sensor depth and ground truth at the frame times.
@@ -222,7 +213,7 @@ class TumRgbdSequence(CameraSource):
         self.groundtruth: Trajectory | None = None
         if gt_path.is_file():
             self.groundtruth = read_tum(gt_path, duplicates="first")
-            check_increasing(self.groundtruth.timestamps, gt_path, _data_lines(gt_path), "ground-truth timestamps")
+            check_increasing(self.groundtruth.timestamps, gt_path, data_line_numbers(gt_path), "ground-truth timestamps")
             self.groundtruth.name = "groundtruth"
         self.ground_truth_raw = self.groundtruth
         self._gt = (
