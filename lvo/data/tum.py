@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import InputError
 from .calibration import CameraCalibration, read_camera_yaml
 from .source import CameraSource, check_image_sizes, check_increasing, find_camera_yaml, ground_truth_at
-from .trajectory import Trajectory, data_line_numbers, read_tum
+from .trajectory import Trajectory, read_tum
 
 logger = logging.getLogger(__name__)
 
@@ -212,8 +212,7 @@ class TumRgbdSequence(CameraSource):
         gt_path = self.dir / "groundtruth.txt"
         self.groundtruth: Trajectory | None = None
         if gt_path.is_file():
-            self.groundtruth = read_tum(gt_path, duplicates="first")
-            check_increasing(self.groundtruth.timestamps, gt_path, data_line_numbers(gt_path), "ground-truth timestamps")
+            self.groundtruth = read_tum(gt_path, duplicates="first")  # refuses stamps out of order
             self.groundtruth.name = "groundtruth"
         self.ground_truth_raw = self.groundtruth
         self._gt = (
