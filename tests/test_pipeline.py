@@ -1,4 +1,5 @@
 """The run-time pipeline end to end on the synthetic world, with stand-in networks (tests/oracle.py)."""
+
 import dataclasses
 from pathlib import Path
 
@@ -54,8 +55,11 @@ def test_full_pipeline_beats_raw_network_and_geometry(full_run, geometry_run):
     assert st["initializations"] == 1 and st["init_frames"][0] >= 2
     assert 3 <= st["keyframes"] < N // 2
     assert st["frames_lost"] == 0 and st["failed_updates"] == 0
-    raw, opt, geo = _ate(full_run, full_run.raw), _ate(full_run, full_run.optimized), \
-        _ate(geometry_run, geometry_run.optimized)
+    raw, opt, geo = (
+        _ate(full_run, full_run.raw),
+        _ate(full_run, full_run.optimized),
+        _ate(geometry_run, geometry_run.optimized),
+    )
     assert opt < 0.7 * raw, (opt, raw)
     assert opt < geo, (opt, geo)
     # the path is ~60 m: the fused trajectory stays within about 1 % of it
@@ -68,7 +72,9 @@ def test_network_and_depth_scales_are_tied(seq):
     apart): with ``network_scale_frames`` the pipeline measures the pose network's translation
     against the depth-scaled geometry and rescales it."""
     pred = OraclePredictor(seq, depth_scale=0.5, bias=2.0, trans_noise=0.01, rot_noise=0.002, seed=2)
-    res = run_sequence(seq, pred, RunConfig(fusion=FusionConfig(network_scale_frames=20)), max_frames=40, progress=False)
+    res = run_sequence(
+        seq, pred, RunConfig(fusion=FusionConfig(network_scale_frames=20)), max_frames=40, progress=False
+    )
     assert res.stats["network_scale"] == pytest.approx(0.5, rel=0.05)
     assert res.stats["network_scale_measured"] == pytest.approx(0.5, rel=0.05)
     # the optimized trajectory is in the map's (depth) unit: half of metric
@@ -150,19 +156,22 @@ def test_faults_never_reach_gtsam(seq):
     assert _ate(res, res.optimized) < 0.05 * res.ground_truth.path_lengths()[-1]
 
 
-@pytest.mark.parametrize("text, message", [
-    ("tracker:\n  keyframe_every: 3\n", "run.yaml: unknown key tracker.keyframe_every"),
-    ("landmarks:\n  max_projections: many\n", "run.yaml: landmarks.max_projections: expected an integer"),
-    ("frontend:\n  n_features: lots\n", "run.yaml: frontend.n_features: expected an integer"),
-    ("frontend:\n  n_features: -5\n", "run.yaml: frontend.n_features must be >= 50, got -5"),
-    ("frontend:\n  guided_max_candidates: 0\n", "run.yaml: frontend.guided_max_candidates must be >= 1"),
-    ("graph:\n  segment_frames: -3\n", "run.yaml: graph.segment_frames must be >= 0, got -3"),
-    ("tracking:\n  nominal_depth: 0\n", "run.yaml: tracking.nominal_depth must be > 0, got 0"),
-    ("graph:\n  depth_sigma_a: .nan\n", "run.yaml: graph.depth_sigma_a must be a finite number"),
-    ("domain:\n  depth_inlier_fraction: 1.5\n", "run.yaml: domain.depth_inlier_fraction must be <= 1"),
-    ("graph:\n  factorization: LU\n", "run.yaml: graph.factorization: 'LU' is not one of"),
-    ("fusion: 3\n", "run.yaml: fusion: expected a mapping"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("tracker:\n  keyframe_every: 3\n", "run.yaml: unknown key tracker.keyframe_every"),
+        ("landmarks:\n  max_projections: many\n", "run.yaml: landmarks.max_projections: expected an integer"),
+        ("frontend:\n  n_features: lots\n", "run.yaml: frontend.n_features: expected an integer"),
+        ("frontend:\n  n_features: -5\n", "run.yaml: frontend.n_features must be >= 50, got -5"),
+        ("frontend:\n  guided_max_candidates: 0\n", "run.yaml: frontend.guided_max_candidates must be >= 1"),
+        ("graph:\n  segment_frames: -3\n", "run.yaml: graph.segment_frames must be >= 0, got -3"),
+        ("tracking:\n  nominal_depth: 0\n", "run.yaml: tracking.nominal_depth must be > 0, got 0"),
+        ("graph:\n  depth_sigma_a: .nan\n", "run.yaml: graph.depth_sigma_a must be a finite number"),
+        ("domain:\n  depth_inlier_fraction: 1.5\n", "run.yaml: domain.depth_inlier_fraction must be <= 1"),
+        ("graph:\n  factorization: LU\n", "run.yaml: graph.factorization: 'LU' is not one of"),
+        ("fusion: 3\n", "run.yaml: fusion: expected a mapping"),
+    ],
+)
 def test_run_config_refuses_bad_keys(tmp_path, text, message):
     p = tmp_path / "run.yaml"
     p.write_text(text)
@@ -198,7 +207,7 @@ def test_stream_gives_the_same_result_as_run_sequence(seq, full_run):
     # the frame that ends the check brings the held frames' poses as updates
     first = estimates[len(held)]
     assert set(range(len(held))) <= set(first.updated)
-    later = [e for e in estimates[len(held) + 1:] if e.kind == "keyframe"]
+    later = [e for e in estimates[len(held) + 1 :] if e.kind == "keyframe"]
     assert later and all(e.updated and max(e.updated) < e.index for e in later)
     for e in estimates:
         assert e.T_w.shape == (4, 4) and np.all(np.isfinite(e.T_w))
@@ -223,7 +232,7 @@ def test_ground_plane_height_from_exact_depth(seq):
         assert plane is not None and plane.normal[1] > 0.9 and plane.inliers > 0.5
         heights.append(plane.height)
     assert np.median(heights) == pytest.approx(1.65, rel=0.02)
-    assert camera_height(np.full((128, 416), 10.0), seq[0].intrinsics.K) is None   # a wall, no ground
+    assert camera_height(np.full((128, 416), 10.0), seq[0].intrinsics.K) is None  # a wall, no ground
 
 
 @pytest.mark.slow
@@ -247,8 +256,29 @@ def test_sensor_depth_gives_a_metric_rgbd_run(synth_root):
     seq = KittiOdometrySequence(synth_root, "09", load_depth=True)
     res = run_sequence(seq, None, RunConfig(), max_frames=N, progress=False, depth_source="sensor")
     assert res.stats["mode"] == "rgbd" and res.stats["frames_lost"] == 0
-    k0 = res.stats["init_frames"][0]   # the frames the first initialization consumed come first
+    k0 = res.stats["init_frames"][0]  # the frames the first initialization consumed come first
     est, gt = res.optimized.poses, res.ground_truth.poses
-    ratio = [np.linalg.norm(se3.relative(est[a], est[a + 1])[:3, 3]) / np.linalg.norm(se3.relative(gt[a], gt[a + 1])[:3, 3])
-             for a in range(k0, N - 1)]
+    ratio = [
+        np.linalg.norm(se3.relative(est[a], est[a + 1])[:3, 3]) / np.linalg.norm(se3.relative(gt[a], gt[a + 1])[:3, 3])
+        for a in range(k0, N - 1)
+    ]
     assert np.median(ratio) == pytest.approx(1.0, abs=0.02) and np.percentile(ratio, 90) < 1.06
+
+
+@pytest.mark.parametrize("kind", ["nan", "constant"])
+def test_a_depth_network_without_usable_depth_is_out_of_domain(seq, kind):
+    """A depth network that outputs NaN, or one value everywhere, explains no two-view match: the
+    start-up check says out of domain and the run goes geometry first (it used to pass as in domain)."""
+
+    class NoDepth(OraclePredictor):
+        def predict_depth(self, images):
+            d = super().predict_depth(images)
+            return np.full_like(d, np.nan) if kind == "nan" else np.full_like(d, 7.0)
+
+    pred = NoDepth(seq, depth_scale=0.5, trans_noise=0.01, rot_noise=0.002, seed=5)
+    pipe = Pipeline(pred, RunConfig(), name="09")
+    for t in range(30):
+        pipe.push(seq[t])
+    dom = pipe.domain
+    assert dom["depth_unusable"] > 0 and dom["depth_inlier_fraction"] == 0.0
+    assert not dom["depth_in_domain"] and not dom["in_domain"] and pipe.mode is Mode.GEOMETRY_FIRST

@@ -41,6 +41,14 @@ def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0))))
 
 
+def _usable(depth: np.ndarray | None) -> bool:
+    """A depth map with positive finite values that are not all the same."""
+    if depth is None:
+        return False
+    valid = depth[depth > 0]
+    return bool(valid.size) and float(valid.max() - valid.min()) > 1e-6 * float(valid.max())
+
+
 def _essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_matches: int, rng=None):
     """Matched pixels of a and b with the essential-matrix RANSAC's E and inlier mask, or None."""
     pairs = match_descriptors(a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check)
@@ -108,7 +116,7 @@ def network_in_domain(
         out["pairs"] = len(rot)
     # depth: back-project frame i's features with the predicted depth and localize frame i+gap
     # against them; distorted depth leaves few consistent matches, whatever its scale
-    fractions = []
+    fractions, unusable = [], 0
     for i in range(0, len(ffs) - gap, max(1, gap)):
         fa = ffs[i]
         res = _essential_inliers(fa, ffs[i + gap], frontend, cfg.min_matches, rng)
@@ -119,6 +127,10 @@ def network_in_domain(
         depth = sanitize_depth(
             predictor.predict_depth(frames[i].image[None])[0] if depth_of is None else depth_of(frames[i])
         )
+        if not _usable(depth):  # NaN, non-positive or constant: no depth at all, which explains nothing
+            unusable += 1
+            fractions.append(0.0)
+            continue
         z, ok = sample_depth(depth, uva, fa.intrinsics.width, fa.intrinsics.height)
         if ok.sum() < cfg.min_depth_points:
             continue
@@ -129,6 +141,7 @@ def network_in_domain(
         fractions.append(0.0 if T is None else float(inliers.sum()) / float(ok.sum()))
     if fractions:
         out["depth_inlier_fraction"] = float(np.median(fractions))
+    out["depth_unusable"] = unusable
     bad_rot = out["rot_deg"] is not None and out["rot_deg"] > cfg.rot_deg
     bad_dir = out["dir_deg"] is not None and out["dir_deg"] > cfg.dir_deg
     frac = out["depth_inlier_fraction"]
