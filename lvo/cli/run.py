@@ -23,7 +23,7 @@ class RunOutputNames:
 
     PATTERN = re.compile(
         r"(.+_(raw|optimized)\.(txt|tum)|report\.(json|md|html)|table\.(md|csv)|.+_ape\.zip"
-        r"|.+\.png|run-\d+)"
+        r"|.+\.png|run-\d+|(.+_)?adapted\.pt)"
     )
 
     def __contains__(self, name: object) -> bool:
@@ -119,6 +119,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="run every sequence N times with seeds SEED, SEED+1, ... into OUT/run-<seed>/ and write "
         "OUT/table.md and table.csv (mean, std, max over the runs)",
     )
+    p.add_argument(
+        "--adapt",
+        nargs="?",
+        const="offline",
+        choices=("offline", "online"),
+        help="fine-tune the networks self-supervised on the sequence first (offline, the default) or while it "
+        "runs (online); the adapted model is written to OUT/adapted.pt",
+    )
+    p.add_argument("--adapt-steps", type=int, help="offline adaptation: optimizer steps (default: lvo.adapt's)")
+    p.add_argument("--adapt-seconds", type=float, help="offline adaptation: a time budget in seconds")
     p.add_argument(
         "--overwrite",
         action="store_true",
@@ -255,6 +265,76 @@ def _check_before_running(seqs, args, predictor, compare, outputs) -> None:
             outputs.read_comparison(path, like)  # one pose per frame run (or frame-indexed within them)
 
 
+def _adapt(seq, predictor, args, config, pipeline):
+    """The networks a sequence runs with under ``--adapt``: ``(predictor, online adapter or None, figures)``.
+
+    Offline: :func:`lvo.adapt.adapt` first (its model is kept for OUT/adapted.pt); the figures hold the
+    adaptation's record and, before and after, the start-up domain check and (with ground truth) the
+    raw network's ATE and snippet ATE.  Online: a fresh copy of the networks and an OnlineAdapter
+    that steps between frames."""
+    if not args.adapt:
+        return predictor, None, {}
+    if predictor is None:
+        raise InputError("adaptation needs the networks (not --geometry-only)", "--adapt")
+    from ..adapt import OnlineAdapter, adapt
+
+    if args.adapt == "online":
+        own = pipeline.load_predictor(args.checkpoint)  # the adapter swaps its weights: one copy per sequence
+        return own, OnlineAdapter(own, seed=config.frontend.ransac_seed), {"adapt_mode": "online"}
+    result = adapt(
+        seq,
+        predictor,
+        steps=args.adapt_steps,
+        seconds=args.adapt_seconds,
+        seed=config.frontend.ransac_seed,
+        progress=not args.no_progress,
+    )
+    args.adapted = getattr(args, "adapted", {})
+    args.adapted[seq.name] = result
+    rec = result.record
+    figures = {
+        "adapt_mode": "offline",
+        "adapt_steps": rec.get("steps"),
+        "adapt_seconds": rec.get("seconds"),
+        "adapt_photometric_before": rec.get("photometric_before"),
+        "adapt_photometric_after": rec.get("photometric_after"),
+        "adapt_stopped": None if not rec.get("stopped") else str(rec["stopped"]),
+    }
+    figures.update(_adaptation_figures(seq, predictor, result.predictor, args, config))
+    return result.predictor, None, figures
+
+
+def _adaptation_figures(seq, before, after, args, config) -> dict:
+    """The start-up check and the raw network chain before and after adaptation."""
+    import numpy as np
+
+    from ..adapt import raw_chain
+    from ..data.source import evaluation_reference
+    from ..data.trajectory import Trajectory
+    from ..eval.report import evaluate_one
+    from ..pipeline.domain import network_in_domain
+
+    n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
+    head = [seq[i] for i in range(min(n, 17))]
+    out = {}
+    for tag, pred in (("before", before), ("after", after)):
+        dom = network_in_domain(head, pred, config.frontend, config.domain)
+        out[f"adapt_in_domain_{tag}"] = dom["in_domain"]
+        out[f"adapt_depth_inlier_fraction_{tag}"] = dom["depth_inlier_fraction"]
+        out[f"adapt_rot_deg_{tag}"] = dom["rot_deg"]
+    ref, how, max_diff = evaluation_reference(seq)
+    if ref is not None:
+        if how == "frames":
+            ref = Trajectory(ref.poses[:n], np.asarray(seq.times[:n], dtype=np.float64), name="reference")
+        fmt = "tum" if how == "timestamps" else "kitti"
+        for tag, pred in (("before", before), ("after", after)):
+            raw = Trajectory(raw_chain(pred, seq, count=n), np.asarray(seq.times[:n], dtype=np.float64), name=tag)
+            f = evaluate_one(ref, raw, fmt, "sim3", max_diff, "none", tag, "evo", None).figures
+            out[f"adapt_raw_ate_{tag}"] = f["ate"]["rmse"]
+            out[f"adapt_raw_snippet_{tag}"] = f["snippet_ate"]["mean"]
+    return out
+
+
 def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
 
     compare = _compare_map(args.compare, [s.name for s in seqs])
@@ -262,18 +342,21 @@ def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
     _check_before_running(seqs, args, predictor, compare, outputs)
 
     def run_all(cfg):
-        results = [
-            pipeline.run_sequence(
+        results = []
+        for seq in seqs:
+            run_pred, adapter, figures = _adapt(seq, predictor, args, cfg, pipeline)
+            res = pipeline.run_sequence(
                 seq,
-                predictor,
+                run_pred,
                 cfg,
                 max_frames=args.max_frames,
                 progress=not args.no_progress,
                 depth_source=args.depth_source,
                 camera_height=args.camera_height,
+                adapter=adapter,
             )
-            for seq in seqs
-        ]
+            res.stats.update(figures)
+            results.append(res)
         args.not_results = [(r.sequence, r.stats["verdict_reason"]) for r in results if r.stats["verdict"] != "ok"]
         return results
 
@@ -284,12 +367,22 @@ def _run_sequences(seqs, args, config, out, outputs, pipeline) -> str:
         raise InputError(f"writing the outputs failed ({exc.strerror or exc}); nothing was written", out) from None
 
 
+def _save_adapted(folder: Path, args) -> None:
+    """The adapted models: ``adapted.pt`` (``<seq>_adapted.pt`` with several sequences), loadable with --checkpoint."""
+    from ..adapt import save_adapted
+
+    adapted = getattr(args, "adapted", {})
+    for name, result in adapted.items():
+        save_adapted(folder / ("adapted.pt" if len(adapted) == 1 else f"{name}_adapted.pt"), result)
+
+
 def _write(args, config, out, outputs, run_all, compare, visuals) -> str:
     import dataclasses
 
     if args.runs == 1:
         results = run_all(config)
         with StagedFolder(out, args.overwrite, own_names=RUN_OUTPUTS) as tmp:  # the whole set, or nothing
+            _save_adapted(tmp, args)
             return outputs.write_outputs(tmp, results, compare, **visuals)
     from ..eval.table import write_run_table
 

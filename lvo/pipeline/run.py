@@ -34,6 +34,7 @@ import logging
 import resource
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -81,7 +82,8 @@ class Pipeline:
     ``depth_source``: "network", or "sensor" (every frame carries ``Frame.depth`` in metres: RGB-D
     mode, the map metric; the pose network's factors only where its poses pass the check).
     ``camera_height``: metres; the trajectory comes out metric through the ground plane
-    (:mod:`lvo.pipeline.metric`).  ``report_updates``: fill :attr:`PoseEstimate.updated` (one full
+    (:mod:`lvo.pipeline.metric`).  ``adapter``: an :class:`lvo.adapt.OnlineAdapter` on ``predictor``
+    (one optimizer step between frames).  ``report_updates``: fill :attr:`PoseEstimate.updated` (one full
     graph estimate per frame).
     """
 
@@ -95,6 +97,7 @@ class Pipeline:
         report_updates: bool = False,
         depth_source: str = "network",
         camera_height: float | None = None,
+        adapter: Any = None,
     ):
         self.config = config if config is not None else load_run_config()
         validate(self.config, "run config")
@@ -104,6 +107,10 @@ class Pipeline:
         self.name = name
         self.report_updates = report_updates
         self.sensor_depth = depth_source == "sensor"
+        # online adaptation (lvo.adapt.OnlineAdapter): sees every frame, steps between frames, swaps the
+        # predictor's weights as it goes
+        self.adapter = adapter
+        self.adapt_steps_per_frame = 1
         self.metric = MetricScale(camera_height) if camera_height is not None else None
         self.domain: dict = {"in_domain": predictor is not None, "rot_deg": None, "dir_deg": None, "pairs": 0}
         if predictor is None:
@@ -200,6 +207,9 @@ class Pipeline:
 
     def _step(self, frame: Frame) -> PoseEstimate:
         t = frame.index
+        if self.adapter is not None:
+            self.adapter.observe(frame)
+            self.adapter.step_budget(steps=self.adapt_steps_per_frame)
         if isinstance(self.depth_fn, SensorDepth):
             self.depth_fn.add(frame)
         adj = self.windows.push(t, frame.image) if self.windows is not None else None
@@ -423,6 +433,11 @@ class Pipeline:
             "network_poses": self.use_net,
             "depth_source": "sensor" if self.sensor_depth else ("network" if self.predictor is not None else None),
             **(self.metric.stats() if self.metric is not None else {}),
+            **(
+                {"adapt_online_steps": self.adapter.adaptation.steps, "adapt_online_seconds": self.adapter.seconds}
+                if self.adapter is not None
+                else {}
+            ),
             "peak_mb": peak_memory_mb(),
         }
 
@@ -439,11 +454,12 @@ def run_sequence(
     progress: bool = True,
     depth_source: str = "network",
     camera_height: float | None = None,
+    adapter: Any = None,
 ) -> RunResult:
     """Run the pipeline over a sequence (``len``, ``[i] -> Frame``, ``name``, ``times``,
     ``ground_truth``).  ``predictor`` None: the geometry-only pipeline (ORB initialization,
-    PnP, reprojection factors; no network factors, no depth priors).  ``depth_source`` and
-    ``camera_height``: see :class:`Pipeline`."""
+    PnP, reprojection factors; no network factors, no depth priors).  ``depth_source``,
+    ``camera_height`` and ``adapter``: see :class:`Pipeline`."""
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     if n < 2:
         raise InputError("a sequence needs at least 2 frames", seq.dir)
@@ -451,7 +467,9 @@ def run_sequence(
         raise InputError(f"the pose network needs {predictor.n_frames} frames, the sequence has {n}", seq.dir)
     if camera_height is not None and predictor is None and depth_source != "sensor":
         raise InputError("--camera-height needs depth: a network or --depth-source sensor", seq.dir)
-    pipe = Pipeline(predictor, config, name=str(seq.name), depth_source=depth_source, camera_height=camera_height)
+    pipe = Pipeline(
+        predictor, config, name=str(seq.name), depth_source=depth_source, camera_height=camera_height, adapter=adapter
+    )
     bar = None
     if progress:
         from tqdm import tqdm
