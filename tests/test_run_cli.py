@@ -101,3 +101,16 @@ def test_runs_table_has_spread_across_seeds(synth_root, tmp_path):
     assert float(rows["raw"]["ate_rmse_std"]) == 0
     opt = [read_kitti(out / f"run-{s}" / "09_optimized.txt").poses for s in range(3)]
     assert not np.array_equal(opt[0], opt[1])
+
+
+def test_run_with_offline_adaptation_writes_a_loadable_model(synth_root, tiny_checkpoint, tmp_path):
+    """--adapt: a few steps on the sequence first; OUT/adapted.pt runs again with --checkpoint, and the
+    report holds the raw chain and the start-up check before and after."""
+    out = tmp_path / "out"
+    base = ["--root", str(synth_root), "--sequence", "09", "--max-frames", "20", "--no-progress"]
+    assert main([*base, "--checkpoint", str(tiny_checkpoint), "--adapt", "--adapt-steps", "3", "--out", str(out)]) in (0, 3)
+    run = json.loads((out / "report.json").read_text())["run"]["09"]
+    assert run["adapt_mode"] == "offline" and run["adapt_steps"] == 3
+    for key in ("adapt_raw_ate_before", "adapt_raw_ate_after", "adapt_in_domain_before", "adapt_in_domain_after"):
+        assert key in run
+    assert main([*base, "--checkpoint", str(out / "adapted.pt"), "--out", str(tmp_path / "again")]) in (0, 3)
