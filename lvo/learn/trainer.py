@@ -56,7 +56,7 @@ import yaml
 from tqdm import tqdm
 
 from .. import __version__
-from ..data.windows import WindowBatchSampler, WindowDataset, odometry_sources, raw_list_sources
+from ..data.windows import WindowBatchSampler, WindowDataset, input_sources, odometry_sources, raw_list_sources
 from ..errors import InputError
 from ..outdir import StagedFolder, check_output_folder
 from ..eval.snippet import mean_motion
@@ -160,26 +160,73 @@ def pick_device(cfg: Config, local_rank: int) -> torch.device:
 
 
 # ----------------------------------------------------------------------------- data
-def build_datasets(cfg: Config, root: Path) -> tuple[WindowDataset, WindowDataset | None, list, list]:
+class _ValidationView:
+    """An opened input as validation reads it: its ground truth only where it holds one pose per
+    frame (TUM/EuRoC motion capture covers a subset of the frames: no snippet ATE there)."""
+
+    def __init__(self, seq):
+        self._seq = seq
+        gt = seq.ground_truth
+        self.ground_truth = gt if gt is not None and "frames" not in gt.meta and len(gt) == len(seq) else None
+        self.has_depth = bool(getattr(seq, "has_depth", False))
+        self.name = seq.name
+
+    def depth(self, i):
+        return self._seq.depth(i) if self.has_depth else None
+
+    def __len__(self) -> int:
+        return len(self._seq)
+
+    def __getitem__(self, i):
+        return self._seq[i]
+
+
+def _input_sources(cfg: Config, root: Path | None, frame_range: tuple[float, float]):
+    """Frame sources of ``data.inputs`` (paths relative to ``root`` when it is given)."""
+    from .config import input_spec
+
+    out = []
+    for item in cfg.data.inputs:
+        spec = input_spec(item)
+        path = Path(spec.path)
+        if not path.is_absolute() and root is not None:
+            path = root / path
+        out += input_sources([path], frame_range, camera=spec.camera, camera_name=spec.camera_name,
+                             topic=spec.topic, stride=spec.stride, start=spec.start, end=spec.end,
+                             max_diff=spec.max_diff)
+    return out
+
+
+def build_datasets(cfg: Config, root: Path | None) -> tuple[WindowDataset, WindowDataset | None, list, list]:
     """(training windows, held-out windows or None, validation sequences [(sequence, lo, hi)],
     training ground-truth trajectories (N, 4, 4) for the mean-odometry baseline)."""
     d = cfg.data
     n = cfg.model.n_frames
     val_sources = []
-    if d.kind == "kitti_odometry":
-        hi = 1.0 - d.holdout_fraction
-        sources = odometry_sources(root, d.sequences, d.camera, (0.0, hi))
+    val: list = []
+    trajs: list = []
+    hi = 1.0 - d.holdout_fraction
+    if d.kind in ("kitti_odometry", "inputs"):
+        if d.kind == "kitti_odometry":
+            sources = odometry_sources(root, d.sequences, d.camera, (0.0, hi))
+        else:
+            sources = _input_sources(cfg, root, (0.0, hi))
         for s in sources:
             if len(s) < n:
+                where = s.sequence.dir if s.sequence is not None else s.name
                 raise InputError(f"window of {n} frames is longer than sequence {s.name} "
-                                 f"({len(s)} training frames)", s.sequence.dir)
-        val = []
+                                 f"({len(s)} training frames)", where)
         if d.holdout_fraction > 0:
-            val_sources = odometry_sources(root, d.sequences, d.camera, (hi, 1.0))
+            val_sources = odometry_sources(root, d.sequences, d.camera, (hi, 1.0)) if d.kind == "kitti_odometry" \
+                else _input_sources(cfg, root, (hi, 1.0))
             for s in sources:
-                N = len(s.sequence)
-                val.append((s.sequence, int(np.floor(hi * N)), N))
-        trajs = [s.sequence.ground_truth.poses[: len(s)] for s in sources if s.sequence.ground_truth is not None]
+                seq = s.sequence if d.kind == "kitti_odometry" else _ValidationView(s.sequence)
+                N = len(seq)
+                val.append((seq, int(np.floor(hi * N)), N))
+        for s in sources:
+            gt = s.sequence.ground_truth if s.sequence is not None else None
+            if gt is not None and "frames" not in gt.meta and len(gt) == len(s.sequence):
+                trajs.append(gt.poses[: len(s)])
     else:
         def _resolve(p):
             p = Path(p)
@@ -187,18 +234,43 @@ def build_datasets(cfg: Config, root: Path) -> tuple[WindowDataset, WindowDatase
         sources = raw_list_sources(root, _resolve(d.train_list))
         if d.val_list is not None:
             val_sources = raw_list_sources(root, _resolve(d.val_list))
-        val, trajs = [], []
     for name in cfg.validation.sequences:
+        if root is None:
+            raise InputError("validation.sequences name KITTI odometry sequences under data.root: set data.root "
+                             "(--data)", "validation.sequences")
         src = odometry_sources(root, [name], d.camera)
         val_sources += src
         val.append((src[0].sequence, 0, len(src[0].sequence)))
+    where = root if root is not None else (d.inputs[0] if d.inputs else None)
     ds = WindowDataset(sources, n, d.height, d.width, augment=True, scale_max=d.scale_max, flip=d.flip,
-                       cache=d.cache, stride=d.stride, where=root)
+                       cache=d.cache, stride=d.stride, where=where)
     val_sources = [s for s in val_sources if len(s) >= n]
     val_ds = None
     if val_sources and cfg.validation.loss_windows > 0:
-        val_ds = WindowDataset(val_sources, n, d.height, d.width, augment=False, where=root)
+        val_ds = WindowDataset(val_sources, n, d.height, d.width, augment=False, where=where)
     return ds, val_ds, val, trajs
+
+
+def load_init_weights(path: str | Path, cfg: Config, nets: "Networks") -> dict:
+    """Load the depth and pose weights of a model or training checkpoint into ``nets`` (``--init``).
+
+    The checkpoint's architecture must equal the config's (``model`` section); nothing else is
+    taken from it (no optimizer state, no step, no RNG state: a fresh run from these weights).
+    A different input size is allowed (the networks are convolutional) and logged.  Returns what
+    the run records about it (``init``, ``init_format``, ``init_step``, ``init_input``)."""
+    path = Path(path)
+    ckpt = ckpt_mod.load(path)
+    arch, size = ckpt_mod.checkpoint_architecture(ckpt, path)
+    ckpt_mod.check_architecture(arch, ckpt_mod.architecture(cfg.model), path)
+    ckpt_mod.check_weights(ckpt, arch, path)
+    ckpt_mod.load_weights(nets.depth, ckpt.get("depth"), path, "depth")
+    ckpt_mod.load_weights(nets.pose, ckpt.get("pose"), path, "pose")
+    if tuple(size) != (cfg.data.height, cfg.data.width):
+        logger.warning("%s: trained at %dx%d input, fine-tuned here at %dx%d", path, size[0], size[1],
+                       cfg.data.height, cfg.data.width)
+    step = ckpt.get("step") if ckpt["format"] == ckpt_mod.TRAIN_FORMAT else None
+    return {"init": str(path), "init_format": ckpt["format"], "init_step": None if step is None else int(step),
+            "init_input": [int(size[0]), int(size[1])]}
 
 
 # ----------------------------------------------------------------------------- logging
@@ -435,11 +507,16 @@ def _lr_at(cfg: Config, step: int) -> float:
 
 # ----------------------------------------------------------------------------- the loop
 def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None, max_steps: int | None = None,
-          resume: bool = False, progress: bool = True, return_networks: bool = False, overwrite: bool = False):
+          resume: bool = False, progress: bool = True, return_networks: bool = False, overwrite: bool = False,
+          init: str | Path | None = None):
     """Train ``cfg``; returns a summary dict (``step``, last ``loss``, ``checkpoint``, ``validation``,
-    ``model``), or ``(summary, networks)`` with ``return_networks`` (this process's :class:`Networks`).
+    ``model``, and ``init`` when fine-tuning), or ``(summary, networks)`` with ``return_networks``
+    (this process's :class:`Networks`).
 
-    ``data_root`` overrides ``cfg.data.root``; ``max_steps`` (>= 1) overrides ``cfg.optim.max_steps``.
+    ``data_root`` overrides ``cfg.data.root``; ``max_steps`` (>= 1) overrides ``cfg.optim.max_steps``;
+    ``init`` overrides ``cfg.train.init``: a fresh run starts from that checkpoint's weights
+    (:func:`load_init_weights`; a fresh optimizer, step 0).  With ``resume`` the run's own
+    checkpoint is what counts: ``init`` is refused, ``train.init`` of the config ignored.
     A fresh run refuses a non-empty ``out_dir`` unless ``overwrite`` (the old folder is replaced
     at the first checkpoint of the new run); ``resume`` continues the run in ``out_dir`` from its
     newest loadable checkpoint.  Bad input (no usable sequences, a window longer than every
@@ -456,11 +533,18 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
     if cfg.optim.max_steps < 1:
         raise InputError(f"optim.max_steps must be >= 1 (0 steps would write an untrained model), "
                          f"got {cfg.optim.max_steps}", "optim.max_steps")
+    if cfg.data.inputs and cfg.data.kind == "kitti_odometry":   # a list of inputs makes the kind (as in a file)
+        cfg = replace(cfg, data=replace(cfg.data, kind="inputs"))
     root = data_root if data_root is not None else cfg.data.root
-    if root is None:
+    if root is None and cfg.data.kind != "inputs":
         raise InputError("no data root: pass --data ROOT or set data.root in the config")
-    root = Path(root)
-    cfg = replace(cfg, data=replace(cfg.data, root=str(root)))
+    root = Path(root) if root is not None else None
+    cfg = replace(cfg, data=replace(cfg.data, root=None if root is None else str(root)))
+    if init is not None:
+        if resume:
+            raise InputError("--init starts a fresh run from a model's weights and --resume continues this run "
+                             "from its own checkpoint: give one", str(init))
+        cfg = replace(cfg, train=replace(cfg.train, init=str(init)))
     if cfg.optim.batch_size % world:
         raise InputError(f"optim.batch_size {cfg.optim.batch_size} is not divisible by {world} processes")
     out = Path(out_dir)
@@ -494,7 +578,13 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2 ** 32)
     depth, pose = ckpt_mod.build_networks(ckpt_mod.architecture(cfg.model))
-    nets = Networks(depth, pose, cfg.target_index).to(device)
+    nets = Networks(depth, pose, cfg.target_index)
+    init_info = None
+    if cfg.train.init is not None and not resume:
+        init_info = load_init_weights(cfg.train.init, cfg, nets)
+    elif cfg.train.init is not None:
+        logger.info("resuming: train.init (%s) is not used, the run's checkpoint holds its weights", cfg.train.init)
+    nets = nets.to(device)
     optimizer = torch.optim.Adam(nets.parameters(), lr=cfg.optim.lr, betas=(cfg.optim.beta1, cfg.optim.beta2))
     total = cfg.optim.max_steps
     start = 0
@@ -528,6 +618,8 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
         worker_init_fn=_worker_init)
     summary: dict = {"step": start, "loss": None, "checkpoint": str(resume_from) if resume else None,
                      "validation": None}
+    if init_info is not None:
+        summary.update(init_info)
     last_ckpt_step = start if resume else None
     bar = tqdm(total=total, initial=start, disable=not (progress and is_main), desc=cfg.name,
                dynamic_ncols=True, mininterval=1.0)
