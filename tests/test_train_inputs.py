@@ -15,7 +15,14 @@ from lvo.cli import train as train_cli
 from lvo.data.synthetic import write_synthetic_dataset
 from lvo.errors import InputError
 from lvo.learn import trainer
-from lvo.learn.config import Config, apply_overrides, config_from_dict, config_to_dict, load_train_config, parse_sequence_list
+from lvo.learn.config import (
+    Config,
+    apply_overrides,
+    config_from_dict,
+    config_to_dict,
+    load_train_config,
+    parse_sequence_list,
+)
 from lvo.nets import checkpoint as ckpt_mod
 
 torch.set_num_threads(1)

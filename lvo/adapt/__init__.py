@@ -17,5 +17,6 @@ from .raw import raw_chain
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["AdaptConfig", "AdaptLoss", "AdaptResult", "DEFAULT_STEPS", "OnlineAdapter", "RECORD_KEY", "WindowBank", "adapt",
+__all__ = ["AdaptConfig", "AdaptLoss", "AdaptResult", "DEFAULT_STEPS", "OnlineAdapter", "RECORD_KEY", "WindowBank",
+           "adapt",
            "adapt_config", "adaptation_record", "raw_chain", "sample_starts", "save_adapted"]

@@ -58,7 +58,7 @@ def sequence_description(seq) -> dict:
 
 def _source_of(checkpoint_or_predictor) -> str:
     if isinstance(checkpoint_or_predictor, NetworkPredictor):
-        return str(getattr(checkpoint_or_predictor, "source", "") or "predictor")
+        return "predictor"
     if checkpoint_or_predictor is None:
         return "demo model"
     return str(checkpoint_or_predictor)
@@ -89,7 +89,7 @@ def adapt(seq, checkpoint_or_predictor=None, steps: int | None = None, seconds: 
 
     A sequence shorter than one window raises InputError (exit 2 in a CLI).
     """
-    over = {}
+    over: dict = {}
     if steps is not None:
         over["steps"] = steps
     if seconds is not None:
@@ -137,8 +137,7 @@ def adapt(seq, checkpoint_or_predictor=None, steps: int | None = None, seconds: 
         after = ad.photometric(bank, eval_keys)
     depth, pose = ad.networks()
     adapted = NetworkPredictor(depth, pose, pred.height, pred.width, pred.architecture, pred.device, threads=0)
-    adapted.source = "adapted"
-    record = {
+    record: dict = {
         "version": __version__,
         "sequence": sequence_description(seq),
         "source": _source_of(checkpoint_or_predictor),

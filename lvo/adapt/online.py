@@ -121,9 +121,10 @@ class OnlineAdapter:
         if self._recent:
             ad.reference = float(np.median(self._recent))
         elif ad.reference is None:
+            assert self.bank is not None   # ready: there are windows
             with self._lock:
                 keys = self.bank.evaluation_keys(self.cfg.batch_size)
-            ad.reference = ad.photometric(self.bank, keys)
+                ad.reference = ad.photometric(self.bank, keys)
         t0 = time.perf_counter()
         value = ad.step(self._batch(ad.steps))
         self.seconds += time.perf_counter() - t0

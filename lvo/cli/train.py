@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.input:
         import dataclasses
 
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, kind="inputs", inputs=[str(Path(p).resolve()) for p in args.input]))
+        inputs: list = [str(Path(p).resolve()) for p in args.input]   # from the working folder, not data.root
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, kind="inputs", inputs=inputs))
         cfg = apply_overrides(cfg)
     cfg = apply_overrides(cfg, args.set, args.sequences)
     if args.init is not None and args.resume:

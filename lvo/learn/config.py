@@ -223,8 +223,7 @@ def parse_sequence_list(items: Sequence[str], where: str = "--sequences") -> lis
                 out.append(tok)
     if not out:
         raise InputError("no sequence named", where)
-    seen: set[str] = set()
-    return [q for q in out if not (q in seen or seen.add(q))]
+    return list(dict.fromkeys(out))   # first occurrence of each, in order
 
 
 def _field_type(cls, name: str):
@@ -308,7 +307,8 @@ def apply_overrides(cfg: Config, sets: Sequence[str] = (), sequences: Sequence[s
         if not eq or not key:
             raise InputError("expected section.key=value", where)
         parts = key.split(".")
-        node, cls = data, Config
+        node: dict = data
+        cls: type = Config
         for depth, name in enumerate(parts):
             names = [f.name for f in dataclasses.fields(cls)]
             if name not in names:
@@ -319,7 +319,7 @@ def apply_overrides(cfg: Config, sets: Sequence[str] = (), sequences: Sequence[s
             if depth < len(parts) - 1:
                 if not dataclasses.is_dataclass(tp):
                     raise InputError(f"{'.'.join(parts[:depth + 1])} is a value, not a section", where)
-                node, cls = node[name], tp
+                node, cls = node[name], typing.cast(type, tp)
             else:
                 if dataclasses.is_dataclass(tp):
                     _not_a_value(key, where)

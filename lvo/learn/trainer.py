@@ -58,12 +58,12 @@ from tqdm import tqdm
 from .. import __version__
 from ..data.windows import WindowBatchSampler, WindowDataset, input_sources, odometry_sources, raw_list_sources
 from ..errors import InputError
-from ..outdir import StagedFolder, check_output_folder
 from ..eval.snippet import mean_motion
 from ..fileio import atomic_write_text
 from ..geometry import se3_torch
 from ..nets import checkpoint as ckpt_mod
 from ..nets.inference import NetworkPredictor
+from ..outdir import StagedFolder, check_output_folder
 from . import consistency
 from .config import Config, config_to_dict
 from .losses import LossOptions, window_loss
@@ -202,32 +202,38 @@ def build_datasets(cfg: Config, root: Path | None) -> tuple[WindowDataset, Windo
     training ground-truth trajectories (N, 4, 4) for the mean-odometry baseline)."""
     d = cfg.data
     n = cfg.model.n_frames
-    val_sources = []
+    val_sources: list = []
     val: list = []
     trajs: list = []
     hi = 1.0 - d.holdout_fraction
+    if d.kind != "inputs" and root is None:
+        raise InputError("no data root: pass --data ROOT or set data.root in the config")
     if d.kind in ("kitti_odometry", "inputs"):
         if d.kind == "kitti_odometry":
+            assert root is not None
             sources = odometry_sources(root, d.sequences, d.camera, (0.0, hi))
         else:
             sources = _input_sources(cfg, root, (0.0, hi))
         for s in sources:
             if len(s) < n:
-                where = s.sequence.dir if s.sequence is not None else s.name
                 raise InputError(f"window of {n} frames is longer than sequence {s.name} "
-                                 f"({len(s)} training frames)", where)
+                                 f"({len(s)} training frames)", s.sequence.dir if s.sequence is not None else s.name)
         if d.holdout_fraction > 0:
-            val_sources = odometry_sources(root, d.sequences, d.camera, (hi, 1.0)) if d.kind == "kitti_odometry" \
-                else _input_sources(cfg, root, (hi, 1.0))
+            val_sources = odometry_sources(root, d.sequences, d.camera, (hi, 1.0)) \
+                if d.kind == "kitti_odometry" and root is not None else _input_sources(cfg, root, (hi, 1.0))
             for s in sources:
                 seq = s.sequence if d.kind == "kitti_odometry" else _ValidationView(s.sequence)
+                assert seq is not None   # odometry and input sources carry their sequence
                 N = len(seq)
                 val.append((seq, int(np.floor(hi * N)), N))
         for s in sources:
-            gt = s.sequence.ground_truth if s.sequence is not None else None
-            if gt is not None and "frames" not in gt.meta and len(gt) == len(s.sequence):
+            whole = s.sequence
+            gt = whole.ground_truth if whole is not None else None
+            if whole is not None and gt is not None and "frames" not in gt.meta and len(gt) == len(whole):
                 trajs.append(gt.poses[: len(s)])
     else:
+        assert root is not None
+
         def _resolve(p):
             p = Path(p)
             return p if p.is_absolute() else root / p
@@ -241,7 +247,8 @@ def build_datasets(cfg: Config, root: Path | None) -> tuple[WindowDataset, Windo
         src = odometry_sources(root, [name], d.camera)
         val_sources += src
         val.append((src[0].sequence, 0, len(src[0].sequence)))
-    where = root if root is not None else (d.inputs[0] if d.inputs else None)
+    first = (d.inputs[0] if isinstance(d.inputs[0], str) else d.inputs[0].path) if d.inputs else None
+    where: Path | str | None = root if root is not None else first
     ds = WindowDataset(sources, n, d.height, d.width, augment=True, scale_max=d.scale_max, flip=d.flip,
                        cache=d.cache, stride=d.stride, where=where)
     val_sources = [s for s in val_sources if len(s) >= n]
@@ -251,7 +258,7 @@ def build_datasets(cfg: Config, root: Path | None) -> tuple[WindowDataset, Windo
     return ds, val_ds, val, trajs
 
 
-def load_init_weights(path: str | Path, cfg: Config, nets: "Networks") -> dict:
+def load_init_weights(path: str | Path, cfg: Config, nets: Networks) -> dict:
     """Load the depth and pose weights of a model or training checkpoint into ``nets`` (``--init``).
 
     The checkpoint's architecture must equal the config's (``model`` section); nothing else is
@@ -263,8 +270,8 @@ def load_init_weights(path: str | Path, cfg: Config, nets: "Networks") -> dict:
     arch, size = ckpt_mod.checkpoint_architecture(ckpt, path)
     ckpt_mod.check_architecture(arch, ckpt_mod.architecture(cfg.model), path)
     ckpt_mod.check_weights(ckpt, arch, path)
-    ckpt_mod.load_weights(nets.depth, ckpt.get("depth"), path, "depth")
-    ckpt_mod.load_weights(nets.pose, ckpt.get("pose"), path, "pose")
+    ckpt_mod.load_weights(nets.depth, ckpt["depth"], path, "depth")   # present: check_weights
+    ckpt_mod.load_weights(nets.pose, ckpt["pose"], path, "pose")
     if tuple(size) != (cfg.data.height, cfg.data.width):
         logger.warning("%s: trained at %dx%d input, fine-tuned here at %dx%d", path, size[0], size[1],
                        cfg.data.height, cfg.data.width)
@@ -486,7 +493,7 @@ class _StopRequest:
             raise KeyboardInterrupt
         self.requested = True
 
-    def __enter__(self) -> "_StopRequest":
+    def __enter__(self) -> _StopRequest:
         if threading.current_thread() is threading.main_thread():
             current = signal.getsignal(signal.SIGINT)
             if current is not signal.SIG_IGN:
