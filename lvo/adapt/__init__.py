@@ -7,6 +7,7 @@ very video being processed (self-supervised: no labels).
 * :func:`raw_chain` (:mod:`lvo.adapt.raw`): the pose network's raw trajectory over a sequence,
   chained as the pipeline chains it, for before/after figures.
 """
+
 import logging
 
 from .bank import WindowBank, sample_starts
@@ -17,6 +18,18 @@ from .raw import raw_chain
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["AdaptConfig", "AdaptLoss", "AdaptResult", "DEFAULT_STEPS", "OnlineAdapter", "RECORD_KEY", "WindowBank",
-           "adapt",
-           "adapt_config", "adaptation_record", "raw_chain", "sample_starts", "save_adapted"]
+__all__ = [
+    "AdaptConfig",
+    "AdaptLoss",
+    "AdaptResult",
+    "DEFAULT_STEPS",
+    "OnlineAdapter",
+    "RECORD_KEY",
+    "WindowBank",
+    "adapt",
+    "adapt_config",
+    "adaptation_record",
+    "raw_chain",
+    "sample_starts",
+    "save_adapted",
+]

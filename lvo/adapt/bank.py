@@ -11,6 +11,7 @@ Batches are drawn by :class:`lvo.data.windows.WindowBatchSampler` (a function of
 step) and augmented like training windows (:func:`lvo.data.windows.augment_window`: scale-crop
 and flip, one draw per window).
 """
+
 from __future__ import annotations
 
 import logging
@@ -68,8 +69,11 @@ class WindowBank:
         n = predictor.n_frames
         N = len(seq)
         if N < n:
-            raise InputError(f"the sequence has {N} frames, fewer than one {n}-frame window of the pose network: "
-                             "nothing to adapt on", getattr(seq, "dir", getattr(seq, "name", None)))
+            raise InputError(
+                f"the sequence has {N} frames, fewer than one {n}-frame window of the pose network: "
+                "nothing to adapt on",
+                getattr(seq, "dir", getattr(seq, "name", None)),
+            )
         starts = sample_starts(N, n, max_windows, seed)
         needed = sorted({s + k for s in starts for k in range(n)})
         bank = None
@@ -77,13 +81,15 @@ class WindowBank:
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(needed), desc="adapt: reading frames", unit="frame", dynamic_ncols=True,
-                       mininterval=1.0)
+            bar = tqdm(
+                total=len(needed), desc="adapt: reading frames", unit="frame", dynamic_ncols=True, mininterval=1.0
+            )
         for i in needed:
             frame = seq[i]
             if bank is None:
-                bank = cls(n, frame.intrinsics.resized(predictor.width, predictor.height),
-                           predictor.height, predictor.width)
+                bank = cls(
+                    n, frame.intrinsics.resized(predictor.width, predictor.height), predictor.height, predictor.width
+                )
             bank.frames[i] = to_uint8(predictor.prepare_images(frame.image[None])[0])
             if bar is not None:
                 bar.update(1)

@@ -5,6 +5,7 @@ Defaults are those of the demo model's recipe (``configs/synthetic_cpu.yaml``): 
 with beta1 0.9, batches of 4 windows.  The learning rate is the paper's 2e-4 (the recipe's
 1e-3 decayed by 0.2): adaptation starts from trained weights.
 """
+
 from __future__ import annotations
 
 import logging
@@ -37,8 +38,9 @@ class AdaptConfig:
     steps: Annotated[int | None, at_least(1, "optimizer steps (None: DEFAULT_STEPS unless seconds is set)")] = None
     seconds: Annotated[float | None, positive("time budget of the optimizer steps, seconds")] = None
     lr: Annotated[float, positive("Adam learning rate (at the start)")] = 2e-3
-    lr_decay: Annotated[Literal["linear", "none"],
-                        doc("linear: the rate falls to 0 over the step or time budget")] = "linear"
+    lr_decay: Annotated[Literal["linear", "none"], doc("linear: the rate falls to 0 over the step or time budget")] = (
+        "linear"
+    )
     beta1: Annotated[float, fraction("Adam beta1")] = 0.9
     beta2: Annotated[float, fraction("Adam beta2")] = 0.999
     batch_size: Annotated[int, at_least(1, "windows per step")] = 4
@@ -47,8 +49,9 @@ class AdaptConfig:
     scale_max: Annotated[float, at_least(1.0, "scale-crop augmentation factor U(1, scale_max)")] = 1.15
     flip: Annotated[bool, doc("random horizontal flips")] = True
     grad_clip: Annotated[float | None, positive("gradient norm clip (None: off)")] = None
-    explode_factor: Annotated[float, positive("a batch's photometric loss above this multiple of the "
-                                              "reference stops adapting")] = 5.0
+    explode_factor: Annotated[
+        float, positive("a batch's photometric loss above this multiple of the reference stops adapting")
+    ] = 5.0
     threads: Annotated[int | None, at_least(1, "torch threads while adapting (None: leave as set)")] = None
     loss: AdaptLoss = field(default_factory=AdaptLoss)
 

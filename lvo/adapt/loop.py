@@ -14,6 +14,7 @@ optimizer and the guard rails:
 The loss is :func:`lvo.learn.losses.window_loss` (photometric reconstruction with window
 composition plus smoothness), as the networks were trained with.
 """
+
 from __future__ import annotations
 
 import copy
@@ -33,10 +34,17 @@ logger = logging.getLogger(__name__)
 
 def loss_options(cfg: AdaptConfig) -> LossOptions:
     L = cfg.loss
-    return LossOptions(smooth_weight=L.smooth_weight, smooth_scale_decay=L.smooth_scale_decay,
-                       num_scales=L.num_scales, ssim=L.ssim, min_reprojection=L.min_reprojection,
-                       automask=L.automask, edge_aware_smoothness=L.edge_aware_smoothness,
-                       normalize_smoothness=L.normalize_smoothness, direct_weight=0.0)
+    return LossOptions(
+        smooth_weight=L.smooth_weight,
+        smooth_scale_decay=L.smooth_scale_decay,
+        num_scales=L.num_scales,
+        ssim=L.ssim,
+        min_reprojection=L.min_reprojection,
+        automask=L.automask,
+        edge_aware_smoothness=L.edge_aware_smoothness,
+        normalize_smoothness=L.normalize_smoothness,
+        direct_weight=0.0,
+    )
 
 
 def _state(module: torch.nn.Module) -> dict:
@@ -57,7 +65,7 @@ class Adaptation:
         self.optimizer = torch.optim.Adam(params, lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
         self.opts = loss_options(cfg)
         self.steps = 0
-        self.good = (_state(self.depth), _state(self.pose))   # the last weights with a sane loss
+        self.good = (_state(self.depth), _state(self.pose))  # the last weights with a sane loss
         self.good_step = 0
         self.stopped: dict | None = None
         self.reference: float | None = None
@@ -70,8 +78,9 @@ class Adaptation:
         K = batch["K"].to(self.device)
         disps = self.depth(images[:, self.target])
         adjacent, _ = self.pose(images)
-        return window_loss(images, K, [d.float() for d in disps], se3_torch.vec_to_mat(adjacent.float()),
-                           self.target, self.opts)
+        return window_loss(
+            images, K, [d.float() for d in disps], se3_torch.vec_to_mat(adjacent.float()), self.target, self.opts
+        )
 
     def photometric(self, bank: WindowBank, keys) -> float | None:
         """Mean photometric term over ``keys`` (unaugmented), no gradients; None without keys."""
@@ -84,7 +93,7 @@ class Adaptation:
         bs = max(1, self.cfg.batch_size)
         with torch.no_grad():
             for j in range(0, len(keys), bs):
-                chunk = keys[j:j + bs]
+                chunk = keys[j : j + bs]
                 terms = self.loss(bank.batch(chunk, False, 1.0, False))
                 total += float(terms["photo"]) * len(chunk)
                 count += len(chunk)
@@ -129,11 +138,18 @@ class Adaptation:
     def _stop(self, why: str, value: float) -> None:
         self.restore_good()
         kept = "the original weights" if self.good_step == 0 else f"the weights after step {self.good_step}"
-        ref = f" (photometric loss over {self.cfg.explode_factor:g} x the reference {self.reference:.4g})" \
-            if why == "exploding" else ""
-        self.stopped = {"reason": why, "step": self.steps + 1, "loss": value, "kept_step": self.good_step,
-                        "message": f"loss {value:.4g} at step {self.steps + 1}{ref}: adaptation stopped, "
-                                   f"kept {kept}"}
+        ref = (
+            f" (photometric loss over {self.cfg.explode_factor:g} x the reference {self.reference:.4g})"
+            if why == "exploding"
+            else ""
+        )
+        self.stopped = {
+            "reason": why,
+            "step": self.steps + 1,
+            "loss": value,
+            "kept_step": self.good_step,
+            "message": f"loss {value:.4g} at step {self.steps + 1}{ref}: adaptation stopped, kept {kept}",
+        }
         logger.warning("adaptation: %s", self.stopped["message"])
 
     def restore_good(self) -> None:
@@ -146,8 +162,9 @@ class Adaptation:
     def check_final(self, photo_after: float | None) -> float | None:
         """After the last step: weights or loss not finite -> back to the last good weights (said in
         :attr:`stopped`); returns the photometric loss to report (None to recompute)."""
-        if self.stopped is None and (not self.weights_finite()
-                                     or (photo_after is not None and not np.isfinite(photo_after))):
+        if self.stopped is None and (
+            not self.weights_finite() or (photo_after is not None and not np.isfinite(photo_after))
+        ):
             self._stop("nan", float("nan") if photo_after is None else photo_after)
             return None
         return photo_after

@@ -11,6 +11,7 @@ Deterministic for a seed: the windows kept, the batches and their augmentation a
 the seed and the step (no global RNG is touched), and the networks have no random layers.  A
 time budget makes the step count depend on the machine; the record says how many were taken.
 """
+
 from __future__ import annotations
 
 import logging
@@ -52,8 +53,12 @@ def as_predictor(checkpoint_or_predictor, device: str = "cpu") -> NetworkPredict
 
 def sequence_description(seq) -> dict:
     """What a sequence is, for the record: name, path, layout, frames."""
-    return {"name": str(getattr(seq, "name", "")), "path": str(getattr(seq, "dir", "")),
-            "layout": str(getattr(seq, "layout", "") or type(seq).__name__), "frames": int(len(seq))}
+    return {
+        "name": str(getattr(seq, "name", "")),
+        "path": str(getattr(seq, "dir", "")),
+        "layout": str(getattr(seq, "layout", "") or type(seq).__name__),
+        "frames": int(len(seq)),
+    }
 
 
 def _source_of(checkpoint_or_predictor) -> str:
@@ -64,9 +69,16 @@ def _source_of(checkpoint_or_predictor) -> str:
     return str(checkpoint_or_predictor)
 
 
-def adapt(seq, checkpoint_or_predictor=None, steps: int | None = None, seconds: float | None = None,
-          seed: int = 0, progress: bool = True, config: AdaptConfig | dict | None = None,
-          bank: WindowBank | None = None) -> AdaptResult:
+def adapt(
+    seq,
+    checkpoint_or_predictor=None,
+    steps: int | None = None,
+    seconds: float | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    config: AdaptConfig | dict | None = None,
+    bank: WindowBank | None = None,
+) -> AdaptResult:
     """Fine-tune the networks self-supervised on ``seq`` (any :class:`lvo.data.source.SequenceSource`).
 
     Args:
@@ -112,8 +124,9 @@ def adapt(seq, checkpoint_or_predictor=None, steps: int | None = None, seconds: 
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n_steps, desc=f"adapt {getattr(seq, 'name', '')}", unit="step", dynamic_ncols=True,
-                   mininterval=1.0)
+        bar = tqdm(
+            total=n_steps, desc=f"adapt {getattr(seq, 'name', '')}", unit="step", dynamic_ncols=True, mininterval=1.0
+        )
     t0 = time.perf_counter()
     step = 0
     while n_steps is None or step < n_steps:
@@ -156,8 +169,15 @@ def adapt(seq, checkpoint_or_predictor=None, steps: int | None = None, seconds: 
     }
     payload = ckpt_mod.model_payload(pred.architecture, (pred.height, pred.width), depth, pose)
     payload[RECORD_KEY] = record
-    logger.info("adapted on %s: %d steps in %.1f s, photometric loss %.4f -> %.4f%s", record["sequence"]["name"],
-                ad.steps, seconds_used, before, after, "" if ad.stopped is None else f" ({ad.stopped['message']})")
+    logger.info(
+        "adapted on %s: %d steps in %.1f s, photometric loss %.4f -> %.4f%s",
+        record["sequence"]["name"],
+        ad.steps,
+        seconds_used,
+        before,
+        after,
+        "" if ad.stopped is None else f" ({ad.stopped['message']})",
+    )
     return AdaptResult(adapted, payload, record)
 
 

@@ -19,6 +19,7 @@ adaptation and puts the last good weights back into the predictor; "exploding" i
 against the median photometric loss of the recent steps (the scene changes along a drive, so the
 reference moves with it).
 """
+
 from __future__ import annotations
 
 import logging
@@ -56,8 +57,16 @@ class OnlineAdapter:
         seed: batches and augmentation are drawn from ``(seed, step)``.
     """
 
-    def __init__(self, predictor: NetworkPredictor, config: AdaptConfig | dict | None = None, *,
-                 buffer_windows: int = 64, min_windows: int = 1, swap_every: int = 1, seed: int = 0):
+    def __init__(
+        self,
+        predictor: NetworkPredictor,
+        config: AdaptConfig | dict | None = None,
+        *,
+        buffer_windows: int = 64,
+        min_windows: int = 1,
+        swap_every: int = 1,
+        seed: int = 0,
+    ):
         self.cfg = adapt_config(config, "online adaptation settings")
         if buffer_windows < 1 or min_windows < 1 or swap_every < 1:
             raise ValueError("buffer_windows, min_windows and swap_every must be >= 1")
@@ -73,7 +82,7 @@ class OnlineAdapter:
         self.seconds = 0.0
         self.first_frame: int | None = None
         self._recent: deque = deque(maxlen=REFERENCE_STEPS)
-        self._lock = threading.Lock()          # the buffer: observe() against batch drawing
+        self._lock = threading.Lock()  # the buffer: observe() against batch drawing
         self._thread: threading.Thread | None = None
         self._stop_event = threading.Event()
         self._since_swap = 0
@@ -113,7 +122,7 @@ class OnlineAdapter:
         with self._lock:
             assert self.bank is not None
             idx = rng.integers(0, len(self.bank), size=self.cfg.batch_size)
-            augs = rng.integers(0, 2 ** 63 - 1, size=self.cfg.batch_size)
+            augs = rng.integers(0, 2**63 - 1, size=self.cfg.batch_size)
             return self.bank.batch(list(zip(idx.tolist(), augs.tolist())), True, self.cfg.scale_max, self.cfg.flip)
 
     def _one_step(self) -> bool:
@@ -121,14 +130,14 @@ class OnlineAdapter:
         if self._recent:
             ad.reference = float(np.median(self._recent))
         elif ad.reference is None:
-            assert self.bank is not None   # ready: there are windows
+            assert self.bank is not None  # ready: there are windows
             with self._lock:
                 keys = self.bank.evaluation_keys(self.cfg.batch_size)
                 ad.reference = ad.photometric(self.bank, keys)
         t0 = time.perf_counter()
         value = ad.step(self._batch(ad.steps))
         self.seconds += time.perf_counter() - t0
-        if value is None:            # stopped: the last good weights go back into the run
+        if value is None:  # stopped: the last good weights go back into the run
             self.swap()
             return False
         self._recent.append(ad.last_photo)

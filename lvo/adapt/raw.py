@@ -5,6 +5,7 @@ over frames resized once each, and takes for every pair (i, i+1) the prediction 
 window that holds it; :func:`raw_chain` does the same without the rest of the pipeline, so
 before/after figures of an adaptation cost one pass of the pose network.
 """
+
 from __future__ import annotations
 
 import logging

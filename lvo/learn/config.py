@@ -22,6 +22,7 @@ Command-line overrides (:func:`apply_overrides`): ``--set section.key=value`` (t
 the field it sets; unknown keys refused with the dotted key) and ``--sequences``
 (:func:`parse_sequence_list`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -46,31 +47,31 @@ class InputSpec:
     """One input of ``data.inputs`` (the arguments of :func:`lvo.data.source.open_input`)."""
 
     path: str
-    camera: str | None = None          # camera YAML (replaces the layout's calibration)
-    camera_name: str | None = None     # KITTI 0..3, EuRoC cam0/cam1, TUM fr1/fr2/fr3
-    topic: str | None = None           # a bag's image topic
+    camera: str | None = None  # camera YAML (replaces the layout's calibration)
+    camera_name: str | None = None  # KITTI 0..3, EuRoC cam0/cam1, TUM fr1/fr2/fr3
+    topic: str | None = None  # a bag's image topic
     stride: int = 1
     start: int = 0
     end: int | None = None
-    max_diff: float = 0.02             # TUM/EuRoC association tolerance (s)
+    max_diff: float = 0.02  # TUM/EuRoC association tolerance (s)
 
 
 @dataclass
 class DataConfig:
     kind: Literal["kitti_odometry", "kitti_raw", "inputs"] = "kitti_odometry"
-    root: str | None = None            # data root; --data overrides
-    inputs: list[str | InputSpec] = field(default_factory=list)   # kind inputs: paths of any layout
+    root: str | None = None  # data root; --data overrides
+    inputs: list[str | InputSpec] = field(default_factory=list)  # kind inputs: paths of any layout
     sequences: list[str] = field(default_factory=lambda: [f"{i:02d}" for i in range(9)])
-    camera: int | None = None          # None: camera 2, falling back to 0
-    train_list: str | None = None      # kitti_raw: frame list (relative to the root if not absolute)
+    camera: int | None = None  # None: camera 2, falling back to 0
+    train_list: str | None = None  # kitti_raw: frame list (relative to the root if not absolute)
     val_list: str | None = None
     height: int = 128
     width: int = 416
-    holdout_fraction: float = 0.0         # kitti_odometry: last fraction of each sequence held out for validation
-    stride: int = 1                       # step between window starts
-    scale_max: float = 1.15               # scale-crop factor drawn from U(1, scale_max)
+    holdout_fraction: float = 0.0  # kitti_odometry: last fraction of each sequence held out for validation
+    stride: int = 1  # step between window starts
+    scale_max: float = 1.15  # scale-crop factor drawn from U(1, scale_max)
     flip: bool = True
-    cache: bool = False                   # keep the resized frames in memory
+    cache: bool = False  # keep the resized frames in memory
     workers: int = 2
 
 
@@ -80,7 +81,7 @@ class ModelConfig:
     target: Literal["first", "centre"] = "first"
     depth_width: float = 1.0
     pose_width: float = 1.0
-    direct: bool = False                  # direct non-adjacent pose head T_0->k
+    direct: bool = False  # direct non-adjacent pose head T_0->k
     min_depth: float = 0.1
     max_depth: float = 100.0
 
@@ -105,29 +106,29 @@ class OptimConfig:
     beta2: float = 0.999
     batch_size: int = 4
     max_steps: int = 200000
-    lr_decay_steps: list[int] = field(default_factory=list)   # multiply lr by lr_decay_factor at these steps
+    lr_decay_steps: list[int] = field(default_factory=list)  # multiply lr by lr_decay_factor at these steps
     lr_decay_factor: float = 0.1
     grad_clip: float | None = None
 
 
 @dataclass
 class TrainConfig:
-    init: str | None = None            # start from this model or training checkpoint's weights (--init)
+    init: str | None = None  # start from this model or training checkpoint's weights (--init)
     log_every: int = 10
     checkpoint_every: int = 500
-    consistency_every: int = 100          # gtsam window-consistency check interval (0 = off)
-    threads: int | None = None         # torch threads per process (None: torch's default)
+    consistency_every: int = 100  # gtsam window-consistency check interval (0 = off)
+    threads: int | None = None  # torch threads per process (None: torch's default)
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    amp: bool = True                      # mixed precision on CUDA (ignored on CPU)
+    amp: bool = True  # mixed precision on CUDA (ignored on CPU)
 
 
 @dataclass
 class ValidationConfig:
-    every: int = 1000                     # steps between validations (0 = off)
+    every: int = 1000  # steps between validations (0 = off)
     sequences: list[str] = field(default_factory=list)  # extra held-out sequences (never 09/10 in training configs)
-    depth_frames: int = 40                # frames per validation for the depth metrics
-    snippets: int = 40                    # 5-frame snippets for the snippet ATE
-    loss_windows: int = 16                # held-out windows for the validation loss (0 = none)
+    depth_frames: int = 40  # frames per validation for the depth metrics
+    snippets: int = 40  # 5-frame snippets for the snippet ATE
+    loss_windows: int = 16  # held-out windows for the validation loss (0 = none)
 
 
 @dataclass
@@ -166,8 +167,9 @@ def _check_values(cfg: Config, where: str) -> Config:
     if d.stride < 1 or d.workers < 0:
         bad("data.stride must be >= 1 and data.workers >= 0")
     if o.batch_size < 1 or o.max_steps < 1 or not o.lr > 0:
-        bad("optim.batch_size must be >= 1, optim.max_steps >= 1 (0 steps would write an untrained model), "
-            "optim.lr > 0")
+        bad(
+            "optim.batch_size must be >= 1, optim.max_steps >= 1 (0 steps would write an untrained model), optim.lr > 0"
+        )
     if not 1 <= cfg.loss.num_scales <= 4:
         bad("loss.num_scales must be 1..4")
     if d.inputs and d.kind == "kitti_odometry":
@@ -223,7 +225,7 @@ def parse_sequence_list(items: Sequence[str], where: str = "--sequences") -> lis
                 out.append(tok)
     if not out:
         raise InputError("no sequence named", where)
-    return list(dict.fromkeys(out))   # first occurrence of each, in order
+    return list(dict.fromkeys(out))  # first occurrence of each, in order
 
 
 def _field_type(cls, name: str):
@@ -313,12 +315,13 @@ def apply_overrides(cfg: Config, sets: Sequence[str] = (), sequences: Sequence[s
             names = [f.name for f in dataclasses.fields(cls)]
             if name not in names:
                 prefix = ".".join(parts[:depth])
-                raise InputError(f"unknown key {key} (known{' in ' + prefix if prefix else ''}: "
-                                 f"{', '.join(names)})", where)
+                raise InputError(
+                    f"unknown key {key} (known{' in ' + prefix if prefix else ''}: {', '.join(names)})", where
+                )
             tp = _field_type(cls, name)
             if depth < len(parts) - 1:
                 if not dataclasses.is_dataclass(tp):
-                    raise InputError(f"{'.'.join(parts[:depth + 1])} is a value, not a section", where)
+                    raise InputError(f"{'.'.join(parts[: depth + 1])} is a value, not a section", where)
                 node, cls = node[name], typing.cast(type, tp)
             else:
                 if dataclasses.is_dataclass(tp):
@@ -329,8 +332,9 @@ def apply_overrides(cfg: Config, sets: Sequence[str] = (), sequences: Sequence[s
     if sequences is not None:
         names = parse_sequence_list(sequences)
         if cfg.data.kind != "kitti_odometry":
-            raise InputError(f"--sequences selects KITTI odometry sequences; data.kind is {cfg.data.kind}",
-                             "--sequences")
+            raise InputError(
+                f"--sequences selects KITTI odometry sequences; data.kind is {cfg.data.kind}", "--sequences"
+            )
         data["data"]["sequences"] = names
         cfg = config_from_dict(data, "--sequences " + ",".join(names))
     return cfg

@@ -9,6 +9,7 @@ error at the composed initial values must be ~0.  With direct non-adjacent estim
 consistency error (rotation in degrees, translation as a fraction of the distance) between the
 direct ``T_0->k`` and the composed ones is reported (:func:`lvo.graph.window.window_consistency`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,8 +41,9 @@ def gtsam_target_poses(adjacent: np.ndarray, target: int) -> np.ndarray:
     return out
 
 
-def window_check(adjacent: torch.Tensor, target: int, direct: torch.Tensor | None = None,
-                 tol: float = TOLERANCE) -> dict:
+def window_check(
+    adjacent: torch.Tensor, target: int, direct: torch.Tensor | None = None, tol: float = TOLERANCE
+) -> dict:
     """Check a batch of windows.
 
     Args:
@@ -69,11 +71,14 @@ def window_check(adjacent: torch.Tensor, target: int, direct: torch.Tensor | Non
         composed_0.append(np.stack([pairs[(0, k)] for k in range(2, A.shape[1] + 1)]) if A.shape[1] >= 2 else None)
     out = {"max_abs_diff": float(max(diffs)), "graph_error": graph_err, "windows": int(A.shape[0])}
     if out["max_abs_diff"] > tol:
-        raise ConsistencyError(f"torch window composition differs from gtsam's by {out['max_abs_diff']:.3g} "
-                               f"(tolerance {tol})")
+        raise ConsistencyError(
+            f"torch window composition differs from gtsam's by {out['max_abs_diff']:.3g} (tolerance {tol})"
+        )
     if direct is not None and A.shape[1] >= 2:
         D = direct.detach().double().cpu().numpy()
-        rot, frac = window_consistency(D, np.stack(composed_0))
+        rot, frac = window_consistency(
+            D, np.stack([c for c in composed_0 if c is not None])
+        )  # all set: A.shape[1] >= 2
         out["direct_rot_deg"] = float(np.mean(rot))
         out["direct_trans_frac"] = float(np.mean(frac))
     return out

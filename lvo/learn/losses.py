@@ -36,9 +36,11 @@ Monodepth2 refinements, all off in the paper's configs:
 * ``edge_aware_smoothness``: first-order ``|d/dx d*| exp(-|d/dx I|) + |d/dy d*| exp(-|d/dy I|)`` on
   the mean-normalised disparity ``d* = d / mean(d)`` instead of the second-order term.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -95,21 +97,22 @@ def direct_poses_to_target(adjacent: torch.Tensor, direct: torch.Tensor, target:
 # ----------------------------------------------------------------------------- photometric
 def ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Structural dissimilarity ``clamp((1 - SSIM)/2, 0, 1)`` over 3x3 windows, (B, C, H, W)."""
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    c1, c2 = 0.01**2, 0.03**2
     xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
     yp = F.pad(y, (1, 1, 1, 1), mode="reflect")
     mu_x = F.avg_pool2d(xp, 3, 1)
     mu_y = F.avg_pool2d(yp, 3, 1)
-    sxx = F.avg_pool2d(xp * xp, 3, 1) - mu_x ** 2
-    syy = F.avg_pool2d(yp * yp, 3, 1) - mu_y ** 2
+    sxx = F.avg_pool2d(xp * xp, 3, 1) - mu_x**2
+    syy = F.avg_pool2d(yp * yp, 3, 1) - mu_y**2
     sxy = F.avg_pool2d(xp * yp, 3, 1) - mu_x * mu_y
     num = (2 * mu_x * mu_y + c1) * (2 * sxy + c2)
-    den = (mu_x ** 2 + mu_y ** 2 + c1) * (sxx + syy + c2)
+    den = (mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2)
     return ((1 - num / den) / 2).clamp(0, 1)
 
 
-def photometric_error(pred: torch.Tensor, target: torch.Tensor, ssim: bool = False,
-                      alpha: float = 0.85) -> torch.Tensor:
+def photometric_error(
+    pred: torch.Tensor, target: torch.Tensor, ssim: bool = False, alpha: float = 0.85
+) -> torch.Tensor:
     """Per-pixel error (B, 1, H, W): L1 averaged over channels, or the SSIM + L1 mix."""
     l1 = (pred - target).abs().mean(1, keepdim=True)
     if not ssim:
@@ -122,9 +125,15 @@ def _masked_mean(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (err * mask).flatten(1).sum(1) / mask.flatten(1).sum(1).clamp(min=1.0)
 
 
-def view_synthesis_loss(images: torch.Tensor, target: int, depth: torch.Tensor, K: torch.Tensor,
-                        T_target: torch.Tensor, opts: LossOptions = LossOptions(),
-                        sources: list[int] | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def view_synthesis_loss(
+    images: torch.Tensor,
+    target: int,
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    T_target: torch.Tensor,
+    opts: LossOptions = LossOptions(),
+    sources: list[int] | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Photometric view-synthesis loss at one resolution.
 
     Args:
@@ -158,15 +167,16 @@ def view_synthesis_loss(images: torch.Tensor, target: int, depth: torch.Tensor, 
         cand = [e + (1.0 - m) * _BIG for e, m in zip(errs, masks)]
         n_warp = len(cand)
         if opts.automask:
-            cand += [photometric_error(images[:, k], tgt, opts.ssim, opts.ssim_alpha) + 1e-5
-                     for k in sources if k != target]
+            cand += [
+                photometric_error(images[:, k], tgt, opts.ssim, opts.ssim_alpha) + 1e-5 for k in sources if k != target
+            ]
         stack = torch.cat(cand, 1)
         best, idx = stack.min(1, keepdim=True)
         mask = ((idx < n_warp) & (best < _BIG)).to(best.dtype)
         loss = _masked_mean(best, mask)
         valid_frac = mask.flatten(1).mean(1)
     else:
-        loss = sum(_masked_mean(e, m) for e, m in zip(errs, masks))
+        loss = cast(torch.Tensor, sum(_masked_mean(e, m) for e, m in zip(errs, masks)))
         valid_frac = torch.stack([m.flatten(1).mean(1) for m in masks], 1).mean(1)
     return loss, {"valid": valid_frac, "warped": torch.stack(warped_all, 1)}
 
@@ -180,7 +190,7 @@ def second_order_smoothness(disp: torch.Tensor) -> torch.Tensor:
     dxy = dx[..., 1:, :] - dx[..., :-1, :]
     dyx = dy[..., :, 1:] - dy[..., :, :-1]
     dyy = dy[..., 1:, :] - dy[..., :-1, :]
-    return sum(t.abs().flatten(1).mean(1) for t in (dxx, dxy, dyx, dyy))
+    return cast(torch.Tensor, sum(t.abs().flatten(1).mean(1) for t in (dxx, dxy, dyx, dyy)))
 
 
 def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
@@ -211,9 +221,15 @@ def scale_intrinsics(K: torch.Tensor, from_size: tuple[int, int], to_size: tuple
     return S @ K
 
 
-def window_loss(images: torch.Tensor, K: torch.Tensor, disps: list[torch.Tensor], adjacent: torch.Tensor,
-                target: int, opts: LossOptions = LossOptions(),
-                direct: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+def window_loss(
+    images: torch.Tensor,
+    K: torch.Tensor,
+    disps: list[torch.Tensor],
+    adjacent: torch.Tensor,
+    target: int,
+    opts: LossOptions = LossOptions(),
+    direct: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
     """The full multi-scale loss of a batch of windows.
 
     Args:
@@ -241,7 +257,7 @@ def window_loss(images: torch.Tensor, K: torch.Tensor, disps: list[torch.Tensor]
     direct_sum = images.new_zeros(B)
     for s in range(min(opts.num_scales, len(disps))):
         disp = disps[s]
-        size = tuple(disp.shape[-2:])
+        size = (int(disp.shape[-2]), int(disp.shape[-1]))
         imgs_s = resize_window(images, size)
         K_s = scale_intrinsics(K, (H, W), size)
         depth = 1.0 / disp
@@ -252,7 +268,7 @@ def window_loss(images: torch.Tensor, K: torch.Tensor, disps: list[torch.Tensor]
             smooth = second_order_smoothness(disp / disp.mean((2, 3), keepdim=True).clamp(min=1e-7))
         else:
             smooth = second_order_smoothness(disp)
-        lam = opts.smooth_weight * opts.smooth_scale_decay ** s
+        lam = opts.smooth_weight * opts.smooth_scale_decay**s
         c_s = photo + lam * smooth
         if T_direct is not None and opts.direct_weight > 0:
             d_photo, _ = view_synthesis_loss(imgs_s, target, depth, K_s, T_direct, opts, direct_sources)

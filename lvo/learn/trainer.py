@@ -34,6 +34,7 @@ Nothing is lost and nothing is mixed:
 * SIGINT (Ctrl-C) during the loop finishes the step in progress, writes a checkpoint and then
   raises KeyboardInterrupt (exit 130 in ``lvo-train``); a second SIGINT interrupts at once.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -72,8 +73,8 @@ from .validate import evaluate_depth, evaluate_snippets, evenly_spaced
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint.pt"
-PREV_CHECKPOINT_NAME = "checkpoint.prev.pt"    # the checkpoint before checkpoint.pt
-BAD_CHECKPOINT_NAME = "checkpoint.bad.pt"      # an unloadable checkpoint.pt set aside on resume
+PREV_CHECKPOINT_NAME = "checkpoint.prev.pt"  # the checkpoint before checkpoint.pt
+BAD_CHECKPOINT_NAME = "checkpoint.bad.pt"  # an unloadable checkpoint.pt set aside on resume
 CONFIG_NAME = "config.yaml"
 MODEL_NAME = "model.pt"
 LOG_NAME = "log.jsonl"
@@ -86,8 +87,11 @@ class TrainingDiverged(RuntimeError):
 
     def __init__(self, step: int, value: float, checkpoint: Path | None, checkpoint_step: int | None):
         self.step = step
-        where = (f"last good checkpoint: {checkpoint} (step {checkpoint_step})" if checkpoint is not None
-                 else "no checkpoint was written")
+        where = (
+            f"last good checkpoint: {checkpoint} (step {checkpoint_step})"
+            if checkpoint is not None
+            else "no checkpoint was written"
+        )
         super().__init__(f"loss is {value} at step {step}; training stopped; {where}")
 
 
@@ -108,11 +112,17 @@ class Networks(nn.Module):
 
 def loss_options(cfg: Config) -> LossOptions:
     L = cfg.loss
-    return LossOptions(smooth_weight=L.smooth_weight, smooth_scale_decay=L.smooth_scale_decay,
-                       num_scales=L.num_scales, ssim=L.ssim, min_reprojection=L.min_reprojection,
-                       automask=L.automask, edge_aware_smoothness=L.edge_aware_smoothness,
-                       normalize_smoothness=L.normalize_smoothness,
-                       direct_weight=L.direct_weight if cfg.model.direct else 0.0)
+    return LossOptions(
+        smooth_weight=L.smooth_weight,
+        smooth_scale_decay=L.smooth_scale_decay,
+        num_scales=L.num_scales,
+        ssim=L.ssim,
+        min_reprojection=L.min_reprojection,
+        automask=L.automask,
+        edge_aware_smoothness=L.edge_aware_smoothness,
+        normalize_smoothness=L.normalize_smoothness,
+        direct_weight=L.direct_weight if cfg.model.direct else 0.0,
+    )
 
 
 def amp_dtype(device: torch.device, enabled: bool) -> torch.dtype | None:
@@ -122,8 +132,9 @@ def amp_dtype(device: torch.device, enabled: bool) -> torch.dtype | None:
     return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
 
 
-def compute_loss(nets: nn.Module, batch: dict, cfg: Config, opts: LossOptions, device: torch.device,
-                 amp: torch.dtype | None) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
+def compute_loss(
+    nets: nn.Module, batch: dict, cfg: Config, opts: LossOptions, device: torch.device, amp: torch.dtype | None
+) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
     """Forward pass and loss of one batch: (terms dict, adjacent (B, n-1, 4, 4), direct | None).
 
     The networks run under autocast with dtype ``amp`` (None: full precision); their outputs are
@@ -191,9 +202,17 @@ def _input_sources(cfg: Config, root: Path | None, frame_range: tuple[float, flo
         path = Path(spec.path)
         if not path.is_absolute() and root is not None:
             path = root / path
-        out += input_sources([path], frame_range, camera=spec.camera, camera_name=spec.camera_name,
-                             topic=spec.topic, stride=spec.stride, start=spec.start, end=spec.end,
-                             max_diff=spec.max_diff)
+        out += input_sources(
+            [path],
+            frame_range,
+            camera=spec.camera,
+            camera_name=spec.camera_name,
+            topic=spec.topic,
+            stride=spec.stride,
+            start=spec.start,
+            end=spec.end,
+            max_diff=spec.max_diff,
+        )
     return out
 
 
@@ -216,14 +235,19 @@ def build_datasets(cfg: Config, root: Path | None) -> tuple[WindowDataset, Windo
             sources = _input_sources(cfg, root, (0.0, hi))
         for s in sources:
             if len(s) < n:
-                raise InputError(f"window of {n} frames is longer than sequence {s.name} "
-                                 f"({len(s)} training frames)", s.sequence.dir if s.sequence is not None else s.name)
+                raise InputError(
+                    f"window of {n} frames is longer than sequence {s.name} ({len(s)} training frames)",
+                    s.sequence.dir if s.sequence is not None else s.name,
+                )
         if d.holdout_fraction > 0:
-            val_sources = odometry_sources(root, d.sequences, d.camera, (hi, 1.0)) \
-                if d.kind == "kitti_odometry" and root is not None else _input_sources(cfg, root, (hi, 1.0))
+            val_sources = (
+                odometry_sources(root, d.sequences, d.camera, (hi, 1.0))
+                if d.kind == "kitti_odometry" and root is not None
+                else _input_sources(cfg, root, (hi, 1.0))
+            )
             for s in sources:
                 seq = s.sequence if d.kind == "kitti_odometry" else _ValidationView(s.sequence)
-                assert seq is not None   # odometry and input sources carry their sequence
+                assert seq is not None  # odometry and input sources carry their sequence
                 N = len(seq)
                 val.append((seq, int(np.floor(hi * N)), N))
         for s in sources:
@@ -237,20 +261,35 @@ def build_datasets(cfg: Config, root: Path | None) -> tuple[WindowDataset, Windo
         def _resolve(p):
             p = Path(p)
             return p if p.is_absolute() else root / p
+
         sources = raw_list_sources(root, _resolve(d.train_list))
         if d.val_list is not None:
             val_sources = raw_list_sources(root, _resolve(d.val_list))
     for name in cfg.validation.sequences:
         if root is None:
-            raise InputError("validation.sequences name KITTI odometry sequences under data.root: set data.root "
-                             "(--data)", "validation.sequences")
+            raise InputError(
+                "validation.sequences name KITTI odometry sequences under data.root: set data.root (--data)",
+                "validation.sequences",
+            )
         src = odometry_sources(root, [name], d.camera)
         val_sources += src
-        val.append((src[0].sequence, 0, len(src[0].sequence)))
+        seq = src[0].sequence
+        assert seq is not None  # odometry sources always carry their sequence
+        val.append((seq, 0, len(seq)))
     first = (d.inputs[0] if isinstance(d.inputs[0], str) else d.inputs[0].path) if d.inputs else None
     where: Path | str | None = root if root is not None else first
-    ds = WindowDataset(sources, n, d.height, d.width, augment=True, scale_max=d.scale_max, flip=d.flip,
-                       cache=d.cache, stride=d.stride, where=where)
+    ds = WindowDataset(
+        sources,
+        n,
+        d.height,
+        d.width,
+        augment=True,
+        scale_max=d.scale_max,
+        flip=d.flip,
+        cache=d.cache,
+        stride=d.stride,
+        where=where,
+    )
     val_sources = [s for s in val_sources if len(s) >= n]
     val_ds = None
     if val_sources and cfg.validation.loss_windows > 0:
@@ -270,14 +309,24 @@ def load_init_weights(path: str | Path, cfg: Config, nets: Networks) -> dict:
     arch, size = ckpt_mod.checkpoint_architecture(ckpt, path)
     ckpt_mod.check_architecture(arch, ckpt_mod.architecture(cfg.model), path)
     ckpt_mod.check_weights(ckpt, arch, path)
-    ckpt_mod.load_weights(nets.depth, ckpt["depth"], path, "depth")   # present: check_weights
+    ckpt_mod.load_weights(nets.depth, ckpt["depth"], path, "depth")  # present: check_weights
     ckpt_mod.load_weights(nets.pose, ckpt["pose"], path, "pose")
     if tuple(size) != (cfg.data.height, cfg.data.width):
-        logger.warning("%s: trained at %dx%d input, fine-tuned here at %dx%d", path, size[0], size[1],
-                       cfg.data.height, cfg.data.width)
+        logger.warning(
+            "%s: trained at %dx%d input, fine-tuned here at %dx%d",
+            path,
+            size[0],
+            size[1],
+            cfg.data.height,
+            cfg.data.width,
+        )
     step = ckpt.get("step") if ckpt["format"] == ckpt_mod.TRAIN_FORMAT else None
-    return {"init": str(path), "init_format": ckpt["format"], "init_step": None if step is None else int(step),
-            "init_input": [int(size[0]), int(size[1])]}
+    return {
+        "init": str(path),
+        "init_format": ckpt["format"],
+        "init_step": None if step is None else int(step),
+        "init_input": [int(size[0]), int(size[1])],
+    }
 
 
 # ----------------------------------------------------------------------------- logging
@@ -302,8 +351,12 @@ def read_log(path: Path) -> tuple[list[dict], bool]:
         elif j == len(numbered) - 1:
             dropped = True
         else:
-            raise InputError("not a JSON object with a numeric step: the log was edited or damaged (only a "
-                             "truncated last line is repaired); fix or remove the line", path, i)
+            raise InputError(
+                "not a JSON object with a numeric step: the log was edited or damaged (only a "
+                "truncated last line is repaired); fix or remove the line",
+                path,
+                i,
+            )
     return records, dropped
 
 
@@ -351,21 +404,23 @@ def validation_loss(nets: Networks, cfg: Config, val_ds: WindowDataset, device: 
     bs = max(1, cfg.optim.batch_size)
     with torch.no_grad():
         for j in range(0, len(idx), bs):
-            batch = torch.utils.data.default_collate([val_ds[i] for i in idx[j:j + bs]])
+            batch = torch.utils.data.default_collate([val_ds[i] for i in idx[j : j + bs]])
             terms, _, _ = compute_loss(nets, batch, cfg, opts, device, None)
             for k in ("loss", "photo", "smooth"):
                 sums[k] = sums.get(k, 0.0) + float(terms[k]) * len(batch["images"])
     return {f"val_{k}": v / len(idx) for k, v in sums.items()}
 
 
-def run_validation(nets: Networks, cfg: Config, val: list, trajs: list, device: torch.device,
-                   val_ds: WindowDataset | None = None) -> dict:
+def run_validation(
+    nets: Networks, cfg: Config, val: list, trajs: list, device: torch.device, val_ds: WindowDataset | None = None
+) -> dict:
     """Validation loss, depth metrics and snippet ATE on the held-out frames (rank 0 only)."""
     was_training = nets.training
     nets.eval()
     out: dict = validation_loss(nets, cfg, val_ds, device) if val_ds is not None else {}
-    pred = NetworkPredictor(nets.depth, nets.pose, cfg.data.height, cfg.data.width,
-                            ckpt_mod.architecture(cfg.model), device, threads=0)
+    pred = NetworkPredictor(
+        nets.depth, nets.pose, cfg.data.height, cfg.data.width, ckpt_mod.architecture(cfg.model), device, threads=0
+    )
     motion = mean_motion(trajs) if trajs else None
     depth_rows, snip_net, snip_mean = [], [], []
     per_seq_depth = max(1, cfg.validation.depth_frames // max(1, len(val)))
@@ -442,15 +497,20 @@ def load_training_checkpoint(path: Path, cfg: Config, nets: Networks, optimizer,
         optimizer.load_state_dict(ckpt["optimizer"])
         ckpt_mod.set_rng_state(ckpt["rng"])
     except (KeyError, ValueError, TypeError, RuntimeError, IndexError, AttributeError) as exc:
-        raise InputError(f"checkpoint optimizer/RNG state does not fit ({exc.__class__.__name__}: {exc})", path) from None
+        raise InputError(
+            f"checkpoint optimizer/RNG state does not fit ({exc.__class__.__name__}: {exc})", path
+        ) from None
     if step < 0:
         raise InputError(f"checkpoint key step must be >= 0, got {step}", path)
     for group in optimizer.param_groups:
         for param in group["params"]:
             for key, value in optimizer.state.get(param, {}).items():
                 if key in ("exp_avg", "exp_avg_sq") and tuple(value.shape) != tuple(param.shape):
-                    raise InputError(f"checkpoint key optimizer.state: {key} has shape {tuple(value.shape)}, "
-                                     f"its parameter {tuple(param.shape)}", path)
+                    raise InputError(
+                        f"checkpoint key optimizer.state: {key} has shape {tuple(value.shape)}, "
+                        f"its parameter {tuple(param.shape)}",
+                        path,
+                    )
     return step
 
 
@@ -509,13 +569,21 @@ class _StopRequest:
 
 def _lr_at(cfg: Config, step: int) -> float:
     k = sum(1 for s in cfg.optim.lr_decay_steps if step >= s)
-    return cfg.optim.lr * cfg.optim.lr_decay_factor ** k
+    return cfg.optim.lr * cfg.optim.lr_decay_factor**k
 
 
 # ----------------------------------------------------------------------------- the loop
-def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None, max_steps: int | None = None,
-          resume: bool = False, progress: bool = True, return_networks: bool = False, overwrite: bool = False,
-          init: str | Path | None = None):
+def train(
+    cfg: Config,
+    out_dir: str | Path,
+    data_root: str | Path | None = None,
+    max_steps: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    return_networks: bool = False,
+    overwrite: bool = False,
+    init: str | Path | None = None,
+):
     """Train ``cfg``; returns a summary dict (``step``, last ``loss``, ``checkpoint``, ``validation``,
     ``model``, and ``init`` when fine-tuning), or ``(summary, networks)`` with ``return_networks``
     (this process's :class:`Networks`).
@@ -534,13 +602,16 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
     rank, world, local_rank = dist_info()
     if max_steps is not None:
         if isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1:
-            raise InputError(f"--max-steps must be >= 1 (0 steps would write an untrained model), got {max_steps}",
-                             "--max-steps")
+            raise InputError(
+                f"--max-steps must be >= 1 (0 steps would write an untrained model), got {max_steps}", "--max-steps"
+            )
         cfg = replace(cfg, optim=replace(cfg.optim, max_steps=int(max_steps)))
     if cfg.optim.max_steps < 1:
-        raise InputError(f"optim.max_steps must be >= 1 (0 steps would write an untrained model), "
-                         f"got {cfg.optim.max_steps}", "optim.max_steps")
-    if cfg.data.inputs and cfg.data.kind == "kitti_odometry":   # a list of inputs makes the kind (as in a file)
+        raise InputError(
+            f"optim.max_steps must be >= 1 (0 steps would write an untrained model), got {cfg.optim.max_steps}",
+            "optim.max_steps",
+        )
+    if cfg.data.inputs and cfg.data.kind == "kitti_odometry":  # a list of inputs makes the kind (as in a file)
         cfg = replace(cfg, data=replace(cfg.data, kind="inputs"))
     root = data_root if data_root is not None else cfg.data.root
     if root is None and cfg.data.kind != "inputs":
@@ -549,8 +620,11 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
     cfg = replace(cfg, data=replace(cfg.data, root=None if root is None else str(root)))
     if init is not None:
         if resume:
-            raise InputError("--init starts a fresh run from a model's weights and --resume continues this run "
-                             "from its own checkpoint: give one", str(init))
+            raise InputError(
+                "--init starts a fresh run from a model's weights and --resume continues this run "
+                "from its own checkpoint: give one",
+                str(init),
+            )
         cfg = replace(cfg, train=replace(cfg.train, init=str(init)))
     if cfg.optim.batch_size % world:
         raise InputError(f"optim.batch_size {cfg.optim.batch_size} is not divisible by {world} processes")
@@ -567,8 +641,11 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
             logger.warning("%s; resuming from %s", why, resume_from)
     else:
         if ckpt_path.is_file() and not overwrite:
-            raise InputError("output folder already holds a checkpoint; pass --resume to continue it, --overwrite "
-                             "to replace it, or choose another --out", ckpt_path)
+            raise InputError(
+                "output folder already holds a checkpoint; pass --resume to continue it, --overwrite "
+                "to replace it, or choose another --out",
+                ckpt_path,
+            )
         check_output_folder(out, overwrite, own_names=RUN_NAMES)
 
     if cfg.train.threads:
@@ -583,7 +660,7 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
 
     dataset, val_ds, val, trajs = build_datasets(cfg, root)
     torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed % 2 ** 32)
+    np.random.seed(cfg.seed % 2**32)
     depth, pose = ckpt_mod.build_networks(ckpt_mod.architecture(cfg.model))
     nets = Networks(depth, pose, cfg.target_index)
     init_info = None
@@ -596,10 +673,13 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
     total = cfg.optim.max_steps
     start = 0
     if resume:
+        assert resume_from is not None  # resume: find_resume_checkpoint found one or raised
         start = load_training_checkpoint(resume_from, cfg, nets, optimizer, resume_ckpt)
         if start > total:
-            raise InputError(f"checkpoint is at step {start}, beyond the {total} steps asked for "
-                             "(--max-steps / optim.max_steps)", resume_from)
+            raise InputError(
+                f"checkpoint is at step {start}, beyond the {total} steps asked for (--max-steps / optim.max_steps)",
+                resume_from,
+            )
     opts = loss_options(cfg)
     unused = cfg.model.direct and opts.direct_weight == 0.0
     model = nn.parallel.DistributedDataParallel(nets, find_unused_parameters=unused) if distributed else nets
@@ -609,7 +689,7 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
     if is_main:
         if resume:
             _remove_temporaries(out)
-            if resume_from.name != CHECKPOINT_NAME and ckpt_path.exists():
+            if resume_from is not None and resume_from.name != CHECKPOINT_NAME and ckpt_path.exists():
                 os.replace(ckpt_path, out / BAD_CHECKPOINT_NAME)  # keep the bad file; never rotate it into prev
                 logger.warning("kept the unloadable %s as %s", ckpt_path, out / BAD_CHECKPOINT_NAME)
         else:
@@ -620,16 +700,31 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
 
     sampler = WindowBatchSampler(len(dataset), cfg.optim.batch_size, cfg.seed, start, rank, world)
     loader = torch.utils.data.DataLoader(
-        dataset, batch_sampler=sampler, num_workers=cfg.data.workers, pin_memory=device.type == "cuda",
-        persistent_workers=False, prefetch_factor=4 if cfg.data.workers > 0 else None,
-        worker_init_fn=_worker_init)
-    summary: dict = {"step": start, "loss": None, "checkpoint": str(resume_from) if resume else None,
-                     "validation": None}
+        dataset,
+        batch_sampler=sampler,
+        num_workers=cfg.data.workers,
+        pin_memory=device.type == "cuda",
+        persistent_workers=False,
+        prefetch_factor=4 if cfg.data.workers > 0 else None,
+        worker_init_fn=_worker_init,
+    )
+    summary: dict = {
+        "step": start,
+        "loss": None,
+        "checkpoint": str(resume_from) if resume else None,
+        "validation": None,
+    }
     if init_info is not None:
         summary.update(init_info)
     last_ckpt_step = start if resume else None
-    bar = tqdm(total=total, initial=start, disable=not (progress and is_main), desc=cfg.name,
-               dynamic_ncols=True, mininterval=1.0)
+    bar = tqdm(
+        total=total,
+        initial=start,
+        disable=not (progress and is_main),
+        desc=cfg.name,
+        dynamic_ncols=True,
+        mininterval=1.0,
+    )
     t_last, n_last = time.perf_counter(), start
     rate = 0.0
 
@@ -649,9 +744,15 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
         if last_ckpt_step != done and done > 0:
             checkpoint(done)
         if is_main:
-            bar.write(f"interrupted after step {done}; " + (
-                f"checkpoint {out / CHECKPOINT_NAME} (step {last_ckpt_step}): continue with --resume"
-                if last_ckpt_step is not None else "no step completed, nothing written"), file=sys.stderr)
+            bar.write(
+                f"interrupted after step {done}; "
+                + (
+                    f"checkpoint {out / CHECKPOINT_NAME} (step {last_ckpt_step}): continue with --resume"
+                    if last_ckpt_step is not None
+                    else "no step completed, nothing written"
+                ),
+                file=sys.stderr,
+            )
         return KeyboardInterrupt()
 
     nets.train()
@@ -660,6 +761,7 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
             it = iter(loader) if start < total else None
             for step in range(start, total):
                 try:
+                    assert it is not None  # the loop runs only when start < total
                     batch = next(it)
                 except Exception:
                     if stop.requested:  # loader workers stopped by the same Ctrl-C
@@ -673,9 +775,12 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
                 if distributed:
                     dist.all_reduce(bad, op=dist.ReduceOp.MAX)
                 if bad.item() > 0:
-                    raise TrainingDiverged(step + 1, float(loss.detach()),
-                                           out / CHECKPOINT_NAME if last_ckpt_step is not None else None,
-                                           last_ckpt_step)
+                    raise TrainingDiverged(
+                        step + 1,
+                        float(loss.detach()),
+                        out / CHECKPOINT_NAME if last_ckpt_step is not None else None,
+                        last_ckpt_step,
+                    )
                 optimizer.zero_grad(set_to_none=True)
                 if scaler is not None:  # float16 autocast: scaled gradients
                     scaler.scale(loss).backward()
@@ -698,8 +803,15 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
                 bar.update(1)
                 bar.set_postfix(loss=f"{summary['loss']:.4f}", steps_s=f"{rate:.2f}", refresh=False)
                 if cfg.train.log_every and (done % cfg.train.log_every == 0 or done == total):
-                    log.write({"event": "train", "step": done, "lr": optimizer.param_groups[0]["lr"],
-                               "steps_per_s": rate, **_scalars(terms)})
+                    log.write(
+                        {
+                            "event": "train",
+                            "step": done,
+                            "lr": optimizer.param_groups[0]["lr"],
+                            "steps_per_s": rate,
+                            **_scalars(terms),
+                        }
+                    )
                 if is_main and cfg.train.consistency_every and done % cfg.train.consistency_every == 0:
                     check = consistency.window_check(adjacent, cfg.target_index, direct)
                     log.write({"event": "consistency", "step": done, **check})
@@ -707,7 +819,9 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
                     if is_main:
                         summary["validation"] = run_validation(nets, cfg, val, trajs, device, val_ds)
                         log.write({"event": "validation", "step": done, **summary["validation"]})
-                        bar.write(f"step {done}: " + ", ".join(f"{k} {v:.4f}" for k, v in summary["validation"].items()))
+                        bar.write(
+                            f"step {done}: " + ", ".join(f"{k} {v:.4f}" for k, v in summary["validation"].items())
+                        )
                     if distributed:
                         dist.barrier()
                 if (cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0) or done == total:
@@ -720,8 +834,12 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
                 if stopping and done < total:
                     raise interrupted(done)
         if is_main and summary["step"] >= total:
-            ckpt_mod.save(run_dir / MODEL_NAME, ckpt_mod.model_payload(
-                ckpt_mod.architecture(cfg.model), (cfg.data.height, cfg.data.width), nets.depth, nets.pose))
+            ckpt_mod.save(
+                run_dir / MODEL_NAME,
+                ckpt_mod.model_payload(
+                    ckpt_mod.architecture(cfg.model), (cfg.data.height, cfg.data.width), nets.depth, nets.pose
+                ),
+            )
             summary["model"] = str(out / MODEL_NAME)
     finally:
         bar.close()
@@ -736,4 +854,3 @@ def train(cfg: Config, out_dir: str | Path, data_root: str | Path | None = None,
 
 def _worker_init(worker_id: int) -> None:
     torch.set_num_threads(1)
-

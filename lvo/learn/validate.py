@@ -10,6 +10,7 @@ A 5-frame snippet is covered by pose windows of n frames placed at the snippet's
 ``n-1`` frames after it (the last window shifted back to end at the snippet's end); adjacent
 pose ``T_j->j+1`` comes from the window that covers it first.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -34,12 +35,13 @@ def evaluate_depth(predictor, sequence: KittiOdometrySequence, frames: Sequence[
     frames = [i for i in frames if sequence.depth(i) is not None] if sequence.has_depth else []
     if not frames:
         return None
-    gts, preds = [], []
+    gts: list[np.ndarray] = []
+    preds: list[np.ndarray] = []
     for j in range(0, len(frames), batch):
-        chunk = frames[j:j + batch]
+        chunk = frames[j : j + batch]
         imgs = np.stack([sequence[i].image for i in chunk])
         preds.extend(predictor.predict_depth(imgs))
-        gts.extend(sequence.depth(i) for i in chunk)
+        gts.extend(d for d in (sequence.depth(i) for i in chunk) if d is not None)  # frames with depth only
     return depth_metrics(gts, preds)
 
 
@@ -54,15 +56,16 @@ def snippet_windows(length: int, n: int) -> list[tuple[int, list[tuple[int, int]
     return sorted(plan.items())
 
 
-def predict_snippets(predictor, sequence: KittiOdometrySequence, starts: Sequence[int],
-                     length: int = SNIPPET_LENGTH, batch: int = 8) -> np.ndarray:
+def predict_snippets(
+    predictor, sequence: KittiOdometrySequence, starts: Sequence[int], length: int = SNIPPET_LENGTH, batch: int = 8
+) -> np.ndarray:
     """Local 5-frame tracks (M, length, 4, 4) ``T_0->k`` from the pose network."""
     n = predictor.n_frames
     plan = snippet_windows(length, n)
     jobs = [(m, s + w) for m, s in enumerate(starts) for w, _ in plan]
     adj = {}
     for j in range(0, len(jobs), batch):
-        chunk = jobs[j:j + batch]
+        chunk = jobs[j : j + batch]
         wins = np.stack([np.stack([sequence[f].image for f in range(a, a + n)]) for _, a in chunk])
         for (m, a), T in zip(chunk, predictor.predict_poses_batch(wins)):
             adj[(m, a)] = T
@@ -76,8 +79,13 @@ def predict_snippets(predictor, sequence: KittiOdometrySequence, starts: Sequenc
     return out
 
 
-def evaluate_snippets(predictor, sequence: KittiOdometrySequence, starts: Sequence[int],
-                      mean_motion: np.ndarray | None = None, length: int = SNIPPET_LENGTH) -> dict | None:
+def evaluate_snippets(
+    predictor,
+    sequence: KittiOdometrySequence,
+    starts: Sequence[int],
+    mean_motion: np.ndarray | None = None,
+    length: int = SNIPPET_LENGTH,
+) -> dict | None:
     """Snippet ATE of the pose network (and the mean-odometry baseline) at ``starts``; None without GT."""
     gt_traj = sequence.ground_truth
     starts = [s for s in starts if s + length <= len(sequence)]
@@ -89,4 +97,3 @@ def evaluate_snippets(predictor, sequence: KittiOdometrySequence, starts: Sequen
     if mean_motion is not None:
         out["mean_odometry"] = snippet_ate_from_snippets(constant_motion_snippets(mean_motion, len(starts), length), gt)
     return out
-

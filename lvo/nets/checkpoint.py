@@ -22,6 +22,7 @@ Bounds: ``n_frames`` in [2, :data:`MAX_N_FRAMES`], ``depth_width`` / ``pose_widt
 (0, :data:`MAX_WIDTH`], ``0 < min_depth < max_depth`` (finite), ``target`` first|centre,
 ``direct`` a bool, input height and width in [:data:`MIN_INPUT_SIDE`, :data:`MAX_INPUT_SIDE`].
 """
+
 from __future__ import annotations
 
 import io
@@ -29,6 +30,7 @@ import math
 import pickle
 import random
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -42,10 +44,10 @@ from .pose import PoseNet
 TRAIN_FORMAT = "lvo-train-1"
 MODEL_FORMAT = "lvo-model-1"
 ARCH_KEYS = ("n_frames", "target", "depth_width", "pose_width", "direct", "min_depth", "max_depth")
-MAX_N_FRAMES = 16        # pose windows of the paper are 3 or 5 frames
-MAX_WIDTH = 4.0          # channel multiplier: 4 is a 505M-parameter depth net (2 GB)
+MAX_N_FRAMES = 16  # pose windows of the paper are 3 or 5 frames
+MAX_WIDTH = 4.0  # channel multiplier: 4 is a 505M-parameter depth net (2 GB)
 MIN_INPUT_SIDE = 8
-MAX_INPUT_SIDE = 4096    # 3.3x KITTI's full width
+MAX_INPUT_SIDE = 4096  # 3.3x KITTI's full width
 
 
 def architecture(model_cfg) -> dict:
@@ -91,17 +93,20 @@ def load(path: str | Path, map_location="cpu") -> dict:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many kinds (UnpicklingError, RuntimeError, EOFError, ...)
         if isinstance(exc, pickle.UnpicklingError):
-            raise InputError("refused: the checkpoint holds objects that safe loading (weights_only=True) does "
-                             f"not allow, and lvo never runs code from a checkpoint ({_one_line(exc)})",
-                             path) from None
-        raise InputError(f"not a loadable checkpoint, truncated or corrupt? ({size} bytes; {_one_line(exc)})",
-                         path) from None
+            raise InputError(
+                "refused: the checkpoint holds objects that safe loading (weights_only=True) does "
+                f"not allow, and lvo never runs code from a checkpoint ({_one_line(exc)})",
+                path,
+            ) from None
+        raise InputError(
+            f"not a loadable checkpoint, truncated or corrupt? ({size} bytes; {_one_line(exc)})", path
+        ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") not in (TRAIN_FORMAT, MODEL_FORMAT):
         raise InputError(f"not an lvo checkpoint (expected format {TRAIN_FORMAT} or {MODEL_FORMAT})", path)
     return ckpt
 
 
-def validate_architecture(arch: dict, path: str | Path, prefix: str = "architecture") -> dict:
+def validate_architecture(arch: Any, path: str | Path, prefix: str = "architecture") -> dict:
     """Check an architecture dict read from a file against the bounds (module docstring).
 
     Returns it with plain Python types; InputError naming ``path`` and the key
@@ -127,15 +132,18 @@ def validate_architecture(arch: dict, path: str | Path, prefix: str = "architect
     if not isinstance(out["direct"], bool):
         raise InputError(f"{key('direct')} must be true or false, got {arch['direct']!r}", path)
     if not out["min_depth"] < out["max_depth"]:
-        raise InputError(f"{key('min_depth')} ({out['min_depth']}) must be below {key('max_depth')} "
-                         f"({out['max_depth']})", path)
+        raise InputError(
+            f"{key('min_depth')} ({out['min_depth']}) must be below {key('max_depth')} ({out['max_depth']})", path
+        )
     return out
 
 
 def validate_input_size(height, width, path: str | Path, prefix: str = "input") -> tuple[int, int]:
     """Network input size read from a file, bounded to [MIN_INPUT_SIDE, MAX_INPUT_SIDE] each."""
-    return (int_in_range(height, MIN_INPUT_SIDE, MAX_INPUT_SIDE, f"checkpoint key {prefix}.height", path),
-            int_in_range(width, MIN_INPUT_SIDE, MAX_INPUT_SIDE, f"checkpoint key {prefix}.width", path))
+    return (
+        int_in_range(height, MIN_INPUT_SIDE, MAX_INPUT_SIDE, f"checkpoint key {prefix}.height", path),
+        int_in_range(width, MIN_INPUT_SIDE, MAX_INPUT_SIDE, f"checkpoint key {prefix}.width", path),
+    )
 
 
 def checkpoint_architecture(ckpt: dict, path: str | Path) -> tuple[dict, tuple[int, int]]:
@@ -162,8 +170,10 @@ def expected_shapes(arch: dict) -> dict[str, dict[str, tuple[int, ...]]]:
     from networks built on the meta device (nothing allocated)."""
     with torch.device("meta"):
         depth, pose = build_networks(arch)
-    return {"depth": {k: tuple(v.shape) for k, v in depth.state_dict().items()},
-            "pose": {k: tuple(v.shape) for k, v in pose.state_dict().items()}}
+    return {
+        "depth": {k: tuple(v.shape) for k, v in depth.state_dict().items()},
+        "pose": {k: tuple(v.shape) for k, v in pose.state_dict().items()},
+    }
 
 
 def check_weights(ckpt: dict, arch: dict, path: str | Path) -> None:
@@ -178,34 +188,43 @@ def check_weights(ckpt: dict, arch: dict, path: str | Path) -> None:
         missing = [k for k in want if k not in state]
         extra = [k for k in state if k not in want]
         if missing or extra:
-            parts = ([f"missing {', '.join(missing[:3])}"] if missing else []) + \
-                    ([f"unexpected {', '.join(map(str, extra[:3]))}"] if extra else [])
-            raise InputError(f"{what} weights in the checkpoint: the names do not match its architecture "
-                             f"({'; '.join(parts)})", path)
+            parts = ([f"missing {', '.join(missing[:3])}"] if missing else []) + (
+                [f"unexpected {', '.join(map(str, extra[:3]))}"] if extra else []
+            )
+            raise InputError(
+                f"{what} weights in the checkpoint: the names do not match its architecture ({'; '.join(parts)})", path
+            )
         for k, shape in want.items():
             v = state[k]
             if not torch.is_tensor(v):
                 raise InputError(f"checkpoint key {what}.{k} is not a tensor", path)
             if tuple(v.shape) != shape:
-                raise InputError(f"checkpoint key {what}.{k} has shape {tuple(v.shape)}, which does not match "
-                                 f"the {shape} its architecture needs", path)
+                raise InputError(
+                    f"checkpoint key {what}.{k} has shape {tuple(v.shape)}, which does not match "
+                    f"the {shape} its architecture needs",
+                    path,
+                )
 
 
-def load_weights(net: torch.nn.Module, state: dict, path: str | Path, what: str) -> None:
+def load_weights(net: torch.nn.Module, state: Any, path: str | Path, what: str) -> None:
     """Load a state dict strictly; a mismatch (missing / unexpected / mis-shaped) -> InputError."""
     if not isinstance(state, dict):
         raise InputError(f"checkpoint has no {what} weights", path)
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as exc:
-        raise InputError(f"{what} network in the checkpoint does not match the architecture: {_one_line(exc)}",
-                         path) from None
+        raise InputError(
+            f"{what} network in the checkpoint does not match the architecture: {_one_line(exc)}", path
+        ) from None
 
 
 def check_architecture(stored: dict, expected: dict, path: str | Path) -> None:
     """Refuse a checkpoint whose architecture differs from the config's."""
-    diff = [f"{k}: checkpoint {stored.get(k)!r}, config {expected.get(k)!r}" for k in ARCH_KEYS
-            if stored.get(k) != expected.get(k)]
+    diff = [
+        f"{k}: checkpoint {stored.get(k)!r}, config {expected.get(k)!r}"
+        for k in ARCH_KEYS
+        if stored.get(k) != expected.get(k)
+    ]
     if diff:
         raise InputError("checkpoint architecture does not match the config (" + "; ".join(diff) + ")", path)
 
@@ -224,7 +243,7 @@ def model_payload(arch: dict, size: tuple[int, int], depth: torch.nn.Module, pos
 
 def rng_state() -> dict:
     """torch, numpy and python RNG states as tensors (weights_only-loadable)."""
-    np_state = np.random.get_state()
+    np_state = cast(tuple, np.random.get_state())  # the legacy tuple form
     py_state = random.getstate()
     return {
         "torch": torch.get_rng_state(),
@@ -240,7 +259,8 @@ def set_rng_state(state: dict) -> None:
     """Restore the states saved by :func:`rng_state`."""
     torch.set_rng_state(state["torch"])
     pos, has_gauss = (int(v) for v in state["numpy_pos"])
-    np.random.set_state(("MT19937", state["numpy_keys"].numpy().astype(np.uint32), pos, has_gauss,
-                         float(state["numpy_gauss"][0])))
+    np.random.set_state(
+        ("MT19937", state["numpy_keys"].numpy().astype(np.uint32), pos, has_gauss, float(state["numpy_gauss"][0]))
+    )
     py = tuple(int(v) for v in state["python"])
     random.setstate((int(state["python_version"][0]), py, None))

@@ -12,11 +12,13 @@ Architecture (width multiplier ``w`` scales every channel count, rounded, at lea
   scaled sigmoid, ``disp = 1/max_depth + (1/min_depth - 1/max_depth) * sigmoid(x)``, so depth
   ``1/disp`` always lies in ``[min_depth, max_depth]`` (default [0.1, 100]).
 
-Weights are Xavier-initialised (:func:`init_weights`).  At ``w = 1.0`` this is 31,596,900 parameters (the SfMLearner DispNet count); ``w = 0.25`` is the
-slim CPU network.  Input: images (B, 3, H, W) RGB in [0, 1] (normalised inside the net to
-[-1, 1]); any H, W (the decoder crops to the encoder's sizes).  Output: a list of 4 disparity maps,
-finest first, ``disp[s]`` of shape (B, 1, ceil(H/2^s), ceil(W/2^s)).
+Weights are Xavier-initialised (:func:`init_weights`).  At ``w = 1.0`` this is 31,596,900
+parameters (the SfMLearner DispNet count); ``w = 0.25`` is the slim CPU network.  Input: images
+(B, 3, H, W) RGB in [0, 1] (normalised inside the net to [-1, 1]); any H, W (the decoder crops to
+the encoder's sizes).  Output: a list of 4 disparity maps, finest first, ``disp[s]`` of shape
+(B, 1, ceil(H/2^s), ceil(W/2^s)).
 """
+
 from __future__ import annotations
 
 import torch
@@ -39,8 +41,7 @@ def _conv(cin: int, cout: int, k: int, stride: int = 1) -> nn.Sequential:
 
 
 def _upconv(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.ConvTranspose2d(cin, cout, 3, stride=2, padding=1, output_padding=1),
-                         nn.ReLU(inplace=True))
+    return nn.Sequential(nn.ConvTranspose2d(cin, cout, 3, stride=2, padding=1, output_padding=1), nn.ReLU(inplace=True))
 
 
 def init_weights(module: nn.Module) -> None:

@@ -19,6 +19,7 @@ through the photometric loss).
 The shipped demo model (``lvo/models/demo.pt``, trained on the synthetic world by
 ``tools/make_demo_model.py``) is the default checkpoint.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -57,8 +58,16 @@ class NetworkPredictor:
     0 leaves torch's setting alone.
     """
 
-    def __init__(self, depth_net: torch.nn.Module, pose_net: torch.nn.Module, height: int, width: int,
-                 architecture: dict, device: str | torch.device = "cpu", threads: int | None = None):
+    def __init__(
+        self,
+        depth_net: torch.nn.Module,
+        pose_net: torch.nn.Module,
+        height: int,
+        width: int,
+        architecture: dict,
+        device: str | torch.device = "cpu",
+        threads: int | None = None,
+    ):
         self.device = torch.device(device)
         self.depth_net = depth_net.to(self.device).eval()
         self.pose_net = pose_net.to(self.device).eval()
@@ -72,8 +81,9 @@ class NetworkPredictor:
             torch.set_num_threads(int(threads))
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path | None = None, device: str = "cpu",
-                        threads: int | None = None) -> NetworkPredictor:
+    def from_checkpoint(
+        cls, path: str | Path | None = None, device: str = "cpu", threads: int | None = None
+    ) -> NetworkPredictor:
         """Load a checkpoint (None: the shipped demo model).  Bad file -> InputError naming it
         (and the key); the sizes it holds are bounded before any network is allocated."""
         path = demo_checkpoint_path() if path is None else Path(path)
@@ -133,8 +143,9 @@ class NetworkPredictor:
         height, width) tensor) -> adjacent poses (n-1, 4, 4) float64."""
         x = torch.stack(list(window)) if not isinstance(window, torch.Tensor) else window
         if tuple(x.shape) != (self.n_frames, 3, self.height, self.width):
-            raise ValueError(f"window must be ({self.n_frames}, 3, {self.height}, {self.width}), "
-                             f"got shape {tuple(x.shape)}")
+            raise ValueError(
+                f"window must be ({self.n_frames}, 3, {self.height}, {self.width}), got shape {tuple(x.shape)}"
+            )
         with torch.inference_mode():
             adjacent, _ = self.pose_net(x[None])
             return se3_torch.vec_to_mat(adjacent.double())[0].cpu().numpy()

@@ -17,6 +17,7 @@ Output, in lvo's pose-vector layout ``[tx ty tz rx ry rz]`` (translation, then a
 The window order is always temporal; which frame is the photometric target (first or centre) is
 a matter for the loss, not the network.
 """
+
 from __future__ import annotations
 
 import torch

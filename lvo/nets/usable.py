@@ -15,6 +15,7 @@ it used to let them through.  :func:`depth_is_usable` refuses them first:
 
 Network depth only: a depth sensor's maps have holes (0 = no value) by design.
 """
+
 from __future__ import annotations
 
 import logging
@@ -33,24 +34,32 @@ class DepthUsability:
     """The verdict of :func:`depth_is_usable`; true in a boolean context when usable."""
 
     usable: bool
-    reason: str                  # "" when usable
-    valid_fraction: float        # finite, positive pixels over all maps
-    log_spread: float | None     # median over the maps of (p95 - p5) of log depth; None without valid pixels
+    reason: str  # "" when usable
+    valid_fraction: float  # finite, positive pixels over all maps
+    log_spread: float | None  # median over the maps of (p95 - p5) of log depth; None without valid pixels
 
     def __bool__(self) -> bool:
         return self.usable
 
     def as_dict(self) -> dict:
-        return {"depth_usable": self.usable, "depth_unusable_reason": self.reason or None,
-                "depth_valid_fraction": self.valid_fraction, "depth_log_spread": self.log_spread}
+        return {
+            "depth_usable": self.usable,
+            "depth_unusable_reason": self.reason or None,
+            "depth_valid_fraction": self.valid_fraction,
+            "depth_log_spread": self.log_spread,
+        }
 
 
-def depth_is_usable(depth_maps, min_valid_fraction: float = MIN_VALID_FRACTION,
-                    min_log_spread: float = MIN_LOG_SPREAD) -> DepthUsability:
+def depth_is_usable(
+    depth_maps, min_valid_fraction: float = MIN_VALID_FRACTION, min_log_spread: float = MIN_LOG_SPREAD
+) -> DepthUsability:
     """Whether predicted depth maps (one (H, W) map, a list of them or an (N, H, W) stack) carry
     depth; see the module docstring for the two tests and their defaults."""
-    maps = [np.asarray(depth_maps, dtype=np.float64)] if np.ndim(depth_maps) == 2 else \
-        [np.asarray(m, dtype=np.float64) for m in depth_maps]
+    maps = (
+        [np.asarray(depth_maps, dtype=np.float64)]
+        if np.ndim(depth_maps) == 2
+        else [np.asarray(m, dtype=np.float64) for m in depth_maps]
+    )
     if not maps or any(m.ndim != 2 or m.size == 0 for m in maps):
         raise ValueError("depth_is_usable needs (H, W) depth maps")
     total = sum(m.size for m in maps)
@@ -65,11 +74,15 @@ def depth_is_usable(depth_maps, min_valid_fraction: float = MIN_VALID_FRACTION,
     spread = float(np.median(spreads)) if spreads else None
     if valid < min_valid_fraction:
         bad = 1.0 - valid
-        why = (f"{bad:.0%} of the predicted depth is NaN, infinite or not positive "
-               f"(at most {1 - min_valid_fraction:.0%} allowed)")
+        why = (
+            f"{bad:.0%} of the predicted depth is NaN, infinite or not positive "
+            f"(at most {1 - min_valid_fraction:.0%} allowed)"
+        )
         return DepthUsability(False, why, valid, spread)
     if spread is None or spread < min_log_spread:
-        why = (f"the predicted depth is constant (log-depth spread {spread if spread is not None else 0:.3g} "
-               f"< {min_log_spread:g})")
+        why = (
+            f"the predicted depth is constant (log-depth spread {spread if spread is not None else 0:.3g} "
+            f"< {min_log_spread:g})"
+        )
         return DepthUsability(False, why, valid, spread)
     return DepthUsability(True, "", valid, spread)
