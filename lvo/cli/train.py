@@ -33,8 +33,8 @@ import os
 import sys
 from pathlib import Path
 
-# On a shared CPU, spinning OpenMP threads slow every process down badly (measured: 2 busy-waiting
-# threads ran 3-5x slower than 1 while other jobs ran).  Passive waiting must be set before torch loads.
+# On a shared CPU, spinning OpenMP threads slow every process down badly (docs/experiments.md).
+# Passive waiting must be set before torch loads.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from ..errors import cli_entry
