@@ -185,3 +185,21 @@ def test_bad_calibration_is_refused_before_any_frame(kitti_mini, tmp_path, focal
     _refused(_cli("lvo.cli.train", "--config", cfg, "--data", root, "--out", tmp_path / "t", "--no-progress"),
              "calib.txt")
     assert not (tmp_path / "o").exists() and not (tmp_path / "t").exists()
+
+
+def test_a_full_disk_leaves_nothing_half_written(kitti_mini, tmp_path):
+    """Writing the outputs fails part-way (a file-size limit stands in for a full disk): one line naming
+    --out, exit 2, no output folder and no staging folder left behind."""
+    import resource
+    import signal
+
+    def small_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # a write past the limit fails with EFBIG instead
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
+
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "lvo.cli.run", "--root", str(kitti_mini), "--sequence", "seq1",
+                           "--geometry-only", "--max-frames", "12", "--no-progress", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300, preexec_fn=small_files)
+    _refused(proc, str(out), "writing the outputs failed")
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
