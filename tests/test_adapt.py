@@ -335,3 +335,23 @@ def test_adapting_on_the_real_kitti_sample_lowers_its_photometric_loss(kitti_min
     res = adapt(seq, pred, steps=6, progress=False, config={"batch_size": 2, "eval_windows": 4})
     assert res.record["photometric_after"] < res.record["photometric_before"]
     assert res.record["windows"] == 12 and res.record["sequence"]["frames"] == 16
+
+
+def test_settings_file_and_another_input_size(synth_seq, tmp_path):
+    from lvo.adapt import AdaptConfig, load_adapt_config
+
+    repo = Path(__file__).resolve().parent.parent
+    assert load_adapt_config(repo / "configs" / "adapt_default.yaml") == AdaptConfig()
+    bad = tmp_path / "a.yaml"
+    bad.write_text("lr: 1.0e-3\nloss:\n  smoth_weight: 1\n")
+    with pytest.raises(InputError, match="unknown key loss.smoth_weight") as exc:
+        load_adapt_config(bad)
+    assert str(bad) in str(exc.value)
+    with pytest.raises(InputError, match="height and width go together"):
+        adapt(synth_seq, tiny_predictor(), steps=1, progress=False, config={"height": 32})
+    pred = tiny_predictor()
+    res = adapt(synth_seq, pred, steps=1, progress=False, config={**FAST, "height": 32, "width": 104})
+    assert (res.predictor.height, res.predictor.width) == (32, 104) and (pred.height, pred.width) == (64, 208)
+    assert res.payload["input"] == {"height": 32, "width": 104}
+    save_adapted(tmp_path / "m.pt", res)
+    assert NetworkPredictor.from_checkpoint(tmp_path / "m.pt").height == 32

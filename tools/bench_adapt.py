@@ -3,6 +3,7 @@
 
     python tools/bench_adapt.py [--only seq1 tum 09 10] [--steps N | --seconds S] [--seed 0]
                                 [--frames 400] [--depth-frames 40] [--no-online] [--online-steps 1]
+                                [--no-pipeline] [--set KEY=JSON ...]
 
 Sequences: the real samples in ``../shared/data`` (kitti_mini ``seq1``; ``tum``: tum_mini
 freiburg1_rpy, opened with its Kinect depth) and the synthetic world's 09 and 10 (rendered here,
@@ -18,6 +19,10 @@ freiburg1_rpy, opened with its Kinect depth) and the synthetic world's 09 and 10
   80 m, Garg crop; TUM: Kinect depth, cap 10 m, no crop), else None;
 * ``adapt_s`` (optimizer steps), ``read_s`` (reading the windows), ``steps``, the photometric loss
   before/after and whether the guard rails stopped it.
+
+``pipeline`` (unless ``--no-pipeline``): :func:`lvo.pipeline.run_sequence` with the networks
+before and after adapting: the mode the start-up domain check chose (and its figures), the
+optimized trajectory's Sim(3) ATE and frames/s.
 
 ``online`` (seq1 and 09 unless ``--no-online``): the same networks adapted online by
 :class:`lvo.adapt.OnlineAdapter` in a plain loop over the frames (observe the frame, predict the
@@ -158,6 +163,20 @@ def online_vs_offline(seq, spec, offline_result, offline_s: float, args) -> dict
     return res
 
 
+def pipeline_run(pred, seq, spec) -> dict:
+    """The full pipeline with ``pred``: mode, domain check, optimized and raw ATE, frames/s."""
+    from lvo.eval import ate
+    from lvo.pipeline import run_sequence
+
+    r = run_sequence(seq, pred, progress=False)
+    fig = {"mode": r.stats["mode"], "verdict": r.stats["verdict"], "fps": r.stats["fps"],
+           "domain_check": r.stats["domain_check"]}
+    for key, traj in (("optimized_ate", r.optimized), ("raw_ate", r.raw)):
+        fig[key] = ate(spec["gt"], traj, fmt=spec["fmt"], max_diff=spec["max_diff"])["rmse"] if traj is not None \
+            else None
+    return fig
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", default=["seq1", "tum", "09", "10"])
@@ -167,6 +186,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=400, help="synthetic frames per sequence")
     ap.add_argument("--depth-frames", type=int, default=40)
     ap.add_argument("--no-online", action="store_true")
+    ap.add_argument("--no-pipeline", action="store_true", help="no full-pipeline runs before/after")
     ap.add_argument("--online-steps", type=int, default=1, help="optimizer steps between two frames")
     ap.add_argument("--online-lr", type=float, help="online learning rate (default: the adaptation default)")
     ap.add_argument("--buffer-windows", type=int, default=64)
@@ -200,6 +220,9 @@ def main(argv=None) -> int:
                    "total_s": total_s, "steps": r["steps"], "photometric_before": r["photometric_before"],
                    "photometric_after": r["photometric_after"], "windows": r["windows"], "frames": len(seq),
                    "stopped": r["stopped"]}
+            if not args.no_pipeline:
+                row["pipeline"] = {"before": pipeline_run(pred, seq, spec),
+                                   "after": pipeline_run(res.predictor, seq, spec)}
             if not args.no_online and name in ("seq1", "09"):
                 row["online"] = online_vs_offline(seq, spec, res, total_s, args)
             out[name] = row

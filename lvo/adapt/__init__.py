@@ -10,7 +10,7 @@ very video being processed (self-supervised: no labels).
 import logging
 
 from .bank import WindowBank, sample_starts
-from .config import DEFAULT_STEPS, AdaptConfig, AdaptLoss, adapt_config
+from .config import DEFAULT_STEPS, AdaptConfig, AdaptLoss, adapt_config, load_adapt_config
 from .offline import RECORD_KEY, AdaptResult, adapt, adaptation_record, save_adapted
 from .online import OnlineAdapter
 from .raw import raw_chain
@@ -18,5 +18,5 @@ from .raw import raw_chain
 logger = logging.getLogger(__name__)
 
 __all__ = ["AdaptConfig", "AdaptLoss", "AdaptResult", "DEFAULT_STEPS", "OnlineAdapter", "RECORD_KEY", "WindowBank",
-           "adapt",
-           "adapt_config", "adaptation_record", "raw_chain", "sample_starts", "save_adapted"]
+           "adapt", "adapt_config", "adaptation_record", "load_adapt_config", "raw_chain", "sample_starts",
+           "save_adapted"]

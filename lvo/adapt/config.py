@@ -1,9 +1,16 @@
 """Settings of test-time adaptation (typed: :func:`lvo.config.from_dict` refuses unknown keys and bad values).
 
-Defaults are those of the demo model's recipe (``configs/synthetic_cpu.yaml``): its loss
-(mean-normalised second-order smoothness, weight 0.01, 4 scales, L1 photometric error), Adam
-with beta1 0.9, batches of 4 windows.  The learning rate is the paper's 2e-4 (the recipe's
-1e-3 decayed by 0.2): adaptation starts from trained weights.
+The loss and batches are those of the demo model's recipe (``configs/synthetic_cpu.yaml``):
+L1 photometric error over 4 scales, mean-normalised second-order smoothness with weight 0.01,
+batches of 4 windows with its augmentation (scale-crop up to 1.15, flips), Adam with beta1 0.9.
+
+The schedule was measured on the sample data (``tools/bench_adapt.py``; seq1 of kitti_mini, 500
+steps): a constant 2e-4 (the paper's rate) left the raw network at ATE 0.27 m / snippet ATE
+0.021 after 600 steps; 1e-3 learned faster but its figures jumped from one checkpoint to the
+next (snippet ATE 0.012-0.020); 2e-3 falling linearly to 0 over the budget ends on settled
+weights and learned most (0.19-0.23 m, 0.013-0.015 over three seeds); 3e-3 was worse again.
+SSIM with the per-pixel minimum and auto-masking (at 5e-4) was worse on seq1 (0.45 m) and twice as slow.
+The same settings improved the synthetic 09/10 and TUM figures too (see the bench).
 """
 from __future__ import annotations
 
@@ -11,8 +18,9 @@ import logging
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
-from ..config import at_least, doc, fraction, from_dict, positive, validate
+from ..config import at_least, doc, fraction, from_dict, load_config, positive, validate
 from ..errors import InputError
+from ..nets.checkpoint import MAX_INPUT_SIDE, MIN_INPUT_SIDE
 
 logger = logging.getLogger(__name__)
 
@@ -34,7 +42,7 @@ class AdaptLoss:
 
 @dataclass
 class AdaptConfig:
-    steps: Annotated[int | None, at_least(1, "optimizer steps (None: DEFAULT_STEPS unless seconds is set)")] = None
+    steps: Annotated[int | None, at_least(1, "optimizer steps (None: 500 unless seconds is set)")] = None
     seconds: Annotated[float | None, positive("time budget of the optimizer steps, seconds")] = None
     lr: Annotated[float, positive("Adam learning rate (at the start)")] = 2e-3
     lr_decay: Annotated[Literal["linear", "none"],
@@ -50,6 +58,9 @@ class AdaptConfig:
     explode_factor: Annotated[float, positive("a batch's photometric loss above this multiple of the "
                                               "reference stops adapting")] = 5.0
     threads: Annotated[int | None, at_least(1, "torch threads while adapting (None: leave as set)")] = None
+    height: Annotated[int | None, at_least(MIN_INPUT_SIDE, "network input height to adapt (and run) at; "
+                                             "None: the model's")] = None
+    width: Annotated[int | None, at_least(MIN_INPUT_SIDE, "network input width, with height")] = None
     loss: AdaptLoss = field(default_factory=AdaptLoss)
 
     def budget(self) -> tuple[int | None, float | None]:
@@ -57,6 +68,24 @@ class AdaptConfig:
         if self.steps is None and self.seconds is None:
             return DEFAULT_STEPS, None
         return self.steps, self.seconds
+
+
+def _check(cfg: AdaptConfig, where: str) -> AdaptConfig:
+    if not 1 <= cfg.loss.num_scales <= 4:
+        raise InputError(f"loss.num_scales must be 1..4, got {cfg.loss.num_scales}", where)
+    if (cfg.height is None) != (cfg.width is None):
+        raise InputError("height and width go together (both, or neither: the model's input size)", where)
+    for key in ("height", "width"):
+        v = getattr(cfg, key)
+        if v is not None and v > MAX_INPUT_SIDE:
+            raise InputError(f"{key} must be at most {MAX_INPUT_SIDE}, got {v}", where)
+    return cfg
+
+
+def load_adapt_config(path) -> AdaptConfig:
+    """Adaptation settings from a YAML file (every key optional; ``configs/adapt_default.yaml``
+    lists them all with their meaning); InputError naming the file and the key."""
+    return _check(load_config(path, AdaptConfig), str(path))
 
 
 def adapt_config(values: dict | AdaptConfig | None = None, where: str = "adaptation settings", **over) -> AdaptConfig:
@@ -70,7 +99,5 @@ def adapt_config(values: dict | AdaptConfig | None = None, where: str = "adaptat
     if isinstance(base.get("loss"), AdaptLoss):
         base["loss"] = vars(base["loss"]).copy()
     cfg = from_dict(AdaptConfig, base, where)
-    if not 1 <= cfg.loss.num_scales <= 4:
-        raise InputError(f"loss.num_scales must be 1..4, got {cfg.loss.num_scales}", where)
     validate(cfg, where)
-    return cfg
+    return _check(cfg, where)

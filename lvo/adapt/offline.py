@@ -97,6 +97,10 @@ def adapt(seq, checkpoint_or_predictor=None, steps: int | None = None, seconds: 
     cfg = adapt_config(config, "adaptation settings", **over)
     n_steps, budget = cfg.budget()
     pred = as_predictor(checkpoint_or_predictor)
+    if cfg.height is not None and cfg.width is not None and (cfg.height, cfg.width) != (pred.height, pred.width):
+        # the same networks fed at another size (they are convolutional); the adapted model keeps it
+        pred = NetworkPredictor(pred.depth_net, pred.pose_net, cfg.height, cfg.width, pred.architecture, pred.device,
+                                threads=0)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t_read = time.perf_counter()
