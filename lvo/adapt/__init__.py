@@ -11,7 +11,7 @@ very video being processed (self-supervised: no labels).
 import logging
 
 from .bank import WindowBank, sample_starts
-from .config import DEFAULT_STEPS, AdaptConfig, AdaptLoss, adapt_config
+from .config import DEFAULT_STEPS, AdaptConfig, AdaptLoss, adapt_config, load_adapt_config
 from .offline import RECORD_KEY, AdaptResult, adapt, adaptation_record, save_adapted
 from .online import OnlineAdapter
 from .raw import raw_chain
@@ -29,6 +29,7 @@ __all__ = [
     "adapt",
     "adapt_config",
     "adaptation_record",
+    "load_adapt_config",
     "raw_chain",
     "sample_starts",
     "save_adapted",
