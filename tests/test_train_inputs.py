@@ -251,7 +251,7 @@ def test_input_flag_trains_on_any_layout(synth_root, image_folder, tmp_path, cap
 
 def test_shipped_configs_still_load_and_take_overrides():
     for path in sorted((REPO / "configs").glob("*.yaml")):
-        if path.name.startswith("run_"):
+        if path.name.startswith(("run_", "adapt_")):   # run and adaptation settings, not training
             continue
         cfg = load_train_config(path)
         assert apply_overrides(cfg, ["seed=3"]).seed == 3

@@ -160,7 +160,42 @@ def online_vs_offline(seq, spec, offline_result, offline_s: float, args) -> dict
         res[mode] = {**fig, "fps": N / s, "steps": adapter.record["steps"],
                      "final_weights_raw_ate": final["raw_ate"], "final_weights_raw_snippet": final["raw_snippet"],
                      "stopped": adapter.stopped}
+    if not args.no_pipeline:
+        for mode in ("between_frames", "thread"):
+            res[f"pipeline_{mode}"] = pipeline_online(seq, spec, mode, args)
     return res
+
+
+def pipeline_online(seq, spec, mode: str, args) -> dict:
+    """The full pipeline with online adaptation wired in by hand (observe each frame, then push it;
+    ``between_frames``: ``--online-steps`` steps before each push; ``thread``: the adapter's thread)."""
+    from lvo.adapt import OnlineAdapter
+    from lvo.eval import ate
+    from lvo.nets.inference import NetworkPredictor
+    from lvo.pipeline import Pipeline
+
+    pred = NetworkPredictor.from_checkpoint(None, threads=0)
+    adapter = OnlineAdapter(pred, {"lr": args.online_lr} if args.online_lr else None, seed=args.seed,
+                            buffer_windows=args.buffer_windows)
+    pipe = Pipeline(pred, name=str(seq.name))
+    t0 = time.perf_counter()
+    if mode == "thread":
+        adapter.start()
+    for t in range(len(seq)):
+        frame = seq[t]
+        adapter.observe(frame)
+        if mode == "between_frames":
+            adapter.step_budget(steps=args.online_steps)
+        pipe.push(frame)
+    adapter.stop()
+    r = pipe.finish(spec["gt"], "timestamps" if spec["fmt"] == "tum" else "frames", spec["max_diff"])
+    seconds = time.perf_counter() - t0
+    out = {"mode": r.stats["mode"], "fps": len(seq) / seconds, "steps": adapter.record["steps"],
+           "domain_check": r.stats["domain_check"], "stopped": adapter.stopped}
+    for key, traj in (("optimized_ate", r.optimized), ("raw_ate", r.raw)):
+        out[key] = ate(spec["gt"], traj, fmt=spec["fmt"], max_diff=spec["max_diff"])["rmse"] if traj is not None \
+            else None
+    return out
 
 
 def pipeline_run(pred, seq, spec) -> dict:

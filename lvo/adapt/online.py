@@ -41,6 +41,12 @@ logger = logging.getLogger(__name__)
 #: recent photometric losses the exploding-loss reference is the median of
 REFERENCE_STEPS = 50
 
+#: the online learning rate unless the settings give one: constant, as nothing marks an end.  Measured
+#: on synthetic 09 (400 frames, one step between frames, tools/bench_adapt.py): the raw chain as the
+#: run predicted it had ATE 4.09 m at 2e-4, 5.22 at 5e-4 and 9.19 at 2e-3 (8.05 unadapted): a high
+#: constant rate keeps chasing the last windows.
+ONLINE_LR = 2e-4
+
 
 class OnlineAdapter:
     """Adapts ``predictor`` (the run's own, whose networks it swaps) on the frames it is shown.
@@ -49,7 +55,7 @@ class OnlineAdapter:
         predictor: the run's :class:`~lvo.nets.inference.NetworkPredictor`.
         config: :class:`~lvo.adapt.config.AdaptConfig` or a dict (``lr``, ``batch_size``, loss,
             augmentation, ``explode_factor``, ``grad_clip``; ``lr_decay`` is ignored: the rate is
-            constant online).
+            constant online; a dict without ``lr``, or None, takes :data:`ONLINE_LR`).
         buffer_windows: how many of the most recent windows batches are drawn from.
         min_windows: no step before the buffer holds this many windows.
         swap_every: steps between two swaps of the predictor's weights.
@@ -58,6 +64,8 @@ class OnlineAdapter:
 
     def __init__(self, predictor: NetworkPredictor, config: AdaptConfig | dict | None = None, *,
                  buffer_windows: int = 64, min_windows: int = 1, swap_every: int = 1, seed: int = 0):
+        if config is None or (isinstance(config, dict) and "lr" not in config):
+            config = {**(config or {}), "lr": ONLINE_LR}
         self.cfg = adapt_config(config, "online adaptation settings")
         if buffer_windows < 1 or min_windows < 1 or swap_every < 1:
             raise ValueError("buffer_windows, min_windows and swap_every must be >= 1")
