@@ -26,6 +26,7 @@ import torch
 
 from ..geometry import se3_torch
 from ..learn.losses import LossOptions, window_loss
+from ..learn.trainer import loss_options_from
 from .bank import WindowBank
 from .config import AdaptConfig
 
@@ -33,18 +34,8 @@ logger = logging.getLogger(__name__)
 
 
 def loss_options(cfg: AdaptConfig) -> LossOptions:
-    L = cfg.loss
-    return LossOptions(
-        smooth_weight=L.smooth_weight,
-        smooth_scale_decay=L.smooth_scale_decay,
-        num_scales=L.num_scales,
-        ssim=L.ssim,
-        min_reprojection=L.min_reprojection,
-        automask=L.automask,
-        edge_aware_smoothness=L.edge_aware_smoothness,
-        normalize_smoothness=L.normalize_smoothness,
-        direct_weight=0.0,
-    )
+    """The adaptation's loss switches (no direct pose head term: the run's networks have none to adapt)."""
+    return loss_options_from(cfg.loss, 0.0)
 
 
 def _state(module: torch.nn.Module) -> dict:

@@ -110,8 +110,8 @@ class Networks(nn.Module):
         return disps, adjacent, direct
 
 
-def loss_options(cfg: Config) -> LossOptions:
-    L = cfg.loss
+def loss_options_from(L, direct_weight: float) -> LossOptions:
+    """The loss switches of a config's ``loss`` section (training's or adaptation's) as LossOptions."""
     return LossOptions(
         smooth_weight=L.smooth_weight,
         smooth_scale_decay=L.smooth_scale_decay,
@@ -121,8 +121,12 @@ def loss_options(cfg: Config) -> LossOptions:
         automask=L.automask,
         edge_aware_smoothness=L.edge_aware_smoothness,
         normalize_smoothness=L.normalize_smoothness,
-        direct_weight=L.direct_weight if cfg.model.direct else 0.0,
+        direct_weight=direct_weight,
     )
+
+
+def loss_options(cfg: Config) -> LossOptions:
+    return loss_options_from(cfg.loss, cfg.loss.direct_weight if cfg.model.direct else 0.0)
 
 
 def amp_dtype(device: torch.device, enabled: bool) -> torch.dtype | None:
