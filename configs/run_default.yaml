@@ -83,6 +83,7 @@ tracking:  # the pipeline's use of the front end
   reinit_after_failures: 3         # tracking failures in a row before Algorithm 1 re-initializes
   nominal_depth: 15.0              # m: median landmark depth of a street scene; translation sigmas are scaled by median initial depth / this (the map unit)
   parallax_without_depth_deg: 0.3  # triangulation parallax without depth seeding (geometry first/only), replacing tracker.triangulate_min_parallax_deg
+  recover_frames: 100              # frames before the first initialization kept to be localized against its map (every frame gets a pose; older ones are bridged and flagged); 0: off
 fusion:  # the factors beside the networks
   use_network_poses: true          # pose-network windows as between factors
   use_depth_priors: true           # learned depth priors on landmarks

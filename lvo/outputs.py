@@ -189,6 +189,8 @@ def write_outputs(
             write_tum(out / f"{res.sequence}_raw.tum", res.raw)
         write_kitti(out / f"{res.sequence}_optimized.txt", res.optimized)
         write_tum(out / f"{res.sequence}_optimized.tum", res.optimized)
+        if res.sources is not None:
+            write_frame_sources(out / f"{res.sequence}_frames.csv", res)
     for imgs in images.values():
         for img in imgs:
             assert img.png is not None
@@ -209,6 +211,16 @@ def write_outputs(
     rep.write_report(out, figures, run_info, **options)
     html.write_report_html(out / "report.html", figures, run_info, **options)
     return rep.console_table(figures, run_info)
+
+
+def write_frame_sources(path: Path, res) -> None:
+    """``frame,timestamp,source``: where each frame's optimized pose came from
+    (:attr:`lvo.pipeline.types.RunResult.sources`; ``unestimated`` frames are flagged, not estimated)."""
+    stamps = res.optimized.timestamps
+    lines = ["frame,timestamp,source"]
+    for i, src in enumerate(res.sources):
+        lines.append(f"{i},{float(stamps[i]):.6f},{src}")
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def write_runs_report(out: str | Path, run_dirs: list[str | Path], title: str = "lvo runs") -> Path:

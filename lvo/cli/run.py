@@ -22,7 +22,7 @@ class RunOutputNames:
     trajectories, report, table, evo archives, plots and images, per-run folders."""
 
     PATTERN = re.compile(
-        r"(.+_(raw|optimized)\.(txt|tum)|report\.(json|md|html)|table\.(md|csv)|.+_ape\.zip"
+        r"(.+_(raw|optimized)\.(txt|tum)|.+_frames\.csv|report\.(json|md|html)|table\.(md|csv)|.+_ape\.zip"
         r"|.+\.png|run-\d+|(.+_)?adapted\.pt)"
     )
 

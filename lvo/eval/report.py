@@ -204,6 +204,8 @@ _RUN_ROWS = (
     ("frames", "frames"),
     ("keyframes", "keyframes"),
     ("frames_lost", "frames lost"),
+    ("frames_unestimated", "frames unestimated"),
+    ("frames_recovered", "frames recovered before the first map"),
     ("init_frames", "initialization frames"),
     ("peak_mb", "peak memory [MB]"),
     ("seconds", "wall time [s]"),
@@ -269,6 +271,10 @@ STAT_MEANINGS = {
     "frames_lost": "frames after the first initialization that the front end could not localize",
     "lost_frames": "indices of the lost frames (the first 200)",
     "frames_interpolated": "frames no graph factor reached: their poses are interpolated in time",
+    "frames_unestimated": "frames no measurement reached (neither the front end nor a network factor): "
+    "their poses are bridged at constant velocity or interpolated, not estimated",
+    "unestimated_frames": "indices of the unestimated frames (the first 200)",
+    "frames_recovered": "frames before the first initialization localized against its map afterwards",
     "init_frames": "frames each initialization (the paper's Algorithm 1) consumed before it produced a map",
     "initializations": "how often the map was (re)built",
     "network_failures": "pose-network windows with a non-finite output (skipped)",
@@ -477,7 +483,7 @@ def verdict(figures: dict, info: dict | None = None, sequence: str | None = None
             "r_err": (f.get("kitti") or {}).get("r_err_deg_per_100m"),
             "fps": info.get("fps") if own else None,
             "frames_lost": info.get("frames_lost") if own else None,
-            "unestimated": info.get("frames_interpolated") if own else None,
+            "unestimated": info.get("frames_unestimated", info.get("frames_interpolated")) if own else None,
         }
         for key, col in (("fps", "fps"), ("frames_lost", "frames_lost"), ("frames_unestimated", "unestimated")):
             if key in extra.get(name, {}):
@@ -514,6 +520,8 @@ def _sentence(rows: list[VerdictRow], info: dict) -> str:
         run.append(f"{info['fps']:.1f} frames/s")
     if info.get("frames_lost") is not None:
         run.append(f"{info['frames_lost']} lost")
+    if info.get("frames_unestimated"):
+        run.append(f"{info['frames_unestimated']} not estimated")
     tail = (" (" + ", ".join(run) + ")") if run else ""
     if opt is None or opt.values.get("ate") is None:
         return (

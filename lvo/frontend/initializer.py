@@ -210,6 +210,7 @@ class Initializer:
         self.rng = frontend.ransac_rng()
         self.detector = detector or OrbDetector(frontend)
         self.last_attempt: InitAttempt | None = None
+        self.last_frame: FrontFrame | None = None  # the last frame pushed, as prepared
         self.n_reference_resets = 0
         self.reset()
 
@@ -233,6 +234,7 @@ class Initializer:
         content (black, saturated, NaN depth): those pushes return None and count as used."""
         self.frames_pushed += 1
         cur = prepare_frame(frame, self.frontend, self.detector)
+        self.last_frame = cur
         min_ref = self.M if self.config.min_ref_features is None else int(self.config.min_ref_features)
         nfeat = len(cur.features)
         if self._ref is None:

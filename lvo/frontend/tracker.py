@@ -367,44 +367,10 @@ class Tracker:
             return self._fail(ff, guess, "empty map")
         if len(ff.features) < c.min_inliers:
             return self._fail(ff, guess, f"too few features ({len(ff.features)})")
-        K = ff.intrinsics.K
-        w = ff.intrinsics.width
-        radius = fc.guided_radius * w if fc.guided_radius < 1 else fc.guided_radius
-        pairs, T, inl = self._localize(ff, guess, 3.0 * radius)
-        if (T is None or inl.sum() < c.min_inliers) and T_w_guess is not None and finite_pose(T_w_guess):
-            # the given guess was poor: the constant-velocity prediction
-            cv = self._guess(None)
-            if finite_pose(cv):
-                pairs_cv, T_cv, inl_cv = self._localize(ff, cv, 3.0 * radius)
-                if T_cv is not None and (T is None or inl_cv.sum() > inl.sum()):
-                    pairs, T, inl = pairs_cv, T_cv, inl_cv
-        if T is None or inl.sum() < c.min_inliers:  # no guess explains the matches: global descriptor matching
-            pairs = match_descriptors(
-                self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check
-            )
-            T, inl = (
-                pnp_ransac(
-                    self.map.points[pairs[:, 0]],
-                    ff.features.uv[pairs[:, 1]],
-                    K,
-                    c.pnp_threshold_px,
-                    c.pnp_iterations,
-                    rng=self.rng,
-                )
-                if len(pairs) >= 6
-                else (None, None)
-            )
-        if T is None:
-            return self._fail(ff, guess, "PnP failed", len(pairs))
-        best_T, best = T, pairs[inl]
-        g, visible = self._guided(ff, best_T, radius)
-        if len(g) >= c.min_inliers:
-            T2, inl2 = pnp_refine(
-                self.map.points[g[:, 0]], ff.features.uv[g[:, 1]], K, best_T, c.pnp_threshold_px, c.min_inliers
-            )
-            if T2 is not None and inl2.sum() >= len(best):
-                best_T, best = T2, g[inl2]
-        n_matches = max(len(pairs), len(g))
+        found = self._solve(ff, guess, T_w_guess)
+        if isinstance(found, str):
+            return self._fail(ff, guess, found)
+        best_T, best, visible, n_matches = found
         if len(best) < c.min_inliers or not finite_pose(best_T):
             return self._fail(ff, guess, f"too few inliers ({len(best)})", n_matches)
         # map bookkeeping
@@ -437,6 +403,69 @@ class Tracker:
             res.new_landmarks = self._make_keyframe(ff, best_T, best)
         self._cull()
         return res
+
+    def _solve(self, ff: FrontFrame, guess: np.ndarray, T_w_guess: np.ndarray | None):
+        """The pose of a prepared frame against the map: ``(T_w_c, inlier pairs (map row, feature),
+        landmarks predicted in view, matches)``, or the reason there is none.  Guided matching
+        around ``guess``, then around the constant-velocity prediction when ``T_w_guess`` was
+        given and poor, then global descriptor matching; PnP RANSAC and a guided refinement."""
+        c = self.config
+        fc = self.frontend
+        K = ff.intrinsics.K
+        w = ff.intrinsics.width
+        radius = fc.guided_radius * w if fc.guided_radius < 1 else fc.guided_radius
+        pairs, T, inl = self._localize(ff, guess, 3.0 * radius)
+        if (T is None or inl.sum() < c.min_inliers) and T_w_guess is not None and finite_pose(T_w_guess):
+            # the given guess was poor: the constant-velocity prediction
+            cv = self._guess(None)
+            if finite_pose(cv):
+                pairs_cv, T_cv, inl_cv = self._localize(ff, cv, 3.0 * radius)
+                if T_cv is not None and (T is None or inl_cv.sum() > inl.sum()):
+                    pairs, T, inl = pairs_cv, T_cv, inl_cv
+        if T is None or inl.sum() < c.min_inliers:  # no guess explains the matches: global descriptor matching
+            pairs = match_descriptors(
+                self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check
+            )
+            T, inl = (
+                pnp_ransac(
+                    self.map.points[pairs[:, 0]],
+                    ff.features.uv[pairs[:, 1]],
+                    K,
+                    c.pnp_threshold_px,
+                    c.pnp_iterations,
+                    rng=self.rng,
+                )
+                if len(pairs) >= 6
+                else (None, None)
+            )
+        if T is None:
+            return "PnP failed"
+        best_T, best = T, pairs[inl]
+        g, visible = self._guided(ff, best_T, radius)
+        if len(g) >= c.min_inliers:
+            T2, inl2 = pnp_refine(
+                self.map.points[g[:, 0]], ff.features.uv[g[:, 1]], K, best_T, c.pnp_threshold_px, c.min_inliers
+            )
+            if T2 is not None and inl2.sum() >= len(best):
+                best_T, best = T2, g[inl2]
+        return best_T, best, visible, max(len(pairs), len(g))
+
+    def localize(self, frame, T_w_guess: np.ndarray) -> tuple[np.ndarray, int] | None:
+        """The pose ``T_w_c`` of a frame against the map and its PnP inliers, or None, leaving the
+        tracker as it was (no map bookkeeping, no motion model): recovers the frames the
+        initialization passed over.  ``frame``: a :class:`~lvo.data.frames.Frame` or a prepared
+        :class:`FrontFrame`."""
+        c = self.config
+        ff = frame if isinstance(frame, FrontFrame) else prepare_frame(frame, self.frontend, self.detector)
+        if len(self.map) == 0 or len(ff.features) < c.min_inliers or not finite_pose(T_w_guess):
+            return None
+        found = self._solve(ff, np.asarray(T_w_guess, np.float64), None)
+        if isinstance(found, str):
+            return None
+        T, best = found[0], found[1]
+        if len(best) < c.min_inliers or not finite_pose(T):
+            return None
+        return T, len(best)
 
     def _guided(self, ff: FrontFrame, T_w_c: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Map landmarks projected with ``T_w_c`` and matched within ``radius``: (pairs (K, 2)

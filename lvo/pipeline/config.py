@@ -56,6 +56,14 @@ class TrackingConfig:
             "tracker.triangulate_min_parallax_deg",
         ),
     ] = 0.3
+    recover_frames: Annotated[
+        int,
+        at_least(
+            0,
+            "frames before the first initialization kept to be localized against its map "
+            "(every frame gets a pose; older ones are bridged and flagged); 0: off",
+        ),
+    ] = 100
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,10 @@
 Until a map exists, and after ``reinit_after_failures`` tracking failures in a row, frames go to
 the initializer (depth-aided with the depth network in its domain, ORB-only otherwise); a new map
 is anchored at the current estimate of its reference frame, and an ORB-only re-initialization
-(unit baseline) is rescaled to the recent speed.  Otherwise the tracker localizes the frame by
+(unit baseline) is rescaled to the recent speed.  The frames before the first initialization are
+kept (``tracking.recover_frames`` of them) and, once the first map exists, localized against it
+by PnP: backwards from the reference frame, and between the reference and the current frame
+around the interpolated pose (:meth:`Tracking.recovered`).  Otherwise the tracker localizes the frame by
 PnP against the map, guided by the pose network's motion when the networks are in their domain.
 """
 
@@ -11,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -19,12 +23,17 @@ from ..frontend.depth import DepthFn
 from ..frontend.features import FrontendConfig
 from ..frontend.initializer import InitConfig, Initializer, InitResult
 from ..frontend.tracker import Tracker, TrackerConfig
+from ..geometry import se3
 from .config import TrackingConfig
 from .types import FrameKind, FrontendResult
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["Tracking"]
+
+
+_EMPTY_GRAY = np.zeros((0, 0), np.uint8)
+_EMPTY_IMAGE = np.zeros((0, 0, 3), np.float32)
 
 
 def _rescale_init(init: InitResult, length: float) -> InitResult:
@@ -55,12 +64,16 @@ class Tracking:
         self.initialized = False
         self.tracked: dict[int, np.ndarray] = {}  # frame -> front-end (PnP) pose, map frame
         self.init_frames: list[int] = []  # frames each initialization consumed
+        self.init_indices: list[int] = []  # the reference and current frame of each initialization
         self.lost: list[int] = []  # frames lost after the first initialization
         self.min_flow_px = init.min_flow_px  # "no motion": the initializer's own criterion
         self.static_frames: list[int] = []  # tracked frames whose features did not move
         self.init_attempts = 0
         self.init_no_motion = 0  # initialization attempts that found no motion
         self._last_uv: dict[int, np.ndarray] = {}  # landmark -> pixel in the previous tracked frame
+        self._before: deque = deque(maxlen=cfg.recover_frames or None)  # frames before the first map
+        self.recovered: list[int] = []  # frames localized against the first map after it was built
+        self.unrecovered: list[int] = []  # frames before the first map that could not be
 
     def step(
         self, t: int, frame, motion: np.ndarray | None, pose_of: Callable[[int], np.ndarray]
@@ -96,6 +109,10 @@ class Tracking:
 
     def _initialize(self, t: int, frame, pose_of: Callable[[int], np.ndarray]) -> FrontendResult | None:
         init = self.initializer.push(frame)
+        ff = self.initializer.last_frame
+        if not self.initialized and self.cfg.recover_frames > 0 and ff is not None:
+            # its features only: the images of a long start would fill the memory
+            self._before.append(dataclasses.replace(ff, gray=_EMPTY_GRAY, image=_EMPTY_IMAGE))
         att = self.initializer.last_attempt
         if att is not None and att.stage == "attempt":
             self.init_attempts += 1
@@ -111,9 +128,12 @@ class Tracking:
         created = self.tracker.reinitialize(init, T_w_ref)
         self.initialized = True
         self.init_frames.append(int(init.frames_used))
+        self.init_indices += [int(init.ref_index), int(t)]
         self.tracked[init.ref_index] = T_w_ref
         self.tracked[t] = T_w_ref @ init.T_ref_cur
         self._last_uv = {int(i): uv for i, uv in zip(created.ids, created.uv)}
+        if first:
+            self._recover(init.ref_index, t)
         logger.info(
             "frame %d: map initialized from frames %d-%d (%d landmarks, %s)",
             t,
@@ -135,6 +155,35 @@ class Tracking:
             n_two_view=len(init),
             init_depths=init.points[:, 2] if first else None,
         )
+
+    def _recover(self, ref: int, cur: int) -> None:
+        """Localize the kept frames before the first map against it: between ``ref`` and ``cur`` around
+        the pose interpolated between theirs, before ``ref`` backwards from the nearest later pose."""
+        frames = {f.index: f for f in self._before if f.index not in (ref, cur)}
+        self._before.clear()
+        T_ref, T_cur = self.tracked[ref], self.tracked[cur]
+        between = [i for i in sorted(frames) if ref < i < cur]
+        if between:
+            guesses = se3.interpolate(np.array([ref, cur], float), np.array([T_ref, T_cur]), np.array(between, float))
+            for i, guess in zip(between, guesses):
+                self._recover_one(frames[i], guess)
+        guess = T_ref
+        for i in sorted((i for i in frames if i < ref), reverse=True):
+            T = self._recover_one(frames[i], guess)
+            if T is not None:
+                guess = T
+        logger.info(
+            "frames before the first map: %d localized against it, %d not", len(self.recovered), len(self.unrecovered)
+        )
+
+    def _recover_one(self, frame, guess: np.ndarray) -> np.ndarray | None:
+        found = self.tracker.localize(frame, guess)
+        if found is None:
+            self.unrecovered.append(frame.index)
+            return None
+        self.tracked[frame.index] = found[0]
+        self.recovered.append(frame.index)
+        return found[0]
 
     def _recent_speed(self) -> float:
         ks = sorted(self.tracked)[-6:]

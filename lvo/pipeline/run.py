@@ -124,6 +124,11 @@ class Pipeline:
         self.times: list[float] = []
         self._t0: float | None = None
         self._reported: dict[int, np.ndarray] = {}
+        self._pending: list[
+            tuple[Frame, np.ndarray | None, np.ndarray | None]
+        ] = []  # graph steps waiting for the first map (frame, window, motion)
+        self._net_frames: set[int] = set()  # frames a network between factor reached
+        self._fill: dict[int, np.ndarray] = {}  # frames before the first localized one: extrapolated poses
         self._last_estimate: PoseEstimate | None = None
         if mode is not None:
             self._build(mode, pose_ok=mode is Mode.FULL)
@@ -217,13 +222,39 @@ class Pipeline:
         front = self.tracking.step(t, frame, motion, self.pose_of)
         if front is not None and front.init_depths is not None and self.metric_unit:
             self.weighting.set_unit(front.init_depths, self.config.tracking.nominal_depth)
-        self._graph_step(t, frame, adj, motion, front)
+        if front is None and not self.tracking.initialized and self.config.tracking.recover_frames > 0:
+            # before the first map: the graph waits for the poses the map will recover
+            self._pending.append((frame, adj, motion))
+            if len(self._pending) > self.config.tracking.recover_frames:
+                self._graph_step(*self._pending.pop(0), None)
+            self._last_estimate = PoseEstimate(t, frame.timestamp, self.last_pose, False, "pending")
+            return self._last_estimate
+        self._flush_pending()
+        self._graph_step(frame, adj, motion, front)
         kept = self.graph.maybe_close(t)
         if kept is not None:
             self.landmarks.keep_first_seen_at(kept)
         kind = "lost" if front is None else front.kind.value
         self._last_estimate = PoseEstimate(t, frame.timestamp, self.last_pose, front is not None, kind)
         return self._last_estimate
+
+    def _flush_pending(self) -> None:
+        """The graph steps of the frames before the first map, in order (their recovered poses now
+        in the front end's ``tracked``)."""
+        pending, self._pending = self._pending, []
+        tracked = self.tracking.tracked
+        first = min((f.index for f, _, _ in pending if f.index in tracked), default=None)
+        if first is not None:
+            # the frames before the first localized one: its motion extrapolated backwards (flagged as
+            # unestimated), so the graph stays connected and no frame sits at the origin
+            step = se3.relative(tracked[first], tracked[first + 1]) if first + 1 in tracked else np.eye(4)
+            back = se3.invert(step)
+            T = tracked[first]
+            for i in range(first - 1, pending[0][0].index - 1, -1):
+                T = T @ back
+                self._fill[i] = T
+        for frame, adj, motion in pending:
+            self._graph_step(frame, adj, motion, None)
 
     def _updates(self, t: int) -> dict[int, np.ndarray]:
         """Earlier frames of the live segment whose estimate moved since last reported."""
@@ -242,14 +273,17 @@ class Pipeline:
         return T if T is not None else self.tracking.tracked.get(t, self.last_pose)
 
     def _graph_step(
-        self, t: int, frame: Frame, adj: np.ndarray | None, motion: np.ndarray | None, front: FrontendResult | None
+        self, frame: Frame, adj: np.ndarray | None, motion: np.ndarray | None, front: FrontendResult | None
     ) -> None:
+        t = frame.index
         g = self.graph.current
         w, fu = self.weighting, self.config.fusion
         tracked = self.tracking.tracked
         # node t with its initial guess
         if t in tracked:
             guess = tracked[t]
+        elif t in self._fill:
+            guess = self._fill[t]
         elif motion is not None and g.has_node(t - 1) and self.guided:
             guess = g.pose(t - 1) @ motion
         else:
@@ -272,6 +306,7 @@ class Pipeline:
                 sigma_scale=w.net_multiplier(),
                 translation_scale=w.net_scale(),
             )
+            self._net_frames.update(range(t - self.n_win + 1, t + 1))
         # geometry between consecutive tracked frames
         if T_geo is not None:
             # beside the networks the PnP translation carries the map's drifting scale; a sensor-depth map
@@ -279,12 +314,12 @@ class Pipeline:
             loose = self.use_net and self.mode is not Mode.RGBD
             trans = fu.geometry_trans_sigma_fused if loose else fu.geometry_trans_sigma
             g.add_between(t - 1, t, T_geo, sigmas=w.sigmas(fu.geometry_rot_sigma, trans), source="geometry")
-        elif not net_factors and t > 0 and g.has_node(t - 1) and t not in tracked:
-            # no network: bridge an untracked frame with constant velocity, loosely
+        elif not net_factors and t > 0 and g.has_node(t - 1) and not init:
+            # no network and no geometry between t-1 and t: bridge them with constant velocity, loosely
             g.add_between(
                 t - 1,
                 t,
-                self._velocity(t),
+                self._bridge(t),
                 sigmas=w.sigmas(fu.bridge_rot_sigma, fu.bridge_trans_sigma),
                 source="bridge",
             )
@@ -329,6 +364,15 @@ class Pipeline:
                 if len(ids):
                     self.tracking.tracker.update_landmarks(ids, pts)
 
+    def _bridge(self, t: int) -> np.ndarray:
+        """The motion that bridges ``t-1`` and ``t``: from the backward extrapolation before the first
+        localized frame, else constant velocity."""
+        if t - 1 in self._fill:
+            T_t = self._fill.get(t, self.tracking.tracked.get(t))
+            if T_t is not None:
+                return se3.relative(self._fill[t - 1], T_t)
+        return self._velocity(t)
+
     def _velocity(self, t: int) -> np.ndarray:
         g = self.graph.current
         if g.has_node(t - 2) and g.has_node(t - 1):
@@ -348,6 +392,7 @@ class Pipeline:
             raise InputError(f"a sequence needs at least 2 frames, {n} were given", self.name)
         if self.mode is None:
             self._decide_mode()
+        self._flush_pending()
         t_end_online = time.perf_counter()
         final = self.graph.final_poses(batch_lm=self.config.batch_lm)
         times = np.asarray(self.times, dtype=np.float64)
@@ -375,7 +420,14 @@ class Pipeline:
         if gt is not None and evaluation == "frames" and len(gt) != n:
             gt = Trajectory(gt.poses[:n], gt.timestamps[:n] if gt.timestamps is not None else times, name=gt.name)
         return RunResult(
-            self.name, raw, optimized, gt, self._stats(n, len(known), seconds, seconds_online), evaluation, max_diff
+            self.name,
+            raw,
+            optimized,
+            gt,
+            self._stats(n, len(known), seconds, seconds_online),
+            evaluation,
+            max_diff,
+            self.sources(n),
         )
 
     def _verdict(self, n: int) -> tuple[str, str]:
@@ -398,11 +450,37 @@ class Pipeline:
             )
         return "ok", ""
 
+    def sources(self, n: int) -> list[str]:
+        """Where each of the first ``n`` frames' pose came from (:attr:`RunResult.sources`)."""
+        tr = self.tracking
+        init = {int(i) for i in tr.init_indices}
+        recovered = set(tr.recovered)
+        out = []
+        for t in range(n):
+            if t in init:
+                out.append("init")
+            elif t in recovered:
+                out.append("recovered")
+            elif t in tr.tracked:
+                out.append("tracked")
+            elif t in self._net_frames:
+                out.append("network")
+            else:
+                out.append("unestimated")
+        return out
+
+    def unestimated(self, n: int) -> list[int]:
+        """Frames no measurement reached: neither the front end (tracked, recovered, initialized)
+        nor a network factor; their poses are bridged (constant velocity) or interpolated."""
+        tracked = self.tracking.tracked
+        return [t for t in range(n) if t not in tracked and t not in self._net_frames]
+
     def _stats(self, n: int, n_known: int, seconds: float, seconds_online: float) -> dict:
         assert self.mode is not None
         gs = self.graph.stats()
         tr = self.tracking
         verdict, why = self._verdict(n)
+        unestimated = self.unestimated(n)
         return {
             "verdict": verdict,
             "verdict_reason": why,
@@ -416,6 +494,9 @@ class Pipeline:
             "frames_lost": len(tr.lost),
             "lost_frames": tr.lost[:200],
             "frames_interpolated": int(n - n_known),
+            "frames_unestimated": len(unestimated),
+            "unestimated_frames": unestimated[:200],
+            "frames_recovered": len(tr.recovered),
             "frames_tracked": len(tr.tracked),
             "frames_static": len(tr.static_frames),
             "init_frames": tr.init_frames,

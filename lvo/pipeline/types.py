@@ -44,6 +44,7 @@ class FrameKind(enum.StrEnum):
     INIT = "init"
     KEYFRAME = "keyframe"
     FRAME = "frame"
+    RECOVERED = "recovered"  # before the first initialization, localized against its map afterwards
 
 
 @dataclass
@@ -122,6 +123,10 @@ class RunResult:
     stats: dict
     evaluation: str = "frames"
     max_diff: float = 0.02
+    #: where each frame's pose came from: "init", "tracked", "recovered" (localized against the first
+    #: map after it was built), "network" (network factors only) or "unestimated" (bridged at constant
+    #: velocity or interpolated: no measurement reached it)
+    sources: list[str] | None = None
 
 
 @runtime_checkable

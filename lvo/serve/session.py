@@ -398,7 +398,16 @@ class Session:
         if self.final_stats is not None:
             stats = {
                 k: self.final_stats.get(k)
-                for k in ("frames", "fps", "keyframes", "frames_lost", "initializations", "frames_interpolated", "mode")
+                for k in (
+                    "frames",
+                    "fps",
+                    "keyframes",
+                    "frames_lost",
+                    "initializations",
+                    "frames_interpolated",
+                    "frames_unestimated",
+                    "mode",
+                )
             }
         return {
             "id": self.id,

@@ -191,7 +191,8 @@ function figureRows(s) {
     ["keyframes", fin ? fin.keyframes : (k.keyframe || 0) + (k.init || 0)],
     ["frames lost", fin ? fin.frames_lost : k.lost], ["frames dropped", s.dropped], ["frames refused", s.refused],
   ];
-  if (fin) rows.push(["initializations", fin.initializations], ["frames interpolated", fin.frames_interpolated]);
+  if (fin) rows.push(["initializations", fin.initializations], ["frames interpolated", fin.frames_interpolated],
+    ["frames unestimated", fin.frames_unestimated]);
   for (const [name, f] of Object.entries(s.figures || {})) {
     if (f && f.ate && f.ate.rmse !== null && f.ate.rmse !== undefined) rows.push(["ATE rmse [m] " + name, f.ate.rmse]);
     if (f && f.kitti && f.kitti.t_err_percent !== null && f.kitti.t_err_percent !== undefined) {
