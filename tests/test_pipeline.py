@@ -282,3 +282,39 @@ def test_a_depth_network_without_usable_depth_is_out_of_domain(seq, kind):
     dom = pipe.domain
     assert dom["depth_unusable"] > 0 and dom["depth_inlier_fraction"] == 0.0
     assert not dom["depth_in_domain"] and not dom["in_domain"] and pipe.mode is Mode.GEOMETRY_FIRST
+
+
+@pytest.mark.slow
+def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path):
+    """A late first initialization (a stricter parallax test than the default) on real KITTI: the
+    frames it passed over are localized against its map afterwards, those that cannot be are
+    extrapolated and flagged, none sits at the origin, and the trajectory is better for it."""
+    from lvo.data.source import open_input
+    from lvo.outputs import write_frame_sources
+
+    seq = open_input(kitti_mini / "sequences" / "seq1")
+    runs = {}
+    for keep in (100, 0):
+        cfg = RunConfig()
+        cfg = dataclasses.replace(
+            cfg,
+            init=dataclasses.replace(cfg.init, min_parallax_deg=1.5),
+            tracking=dataclasses.replace(cfg.tracking, recover_frames=keep),
+        )
+        runs[keep] = run_sequence(seq, None, cfg, progress=False)
+    rec, off = runs[100], runs[0]
+    assert rec.stats["init_frames"][0] > 2  # the first map came late
+    assert rec.stats["frames_recovered"] >= 1 and off.stats["frames_recovered"] == 0
+    assert rec.stats["frames_unestimated"] < off.stats["frames_unestimated"]
+    for r in runs.values():
+        assert len(r.sources) == len(seq)
+        assert [i for i, s in enumerate(r.sources) if s == "unestimated"] == r.stats["unestimated_frames"]
+        assert r.sources.count("recovered") == r.stats["frames_recovered"]
+    # no frame but the first sits at the origin
+    dist = np.linalg.norm(rec.optimized.poses[1:, :3, 3], axis=1)
+    assert dist.min() > 1e-6
+    assert _ate(rec, rec.optimized) < 0.5 * _ate(off, off.optimized)
+    write_frame_sources(tmp_path / "f.csv", rec)
+    lines = (tmp_path / "f.csv").read_text().splitlines()
+    assert lines[0] == "frame,timestamp,source" and len(lines) == len(seq) + 1
+    assert lines[1 + rec.stats["unestimated_frames"][0]].endswith(",unestimated")
