@@ -105,6 +105,8 @@ weighting:  # weighting by agreement
   min_samples: 5          # disagreements before the multiplier departs from 1
   max_multiplier: 1000.0  # largest sigma multiplier
   depth_min_samples: 20   # depth disagreements before depth sigmas are inflated
+  noise: agreement        # agreement: configured sigmas, the network's loosened by its disagreement with PnP; measured: each source's measured noise as its sigmas (see docs/experiments.md)
+  noise_window: 60        # frame pairs the measured noise is taken over
 domain:  # the start-up domain check
   pairs: 6                     # frame pairs whose network pose is compared (0: no check)
   rot_deg: 2.0                 # median rotation disagreement above this: out of domain, deg

@@ -318,3 +318,33 @@ def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path):
     lines = (tmp_path / "f.csv").read_text().splitlines()
     assert lines[0] == "frame,timestamp,source" and len(lines) == len(seq) + 1
     assert lines[1 + rec.stats["unestimated_frames"][0]].endswith(",unestimated")
+
+
+def test_measured_noise_recovers_each_sources_noise():
+    """Two independent noisy measurements of a smoothly varying relative motion: the noise of each
+    is recovered from the two alone (no ground truth), per tangent component."""
+    from lvo.geometry import se3
+    from lvo.pipeline.weighting import MeasuredNoise
+
+    rng = np.random.default_rng(3)
+    sig_net = np.array([0.0005, 0.0008, 0.0005, 0.002, 0.001, 0.004])
+    sig_geo = np.array([0.002, 0.003, 0.0015, 0.006, 0.004, 0.01])
+    noise = MeasuredNoise(window=400, min_samples=20)
+    for t in range(1, 401):
+        # a car-like motion: forward, turning slowly
+        yaw = 0.01 * np.sin(t / 30.0)
+        true = np.array([0.0, yaw, 0.0, 0.02 * yaw, 0.0, 1.0 + 0.1 * np.sin(t / 50.0)])
+
+        def pose(x):
+            return se3.make(se3.so3_exp(x[:3]), x[3:])
+
+        noise.observe(t, pose(true + rng.normal(0, sig_net)), pose(true + rng.normal(0, sig_geo)))
+    assert noise.ready()
+    np.testing.assert_allclose(noise.geo, sig_geo, rtol=0.25)
+    # the network's is what the disagreement leaves over: coarser where it is the smaller noise, but
+    # it tells the more precise source
+    assert np.all(noise.net < noise.geo)
+    assert np.all(noise.net > 0.8 * sig_net) and np.all(noise.net < 2.5 * sig_net)
+    # a gap in the pairs is not differenced across
+    noise.observe(1000, pose(true), pose(true))
+    assert np.all(np.isfinite(noise.geo))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from ..config import Annotated, Check, at_least, doc, fraction, load_config, positive, to_yaml, validate
 from ..frontend.features import FrontendConfig
@@ -110,6 +111,14 @@ class WeightingConfig:
     min_samples: Annotated[int, at_least(1, "disagreements before the multiplier departs from 1")] = 5
     max_multiplier: Annotated[float, Check(ge=1, doc="largest sigma multiplier")] = 1000.0
     depth_min_samples: Annotated[int, at_least(1, "depth disagreements before depth sigmas are inflated")] = 20
+    noise: Annotated[
+        Literal["measured", "agreement"],
+        doc(
+            "agreement: configured sigmas, the network's loosened by its disagreement with PnP; "
+            "measured: each source's measured noise as its sigmas (see docs/experiments.md)"
+        ),
+    ] = "agreement"
+    noise_window: Annotated[int, at_least(3, "frame pairs the measured noise is taken over")] = 60
 
 
 @dataclass(frozen=True)

@@ -294,16 +294,17 @@ class Pipeline:
         T_geo = se3.relative(tracked[t - 1], tracked[t]) if t in tracked and (t - 1) in tracked and not init else None
         # how well the network agrees with the geometry, and the scale between them
         if adj is not None and T_geo is not None:
-            w.observe_pair(adj[-1], T_geo)
+            w.observe_pair(adj[-1], T_geo, t)
         # the network window: adjacent and composed between factors
         net_factors = self.use_net and w.scale_ready()
         if adj is not None and net_factors:
             gc = self.config.graph
+            sig, mult = w.network_sigmas(gc.rot_sigma, gc.trans_sigma)
             g.add_window(
                 list(range(t - self.n_win + 1, t + 1)),
                 adj,
-                sigmas=w.sigmas(gc.rot_sigma, gc.trans_sigma),
-                sigma_scale=w.net_multiplier(),
+                sigmas=sig,
+                sigma_scale=mult,
                 translation_scale=w.net_scale(),
             )
             self._net_frames.update(range(t - self.n_win + 1, t + 1))
@@ -313,7 +314,7 @@ class Pipeline:
             # does not drift
             loose = self.use_net and self.mode is not Mode.RGBD
             trans = fu.geometry_trans_sigma_fused if loose else fu.geometry_trans_sigma
-            g.add_between(t - 1, t, T_geo, sigmas=w.sigmas(fu.geometry_rot_sigma, trans), source="geometry")
+            g.add_between(t - 1, t, T_geo, sigmas=w.geometry_sigmas(fu.geometry_rot_sigma, trans), source="geometry")
         elif not net_factors and t > 0 and g.has_node(t - 1) and not init:
             # no network and no geometry between t-1 and t: bridge them with constant velocity, loosely
             g.add_between(
@@ -505,6 +506,7 @@ class Pipeline:
             "network_scale": self.weighting.net_scale(),
             "network_scale_measured": self.weighting.measured_scale(),
             "network_sigma_multiplier": self.weighting.net_multiplier() if self.predictor is not None else None,
+            **self.weighting.noise_stats(),
             "domain_check": self.domain,
             "depth_calls": self.depth_fn.calls if self.depth_fn is not None else 0,
             "landmarks": gs["landmarks"],

@@ -6,6 +6,18 @@ The running median disagreement between the network's ``T_t-1->t`` and the PnP r
 median of ``|log(z_map / d_net)|`` on re-observed landmarks inflates the depth-prior sigmas
 likewise.  Out of the networks' domain the multipliers grow and the geometry dominates.
 
+In full mode each source's own noise is also measured (and reported), per
+tangent component (rotation vector, translation), over the last ``weighting.noise_window`` frame
+pairs that both the network and PnP estimated (:class:`MeasuredNoise`): the true motion is common
+to both and changes smoothly, their noises are independent, so in the frame-to-frame differences
+``Da`` (network) and ``Db`` (PnP) ``var(Db) - cov(Da, Db)`` is twice the PnP noise variance (robust
+variances: the median absolute deviation).  The network's variance is what its disagreement with
+PnP leaves over, ``var(a - b) - sigma_PnP^2`` (its errors are correlated in time, so the
+difference test alone under-reads it), at least its own frame-to-frame noise.  With
+``weighting.noise: measured`` the network windows and the PnP between factors get these sigmas;
+measured against the agreement weighting it won on the TUM sample and lost on synthetic 09/10
+(docs/experiments.md), so it is not the default.
+
 Monocular maps have no metric unit: ``unit`` (map units per metre) is set at the first
 initialization from the median initial landmark depth over ``tracking.nominal_depth``, and the
 translation sigmas given in metres are scaled by it.
@@ -45,6 +57,52 @@ class RunningMedian:
         return len(self.values)
 
 
+def _robust_var(x: np.ndarray) -> np.ndarray:
+    """Per column: the variance a normal distribution with the column's median absolute deviation has."""
+    m = np.median(x, axis=0)
+    return (1.4826 * np.median(np.abs(x - m), axis=0)) ** 2
+
+
+class MeasuredNoise:
+    """The network's and PnP's noise on the relative motion of consecutive frames, measured from
+    the two alone (see the module docstring); sigmas in gtsam's tangent order (rotation, translation)."""
+
+    def __init__(self, window: int, min_samples: int):
+        self.pairs: deque = deque(maxlen=window)
+        self.min_samples = min_samples
+        self.net: np.ndarray | None = None
+        self.geo: np.ndarray | None = None
+
+    @staticmethod
+    def tangent(T: np.ndarray) -> np.ndarray:
+        return np.concatenate([se3.so3_log(T[:3, :3]), T[:3, 3]])
+
+    def observe(self, t: int, T_net: np.ndarray, T_geo: np.ndarray) -> None:
+        a, b = self.tangent(T_net), self.tangent(T_geo)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            return
+        self.pairs.append((t, a, b))
+        self._estimate()
+
+    def _estimate(self) -> None:
+        ts = np.array([p[0] for p in self.pairs])
+        A = np.array([p[1] for p in self.pairs])
+        B = np.array([p[2] for p in self.pairs])
+        consecutive = np.nonzero(np.diff(ts) == 1)[0]
+        if len(consecutive) < self.min_samples:
+            return
+        dA, dB = A[consecutive + 1] - A[consecutive], B[consecutive + 1] - B[consecutive]
+        cov = (_robust_var(dA + dB) - _robust_var(dA - dB)) / 4.0
+        tiny = 1e-12
+        geo = np.maximum(_robust_var(dB) - cov, tiny) / 2.0
+        net_white = np.maximum(_robust_var(dA) - cov, tiny) / 2.0
+        net = np.maximum(_robust_var(A - B) - geo, net_white)
+        self.geo, self.net = np.sqrt(geo), np.sqrt(net)
+
+    def ready(self) -> bool:
+        return self.net is not None
+
+
 class Weighting:
     """Sigma multipliers and depth sigmas from measured disagreement; the network translation scale."""
 
@@ -61,6 +119,9 @@ class Weighting:
         self.unit = 1.0  # map units per metre (set at the first initialization)
         self.rot_dis, self.trans_dis = RunningMedian(cfg.window), RunningMedian(cfg.window)
         self.depth_dis = RunningMedian(cfg.window * 10)
+        # measured in full mode whatever sets the sigmas: the run reports it
+        self.noise = MeasuredNoise(cfg.noise_window, cfg.min_samples) if full and use_net else None
+        self.use_measured = cfg.noise == "measured"
         n_scale = fusion.network_scale_frames
         self.scale_frames = n_scale
         # running_scale: the map's unit is not the network's (sensor depth): the ratio is measured all along
@@ -91,18 +152,52 @@ class Weighting:
         """A network relative pose with its translation in map units."""
         return se3.make(T_net[:3, :3], T_net[:3, 3] * self.net_scale())
 
-    def observe_pair(self, T_net: np.ndarray, T_geo: np.ndarray) -> None:
-        """The network's and the geometry's ``T_t-1->t`` of one frame pair."""
+    def observe_pair(self, T_net: np.ndarray, T_geo: np.ndarray, t: int | None = None) -> None:
+        """The network's and the geometry's ``T_t-1->t`` of one frame pair (``t``: the later frame)."""
         if self.scale is not None and (self.running or len(self.scale) < self.scale_frames):
             self.scale.observe(T_net, T_geo)
         if self.scale_measured is not None:
             self.scale_measured.observe(T_net, T_geo)
         Tn = self.scaled(T_net)
+        if self.noise is not None and t is not None:
+            self.noise.observe(t, Tn, T_geo)
         self.rot_dis.add(float(se3.rotation_angle(se3.invert(Tn) @ T_geo)))
         self.trans_dis.add(float(np.linalg.norm(Tn[:3, 3] - T_geo[:3, 3])))
 
     def observe_depth(self, z_map: float, z_net: float) -> None:
         self.depth_dis.add(float(abs(np.log(z_map / z_net))))
+
+    def measured(self) -> bool:
+        """The sources' measured noise (:class:`MeasuredNoise`) sets the sigmas."""
+        return self.use_measured and self.noise is not None and self.noise.ready()
+
+    def network_sigmas(self, rot: float, trans: float) -> tuple[np.ndarray, float]:
+        """``(sigmas, multiplier)`` of one adjacent network prediction: the measured noise, else the
+        configured sigmas (metres) loosened by the disagreement multiplier."""
+        if self.measured():
+            assert self.noise is not None and self.noise.net is not None
+            return self.noise.net.copy(), 1.0
+        return self.sigmas(rot, trans), self.net_multiplier()
+
+    def geometry_sigmas(self, rot: float, trans: float) -> np.ndarray:
+        """Sigmas of a PnP relative pose of consecutive frames: measured, else the configured ones."""
+        if self.measured():
+            assert self.noise is not None and self.noise.geo is not None
+            return self.noise.geo.copy()
+        return self.sigmas(rot, trans)
+
+    def noise_stats(self) -> dict:
+        if self.noise is None or self.noise.net is None or self.noise.geo is None:
+            return {"noise_measured": False}
+        u = self.unit
+        return {
+            "noise_measured": True,
+            "noise_sets_sigmas": self.use_measured,
+            "noise_network_rot_deg": np.degrees(self.noise.net[:3]).round(5).tolist(),
+            "noise_network_trans_m": (self.noise.net[3:] / u).round(5).tolist(),
+            "noise_pnp_rot_deg": np.degrees(self.noise.geo[:3]).round(5).tolist(),
+            "noise_pnp_trans_m": (self.noise.geo[3:] / u).round(5).tolist(),
+        }
 
     def net_multiplier(self) -> float:
         w = self.cfg
