@@ -348,3 +348,48 @@ def test_measured_noise_recovers_each_sources_noise():
     # a gap in the pairs is not differenced across
     noise.observe(1000, pose(true), pose(true))
     assert np.all(np.isfinite(noise.geo))
+
+
+def test_network_detail_takes_the_smooth_network_locally_and_the_graph_at_large():
+    """A graph trajectory right at large but jittery step to step, a network smooth but drifting:
+    the detail stage beats both over 5-frame snippets and keeps the graph's accuracy at large."""
+    from lvo.data.trajectory import Trajectory
+    from lvo.eval import snippet_ate
+    from lvo.geometry import se3
+    from lvo.pipeline.detail import network_detail
+
+    rng = np.random.default_rng(0)
+    n = 300
+    yaw = np.cumsum(0.01 * np.sin(np.arange(n) / 40.0))
+    truth = np.array([se3.make(se3.so3_exp(np.array([0.0, y, 0.0])), np.zeros(3)) for y in yaw])
+    steps = se3.relative(truth[:-1], truth[1:])
+    steps[:, :3, 3] = np.array([0.0, 0.0, 1.0]) + 0.1 * np.sin(np.arange(n - 1) / 25.0)[:, None] * [0, 0, 1]
+    truth = se3.chain(steps)
+    graph = truth.copy()
+    graph[1:, :3, 3] += rng.normal(0, 0.05, (n - 1, 3))  # right at large, jittery locally
+    net_steps = steps.copy()
+    net_steps[:, :3, 3] *= 0.5  # another unit
+    drift = se3.make(se3.so3_exp(np.array([0.0, 0.004, 0.0])), np.zeros(3))
+    net_steps = np.array([drift @ s for s in net_steps])  # a slow heading drift
+    network = se3.chain(net_steps)
+    t = np.arange(n, dtype=float)
+    gt = Trajectory(truth, t, name="gt")
+
+    def figs(P):
+        tr = Trajectory(P, t, name="x")
+        return _ate_traj(gt, tr), snippet_ate(gt, tr, fmt="kitti")["mean"]
+
+    fused = network_detail(graph, net_steps, half=16)
+    (a_f, s_f), (a_g, s_g), (a_n, s_n) = figs(fused), figs(graph), figs(network)
+    assert s_f < 0.2 * s_g and s_f < s_n
+    assert a_f < a_g and a_f < 0.01 * a_n
+    np.testing.assert_array_equal(network_detail(graph, net_steps, half=0), graph)
+    # steps the network did not predict keep the graph's
+    valid = np.ones(n - 1, bool)
+    valid[100:110] = False
+    part = network_detail(graph, net_steps, half=16, valid=valid)
+    assert np.all(np.isfinite(part)) and figs(part)[1] < s_g
+
+
+def _ate_traj(gt, est):
+    return ate(gt, est, align="sim3")["rmse"]

@@ -20,7 +20,9 @@ each as ``{"ate": Sim(3) ATE RMSE (m), "snippet": 5-frame snippet ATE (mean)}``.
 ``frames_unestimated`` (frames whose pose neither the front end nor a network factor gave),
 ``mode`` and ``verdict``, ``fps`` (the pipeline end to end, networks included, frames read
 before the clock starts) and ``baseline_fps`` measured beside it in the same process, and
-``checks``: the issue's done-when comparisons.  ``--adapted-dir`` keeps the adapted models
+``checks``: the issue's done-when comparisons.  With ``--seeds N`` the pipeline also runs with
+``frontend.ransac_seed`` 1..N-1 (``optimized_seeds``: every run's ATE and snippet ATE, their
+medians): a single run's figure moves by tens of per cent with the seed.  ``--adapted-dir`` keeps the adapted models
 (``<seq>.pt``) and reuses them when present.  ``machine`` gives the load average: frames/s are
 wall-clock on a shared machine; compare only figures from the same run.
 """
@@ -97,26 +99,48 @@ def figures(spec: dict, traj) -> dict | None:
     return {"ate": a["rmse"], "snippet": s["mean"]}
 
 
-def run_pipeline(seq, spec, predictor, config) -> tuple[dict, float]:
+def with_seed(config, seed: int):
+    import dataclasses
+
+    return dataclasses.replace(config, frontend=dataclasses.replace(config.frontend, ransac_seed=seed))
+
+
+def seeded(seq, spec, predictor, config, seeds: int) -> dict | None:
+    """The optimized trajectory's figures over RANSAC seeds 1..seeds-1 beside seed 0's (the run-to-run
+    spread: one run's figure moves by tens of per cent with the seed)."""
     from lvo.pipeline import run_sequence
 
-    r = run_sequence(seq, predictor, config, progress=False)
-    return r, r.stats["fps"]
+    if seeds <= 1:
+        return None
+    rows = [figures(spec, run_sequence(seq, predictor, with_seed(config, k), progress=False).optimized)
+            for k in range(1, seeds)]
+    return {"seeds": seeds, "ate_runs": [r["ate"] for r in rows], "snippet_runs": [r["snippet"] for r in rows]}
 
 
-def bench_one(seq, spec, predictor, config, geometry_only: dict | None) -> dict:
+def bench_one(seq, spec, predictor, config, geometry_only: dict | None, seeds: int = 1) -> dict:
+    import numpy as np
+
     from lvo.baselines import opencv_mono_vo
     from lvo.pipeline import run_sequence
 
-    r, fps = run_pipeline(seq, spec, predictor, config)
+    r = run_sequence(seq, predictor, config, progress=False)
+    fps = r.stats["fps"]
     t0 = time.perf_counter()
     base, _ = opencv_mono_vo(seq.frames)
     baseline_fps = len(seq) / (time.perf_counter() - t0)
     if geometry_only is None:
         geometry_only = figures(spec, run_sequence(seq, None, config, progress=False).optimized)
     st = r.stats
+    opt = figures(spec, r.optimized)
+    spread = seeded(seq, spec, predictor, config, seeds)
+    if spread is not None:
+        spread["ate_runs"].insert(0, opt["ate"])
+        spread["snippet_runs"].insert(0, opt["snippet"])
+        spread["ate_median"] = float(np.median(spread["ate_runs"]))
+        spread["snippet_median"] = float(np.median(spread["snippet_runs"]))
     return {
-        "optimized": figures(spec, r.optimized),
+        "optimized": opt,
+        "optimized_seeds": spread,
         "raw": figures(spec, r.raw),
         "geometry_only": geometry_only,
         "baseline": figures(spec, base),
@@ -170,6 +194,8 @@ def main(argv=None) -> int:
     p.add_argument("--adapted-dir", type=Path, default=None, help="keep and reuse the adapted models here")
     p.add_argument("--config", type=Path, default=None, help="an lvo-run config file")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="also run the pipeline with RANSAC seeds 1..N-1: optimized_seeds holds every run's figures")
     args = p.parse_args(argv)
     sys.path.insert(0, str(REPO))
     from lvo.pipeline import load_predictor, load_run_config
@@ -182,14 +208,14 @@ def main(argv=None) -> int:
         for name, (seq, spec) in seqs.items():
             geo = None
             if not args.adapt_only:
-                row = bench_one(seq, spec, load_predictor(None), config, None)
+                row = bench_one(seq, spec, load_predictor(None), config, None, args.seeds)
                 row["checks"] = checks(row)
                 out["without_adapt"][name] = row
                 geo = row["geometry_only"]
                 print(f"{name}: {json.dumps(row)}", file=sys.stderr)
             if not args.no_adapt:
                 pred, adapt_s = adapted_predictor(seq, name, args)
-                row = bench_one(seq, spec, pred, config, geo)
+                row = bench_one(seq, spec, pred, config, geo, args.seeds)
                 row["adapt_s"] = adapt_s
                 row["checks"] = checks(row)
                 out["with_adapt"][name] = row

@@ -275,6 +275,8 @@ STAT_MEANINGS = {
     "their poses are bridged at constant velocity or interpolated, not estimated",
     "unestimated_frames": "indices of the unestimated frames (the first 200)",
     "frames_recovered": "frames before the first initialization localized against its map afterwards",
+    "network_detail_frames": "half width (frames) of the moving average the optimized translations keep; "
+    "the rest of each step is the network's (0: the graph's trajectory as it is)",
     "noise_measured": "the noise of the network and PnP relative motions was measured (full mode)",
     "noise_sets_sigmas": "the measured noise set the factors' sigmas (weighting.noise: measured)",
     "noise_network_rot_deg": "measured noise of one network relative rotation, per axis, deg",

@@ -81,6 +81,14 @@ class FusionConfig:
         ),
     ] = 0
     feedback_landmarks: Annotated[bool, doc("optimized landmarks go back into the tracker's map")] = True
+    network_detail_frames: Annotated[
+        int,
+        at_least(
+            0,
+            "with network poses in the graph: the optimized translations keep their moving average over "
+            "2N+1 frames and take the rest from the network (lvo.pipeline.detail); 0: the graph's as they are",
+        ),
+    ] = 32
     keyframe_pose_from_graph: Annotated[bool, doc("the next PnP relative pose starts from the optimized keyframe")] = (
         False
     )

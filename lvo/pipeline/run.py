@@ -11,7 +11,8 @@ the stages in order (:meth:`Pipeline._step`):
    reprojection factors and depth priors (:mod:`lvo.pipeline.landmarks`); one iSAM2 step; the
    graph is closed every ``graph.segment_frames`` frames (:mod:`lvo.graph.segments`);
 4. **trajectories** (:meth:`Pipeline.finish`): the optimized poses (frames no factor reached are
-   interpolated and counted), the raw network chain, run statistics.
+   interpolated and counted), with network poses in the graph their translation detail from the
+   network (:mod:`lvo.pipeline.detail`), the raw network chain, run statistics.
 
 Before the first frame is processed, the networks are checked against two-view geometry on the
 first frames (:mod:`lvo.pipeline.domain`); those frames are held until the check has decided the
@@ -48,6 +49,7 @@ from ..frontend.depth import sanitize_depth
 from ..geometry import se3
 from ..graph.segments import SegmentedGraph
 from .config import RunConfig, load_run_config
+from .detail import network_detail
 from .domain import network_in_domain
 from .frontend import Tracking
 from .landmarks import LandmarkAdmission
@@ -402,6 +404,11 @@ class Pipeline:
             est = np.tile(np.eye(4), (n, 1, 1))
         else:
             est = se3.interpolate(times[known], np.array([final[i] for i in known]), times)
+        half = self.config.fusion.network_detail_frames
+        if self.use_net and half > 0 and self.windows is not None and self.windows.raw_adj:
+            adj = self.windows.raw_adj
+            steps = np.array([adj.get(i, np.eye(4)) for i in range(n - 1)])
+            est = network_detail(est, steps, half, valid=[i in adj for i in range(n - 1)])
         est = se3.invert(est[0]) @ est  # first pose is the identity (KITTI convention)
         verdict, why = self._verdict(n)
         if verdict == "static":  # the images say the camera stood still, whatever the network chained
@@ -514,6 +521,7 @@ class Pipeline:
             "graph_segments": gs["segments"],
             "failed_updates": gs["failed_updates"],
             "network_poses": self.use_net,
+            "network_detail_frames": self.config.fusion.network_detail_frames if self.use_net else 0,
             "depth_source": "sensor" if self.sensor_depth else ("network" if self.predictor is not None else None),
             **(self.metric.stats() if self.metric is not None else {}),
             **(
