@@ -393,3 +393,16 @@ def test_network_detail_takes_the_smooth_network_locally_and_the_graph_at_large(
 
 def _ate_traj(gt, est):
     return ate(gt, est, align="sim3")["rmse"]
+
+
+def test_network_detail_on_a_sequence_shorter_than_its_window():
+    from lvo.geometry import se3
+    from lvo.pipeline.detail import _moving_average, network_detail
+
+    x = np.arange(12.0).reshape(6, 2)
+    avg = _moving_average(x, 10)  # wider than the sequence: the mean of all rows everywhere
+    np.testing.assert_allclose(avg, np.tile(x.mean(0), (6, 1)))
+    np.testing.assert_allclose(_moving_average(x, 1)[2], x[1:4].mean(0))
+    steps = np.tile(se3.make(np.eye(3), np.array([0.0, 0.0, 1.0])), (5, 1, 1))
+    P = se3.chain(steps)
+    np.testing.assert_allclose(network_detail(P, steps, half=32), P, atol=1e-12)

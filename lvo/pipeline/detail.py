@@ -30,9 +30,11 @@ __all__ = ["network_detail"]
 
 def _moving_average(x: np.ndarray, half: int) -> np.ndarray:
     """Centred mean over ``2 half + 1`` rows (fewer at the ends), per column."""
-    k = np.ones(2 * half + 1)
-    count = np.convolve(np.ones(len(x)), k, mode="same")
-    return np.stack([np.convolve(x[:, j], k, mode="same") / count for j in range(x.shape[1])], axis=1)
+    m = len(x)
+    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    i = np.arange(m)
+    lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, m)
+    return (c[hi] - c[lo]) / (hi - lo)[:, None]
 
 
 def network_detail(optimized: np.ndarray, network_steps: np.ndarray, half: int, valid=None) -> np.ndarray:
