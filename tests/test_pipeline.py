@@ -379,15 +379,16 @@ def test_network_detail_takes_the_smooth_network_locally_and_the_graph_at_large(
         tr = Trajectory(P, t, name="x")
         return _ate_traj(gt, tr), snippet_ate(gt, tr, fmt="kitti")["mean"]
 
-    fused = network_detail(graph, net_steps, half=16)
+    fused, w = network_detail(graph, net_steps, half=16)
+    assert np.all(w > 0.8)  # the network is the smoother here
     (a_f, s_f), (a_g, s_g), (a_n, s_n) = figs(fused), figs(graph), figs(network)
     assert s_f < 0.2 * s_g and s_f < s_n
     assert a_f < a_g and a_f < 0.01 * a_n
-    np.testing.assert_array_equal(network_detail(graph, net_steps, half=0), graph)
+    np.testing.assert_array_equal(network_detail(graph, net_steps, half=0)[0], graph)
     # steps the network did not predict keep the graph's
     valid = np.ones(n - 1, bool)
     valid[100:110] = False
-    part = network_detail(graph, net_steps, half=16, valid=valid)
+    part = network_detail(graph, net_steps, half=16, valid=valid)[0]
     assert np.all(np.isfinite(part)) and figs(part)[1] < s_g
 
 
@@ -405,4 +406,27 @@ def test_network_detail_on_a_sequence_shorter_than_its_window():
     np.testing.assert_allclose(_moving_average(x, 1)[2], x[1:4].mean(0))
     steps = np.tile(se3.make(np.eye(3), np.array([0.0, 0.0, 1.0])), (5, 1, 1))
     P = se3.chain(steps)
-    np.testing.assert_allclose(network_detail(P, steps, half=32), P, atol=1e-12)
+    np.testing.assert_allclose(network_detail(P, steps, half=32)[0], P, atol=1e-12)
+
+
+def test_network_detail_leaves_a_smooth_graph_to_a_jittery_network():
+    from lvo.data.trajectory import Trajectory
+    from lvo.eval import snippet_ate
+    from lvo.geometry import se3
+    from lvo.pipeline.detail import network_detail
+
+    rng = np.random.default_rng(1)
+    n = 300
+    steps = np.tile(se3.make(se3.so3_exp(np.array([0.0, 0.003, 0.0])), np.array([0.0, 0.0, 1.0])), (n - 1, 1, 1))
+    truth = se3.chain(steps)
+    graph = truth.copy()
+    graph[1:, :3, 3] += rng.normal(0, 0.005, (n - 1, 3))  # nearly exact
+    net_steps = steps.copy()
+    net_steps[:, :3, 3] += rng.normal(0, 0.1, (n - 1, 3))  # white jitter
+    fused, w = network_detail(graph, net_steps, half=16)
+    assert np.all(w < 0.2)
+    t = np.arange(n, dtype=float)
+    gt = Trajectory(truth, t, name="gt")
+    s_f = snippet_ate(gt, Trajectory(fused, t, name="f"), fmt="kitti")["mean"]
+    s_g = snippet_ate(gt, Trajectory(graph, t, name="g"), fmt="kitti")["mean"]
+    assert s_f < 1.5 * s_g

@@ -277,6 +277,8 @@ STAT_MEANINGS = {
     "frames_recovered": "frames before the first initialization localized against its map afterwards",
     "network_detail_frames": "half width (frames) of the moving average the optimized translations keep; "
     "the rest of each step is the network's (0: the graph's trajectory as it is)",
+    "network_detail_weights": "the network's share of the translation detail per camera axis (x, y, z), "
+    "from the measured step-to-step noise of the network and the graph",
     "noise_measured": "the noise of the network and PnP relative motions was measured (full mode)",
     "noise_sets_sigmas": "the measured noise set the factors' sigmas (weighting.noise: measured)",
     "noise_network_rot_deg": "measured noise of one network relative rotation, per axis, deg",

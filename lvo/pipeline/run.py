@@ -130,6 +130,7 @@ class Pipeline:
             tuple[Frame, np.ndarray | None, np.ndarray | None]
         ] = []  # graph steps waiting for the first map (frame, window, motion)
         self._net_frames: set[int] = set()  # frames a network between factor reached
+        self._detail_weights: list[float] | None = None  # the network's share of the translation detail
         self._fill: dict[int, np.ndarray] = {}  # frames before the first localized one: extrapolated poses
         self._last_estimate: PoseEstimate | None = None
         if mode is not None:
@@ -168,7 +169,13 @@ class Pipeline:
             cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on, self.guided
         )
         self.weighting = Weighting(
-            cfg.weighting, cfg.graph, cfg.fusion, self.guided, self.use_net, running_scale=mode is Mode.RGBD
+            cfg.weighting,
+            cfg.graph,
+            cfg.fusion,
+            self.guided,
+            self.use_net,
+            # the map's unit is not the network's (sensor depth): the ratio is measured
+            running_scale=mode is Mode.RGBD,
         )
         self.graph = SegmentedGraph(cfg.graph, self.n_win)
         self.landmarks = LandmarkAdmission(cfg.landmarks, self.weighting, self.depth_priors, self.pose_of)
@@ -183,10 +190,16 @@ class Pipeline:
         held, self._held = self._held, []
         sensor = (lambda f: f.depth) if self.sensor_depth else None
         self.domain = network_in_domain(held, self.predictor, self.config.frontend, self.config.domain, depth_of=sensor)
+        # the depth network decides the map (depth-aided or ORB-only), the pose network its factors beside
+        # a depth-aided or metric map; beside an ORB-only map they made kitti_mini worse even where they
+        # passed (docs/experiments.md)
+        pose_ok = bool(self.domain["pose_in_domain"])
         if self.sensor_depth:
-            self._build(Mode.RGBD, pose_ok=self.domain["pose_in_domain"])
+            self._build(Mode.RGBD, pose_ok=pose_ok)
+        elif self.domain["depth_in_domain"]:
+            self._build(Mode.FULL, pose_ok)
         else:
-            self._build(Mode.FULL if self.domain["in_domain"] else Mode.GEOMETRY_FIRST, self.domain["in_domain"])
+            self._build(Mode.GEOMETRY_FIRST, False)
         for frame in held:
             self._step(frame)
 
@@ -408,7 +421,8 @@ class Pipeline:
         if self.use_net and half > 0 and self.windows is not None and self.windows.raw_adj:
             adj = self.windows.raw_adj
             steps = np.array([adj.get(i, np.eye(4)) for i in range(n - 1)])
-            est = network_detail(est, steps, half, valid=[i in adj for i in range(n - 1)])
+            est, w = network_detail(est, steps, half, valid=[i in adj for i in range(n - 1)])
+            self._detail_weights = [round(float(x), 4) for x in w]
         est = se3.invert(est[0]) @ est  # first pose is the identity (KITTI convention)
         verdict, why = self._verdict(n)
         if verdict == "static":  # the images say the camera stood still, whatever the network chained
@@ -522,6 +536,7 @@ class Pipeline:
             "failed_updates": gs["failed_updates"],
             "network_poses": self.use_net,
             "network_detail_frames": self.config.fusion.network_detail_frames if self.use_net else 0,
+            "network_detail_weights": self._detail_weights,
             "depth_source": "sensor" if self.sensor_depth else ("network" if self.predictor is not None else None),
             **(self.metric.stats() if self.metric is not None else {}),
             **(

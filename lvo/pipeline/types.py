@@ -27,11 +27,12 @@ __all__ = ["Mode", "FrontendResult", "PoseEstimate", "RunResult", "Predictor", "
 class Mode(enum.StrEnum):
     """How the networks take part in a run.
 
-    FULL: the networks are in their domain: depth-aided initialization, depth-seeded landmarks,
-    depth priors and pose-network factors.  GEOMETRY_FIRST: a network is given but failed the
-    start-up domain check: ORB geometry alone (its raw trajectory is still reported).
-    GEOMETRY_ONLY: no network.  RGBD: the sensor's depth in the network's place (a metric map),
-    the pose network's factors only where its poses passed the check.
+    Each network enters where its own start-up check passed.  FULL: the depth network is in its
+    domain: depth-aided initialization, depth-seeded landmarks, depth priors; the pose network's
+    factors too where its poses passed (``RunResult.stats["network_poses"]``).  GEOMETRY_FIRST: the
+    depth network failed its check: ORB geometry alone (the pose network's raw trajectory is still
+    reported).  GEOMETRY_ONLY: no network.  RGBD: the sensor's depth in the network's
+    place (a metric map), the pose network's factors where its poses passed.
     """
 
     FULL = "full"
