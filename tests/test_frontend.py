@@ -3,6 +3,7 @@
 References: the synthetic world's exact depth and poses (lvo.data.synthetic) and the real
 KITTI sample's ground-truth poses (epipolar geometry).
 """
+import dataclasses
 import hashlib
 
 import numpy as np
@@ -11,8 +12,8 @@ import pytest
 from lvo.data.frames import Frame
 from lvo.data.kitti import KittiOdometrySequence
 from lvo.data.synthetic import SyntheticSequence
-from lvo.frontend import (Features, FrontendConfig, TrackerConfig, Initializer, OrbDetector, Tracker, guided_match,
-                          match_descriptors, pnp_ransac, pnp_refine, prepare_frame, sample_depth)
+from lvo.frontend import (FrameFeatures, Features, FrontendConfig, TrackerConfig, Initializer, OrbDetector, Tracker,
+                          guided_match, match_descriptors, pnp_ransac, pnp_refine, prepare_frame, sample_depth)
 from lvo.geometry import se3
 from lvo.geometry.camera import backproject_points
 
@@ -351,6 +352,59 @@ def test_tracking_falls_back_to_constant_velocity(synth, monkeypatch):
         assert r.ok and r.n_inliers >= 30
         T_gt = se3.relative(seq.poses[res.ref_index], seq.poses[f.index])
         assert _rot_err_deg(r.T_w_c, T_gt) < 0.5
+
+
+# ----------------------------------------------------------------------------- detected once per frame
+def _same_features(a, b):
+    fa, fb = a.features, b.features
+    return (np.array_equal(fa.uv, fb.uv) and np.array_equal(fa.descriptors, fb.descriptors)
+            and np.array_equal(fa.octave, fb.octave) and np.array_equal(a.intrinsics.K, b.intrinsics.K))
+
+
+def test_frame_features_remember_each_frame(synth):
+    """FrameFeatures hands back the front frame of a frame it has seen (same index and image
+    object), identical to a fresh detection; another image is detected anew; at most ``keep``."""
+    _, frames = synth
+    cache = FrameFeatures(FE, keep=3)
+    first = cache(frames[0])
+    assert cache(frames[0]) is first and (cache.misses, cache.hits) == (1, 1)
+    assert _same_features(first, prepare_frame(frames[0], FE, OrbDetector(FE)))
+    # the same index with another image object (equal pixels or not) is not taken for it
+    other = dataclasses.replace(frames[0], image=frames[0].image.copy())
+    again = cache(other)
+    assert again is not first and cache.misses == 2 and again.image is other.image
+    for f in frames[1:4]:  # three more frames: frame 0 drops out
+        cache(f)
+    assert cache(other) is not again and cache.misses == 6
+    with pytest.raises(ValueError):
+        Tracker(None, TR, FE, features=FrameFeatures(FrontendConfig()))  # another resolution: refused
+
+
+def test_shared_frame_features_track_the_same(synth):
+    """The initializer and the tracker reading features from a FrameFeatures filled beforehand (as
+    the start-up check does) give the same map and poses as detecting themselves, and detect none
+    of the frames already seen."""
+    _, frames = synth
+
+    def run(features):
+        init = Initializer("depth_aided", GTDepth(frames), frontend=FE, features=features)
+        res = next(r for r in (init.push(f) for f in frames) if r is not None)
+        tr = Tracker.from_init(res, GTDepth(frames), TR, FE, detector=init.detector, features=features)
+        tracked = [tr.track(f) for f in frames[res.cur_index + 1:res.cur_index + 7]]
+        return res, tracked
+
+    warm = FrameFeatures(FE, keep=len(frames))
+    for f in frames[:8]:
+        warm(f)
+    res_a, tr_a = run(None)
+    res_b, tr_b = run(warm)
+    last = res_b.cur_index + 6
+    assert warm.misses == max(8, last + 1) and warm.hits == min(8, last + 1)
+    assert np.array_equal(res_a.T_ref_cur, res_b.T_ref_cur) and np.array_equal(res_a.points, res_b.points)
+    assert all(a.ok and b.ok for a, b in zip(tr_a, tr_b))
+    for a, b in zip(tr_a, tr_b):
+        assert np.array_equal(a.T_w_c, b.T_w_c) and np.array_equal(a.landmark_ids, b.landmark_ids)
+        assert a.is_keyframe == b.is_keyframe
 
 
 def _umeyama_sim3(src, dst):

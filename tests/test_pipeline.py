@@ -95,6 +95,35 @@ def test_out_of_domain_network_does_not_hurt(seq, geometry_run):
     assert _ate(res, res.optimized) <= 1.05 * _ate(geometry_run, geometry_run.optimized)
 
 
+def test_the_start_up_check_shares_features_and_network_inputs(seq, monkeypatch):
+    """The frames the domain check reads are detected and resized for the pose network once, and the
+    run is the same as when every stage computes its own."""
+    from lvo.frontend import FrameFeatures, OrbDetector, prepare_frame
+    from lvo.pipeline.networks import NetInputs
+
+    n = 24
+
+    def run():
+        pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
+        pipe = Pipeline(pred, RunConfig(), name="09")
+        for t in range(n):
+            pipe.push(seq[t])
+        return pipe, pipe.finish()
+
+    pipe, shared = run()
+    held = pipe._check_frames
+    assert held > 1
+    assert (pipe.features.misses, pipe.features.hits) == (n, held)
+    assert pipe.net_inputs.calls == n
+    monkeypatch.setattr(FrameFeatures, "__call__", lambda self, f: prepare_frame(f, self.config, OrbDetector(self.config)))
+    monkeypatch.setattr(NetInputs, "__call__", lambda self, image: self.predictor.prepare_images(image[None])[0])
+    _, alone = run()
+    assert shared.stats["domain_check"] == alone.stats["domain_check"]
+    assert shared.stats["keyframes_list"] == alone.stats["keyframes_list"]
+    assert np.array_equal(shared.optimized.poses, alone.optimized.poses)
+    assert np.array_equal(shared.raw.poses, alone.raw.poses)
+
+
 @pytest.mark.slow
 def test_geometry_only_tracks_real_kitti(kitti_mini):
     """The real KITTI sample at full resolution, ORB features alone: low-parallax triangulation

@@ -8,6 +8,7 @@ import logging
 from .depth import DepthFn, call_depth, sample_depth, sanitize_depth
 from .features import (
     Features,
+    FrameFeatures,
     FrontendConfig,
     FrontFrame,
     OrbDetector,
@@ -37,6 +38,7 @@ __all__ = [
     "sample_depth",
     "sanitize_depth",
     "Features",
+    "FrameFeatures",
     "FrontendConfig",
     "FrontFrame",
     "OrbDetector",

@@ -12,6 +12,7 @@ network's: :func:`prepare_frame` resizes the gray image and scales the intrinsic
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -149,6 +150,46 @@ def prepare_frame(frame, config: FrontendConfig, detector: OrbDetector) -> Front
     return ff
 
 
+class FrameFeatures:
+    """:func:`prepare_frame` that remembers: the front frame of each of the last ``keep`` frames.
+
+    A frame is known by its ``index`` and its ``image`` object (the same array, not equal pixels),
+    so the start-up check, the initializer and the tracker, which see the same frames, detect
+    each frame's features once.  The cached :class:`FrontFrame` is shared: its users only read it.
+    """
+
+    def __init__(self, config: FrontendConfig, detector: OrbDetector | None = None, keep: int = 32):
+        if keep < 1:
+            raise ValueError(f"keep must be at least 1, got {keep}")
+        self.config = config
+        self.detector = detector if detector is not None else OrbDetector(config)
+        self.keep = int(keep)
+        self._frames: dict[int, FrontFrame] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def __call__(self, frame) -> FrontFrame:
+        key = int(frame.index)
+        ff = self._frames.get(key)
+        if ff is not None and ff.image is frame.image:
+            self.hits += 1
+            return ff
+        self.misses += 1
+        ff = prepare_frame(frame, self.config, self.detector)
+        self._frames.pop(key, None)
+        self._frames[key] = ff
+        self.trim(self.keep)
+        return ff
+
+    def trim(self, keep: int) -> None:
+        """Remember at most ``keep`` frames from now on (the oldest go first)."""
+        if keep < 1:
+            raise ValueError(f"keep must be at least 1, got {keep}")
+        self.keep = int(keep)
+        while len(self._frames) > self.keep:  # insertion order: the oldest first
+            del self._frames[next(iter(self._frames))]
+
+
 class OrbDetector:
     """Grid-bucketed ORB detection (cv2.ORB.create) so keypoints spread over the image."""
 
@@ -183,12 +224,17 @@ class OrbDetector:
             return Features.empty()
         rows, cols = c.grid
         per_cell = max(1, int(np.ceil(c.n_features / (rows * cols))))
+        refill = c.min_fast_threshold < c.fast_threshold
+        # the refill's detection at the lower FAST threshold runs beside the main one (OpenCV
+        # releases the GIL); some bucket is short on nearly every real image, so it is rarely wasted
+        lo_job = _refill_pool().submit(self._orb_lo.detect, gray, None) if refill else None
         kps = list(self._orb_hi.detect(gray, None))
+        lo_kps = lo_job.result() if lo_job is not None else ()
         _, cell, resp, key = _keypoint_arrays(kps, rows, cols, h, w)
         counts = np.bincount(cell, minlength=rows * cols)
-        if c.min_fast_threshold < c.fast_threshold and np.any(counts < per_cell):
-            # refill the buckets left short from a detection at the lower FAST threshold
-            lo = list(self._orb_lo.detect(gray, None))
+        if refill and np.any(counts < per_cell):
+            # refill the buckets left short from the detection at the lower FAST threshold
+            lo = list(lo_kps)
             _, cell_lo, resp_lo, key_lo = _keypoint_arrays(lo, rows, cols, h, w)
             take = (counts[cell_lo] < per_cell) & ~np.isin(key_lo, key)
             idx = np.flatnonzero(take)
@@ -210,6 +256,17 @@ class OrbDetector:
         octave = np.array([k.octave for k in described], dtype=int)
         resp = np.array([k.response for k in described], dtype=np.float32)
         return Features(uv, np.ascontiguousarray(desc, dtype=np.uint8), octave, resp)
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _refill_pool() -> ThreadPoolExecutor:
+    """One worker thread for the refill detections (created on first use)."""
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvo-orb")
+    return _POOL
 
 
 def _keypoint_arrays(kps, rows: int, cols: int, h: int, w: int):

@@ -47,7 +47,15 @@ from ..config import Annotated, at_least, doc, fraction, positive
 from ..errors import InputError
 from ..geometry.camera import Intrinsics, backproject_points
 from .depth import DepthFn, call_depth, sample_depth
-from .features import FrontendConfig, FrontFrame, OrbDetector, guided_match, match_descriptors, prepare_frame
+from .features import (
+    FrameFeatures,
+    FrontendConfig,
+    FrontFrame,
+    OrbDetector,
+    guided_match,
+    match_descriptors,
+    prepare_frame,
+)
 from .geometry import (
     essential_ransac,
     finite_pose,
@@ -185,6 +193,8 @@ class Initializer:
             "depth_aided".  It is called on the reference frame's ``image``.
         config: :class:`InitConfig`.
         frontend: :class:`~lvo.frontend.features.FrontendConfig` (resolution, ORB, matching).
+        features: a :class:`~lvo.frontend.features.FrameFeatures` of ``frontend`` shared with
+            other stages (each frame detected once); default: detect with ``detector``.
 
     Use: ``res = init.push(frame)`` for each frame until it returns an :class:`InitResult`
     (None meanwhile; ``init.last_attempt`` says why).  After a success the initializer starts
@@ -198,6 +208,7 @@ class Initializer:
         config: InitConfig = InitConfig(),
         frontend: FrontendConfig = _DEFAULT_FRONTEND,
         detector: OrbDetector | None = None,
+        features: FrameFeatures | None = None,
     ):
         if mode not in MODES:
             raise InputError(f"initializer mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -208,7 +219,10 @@ class Initializer:
         self.config = config
         self.frontend = frontend
         self.rng = frontend.ransac_rng()
-        self.detector = detector or OrbDetector(frontend)
+        self.detector = detector or (features.detector if features is not None else OrbDetector(frontend))
+        if features is not None and features.config != frontend:
+            raise ValueError("features must detect with the same FrontendConfig as frontend")
+        self.features = features
         self.last_attempt: InitAttempt | None = None
         self.n_reference_resets = 0
         self.reset()
@@ -232,7 +246,7 @@ class Initializer:
         """Feed the next frame (a :class:`lvo.data.frames.Frame`); never raises on bad image
         content (black, saturated, NaN depth): those pushes return None and count as used."""
         self.frames_pushed += 1
-        cur = prepare_frame(frame, self.frontend, self.detector)
+        cur = self.features(frame) if self.features is not None else prepare_frame(frame, self.frontend, self.detector)
         min_ref = self.M if self.config.min_ref_features is None else int(self.config.min_ref_features)
         nfeat = len(cur.features)
         if self._ref is None:

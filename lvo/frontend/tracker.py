@@ -45,6 +45,7 @@ from ..geometry import se3
 from ..geometry.camera import Intrinsics, backproject_points
 from .depth import DepthFn, call_depth, sample_depth
 from .features import (
+    FrameFeatures,
     FrontendConfig,
     FrontFrame,
     OrbDetector,
@@ -208,7 +209,8 @@ class Tracker:
     Args:
         depth_fn: RGB float32 (H, W, 3) in [0, 1] -> depth (up to scale), or None.
         config: :class:`TrackerConfig`; frontend: :class:`FrontendConfig` (use the
-            initializer's, so features and intrinsics agree).
+            initializer's, so features and intrinsics agree); features: a shared
+            :class:`~lvo.frontend.features.FrameFeatures` of ``frontend`` (each frame detected once).
 
     Build one with :meth:`from_init`; after tracking is lost, re-initialize with the same
     :class:`Initializer` and call :meth:`reinitialize` (landmark ids keep growing, so they
@@ -221,6 +223,7 @@ class Tracker:
         config: TrackerConfig = TrackerConfig(),
         frontend: FrontendConfig = _DEFAULT_FRONTEND,
         detector: OrbDetector | None = None,
+        features: FrameFeatures | None = None,
     ):
         if config.new_landmarks not in ("auto", "depth", "triangulate", "both"):
             raise ValueError(f"new_landmarks must be auto, depth, triangulate or both, got {config.new_landmarks!r}")
@@ -228,7 +231,10 @@ class Tracker:
         self.config = config
         self.frontend = frontend
         self.rng = frontend.ransac_rng()
-        self.detector = detector or OrbDetector(frontend)
+        self.detector = detector or (features.detector if features is not None else OrbDetector(frontend))
+        if features is not None and features.config != frontend:
+            raise ValueError("features must detect with the same FrontendConfig as frontend")
+        self.features = features
         self.map = LocalMap()
         self.next_id = 0
         self.n_frames = 0
@@ -253,9 +259,10 @@ class Tracker:
         frontend: FrontendConfig = _DEFAULT_FRONTEND,
         T_w_ref: np.ndarray | None = None,
         detector: OrbDetector | None = None,
+        features: FrameFeatures | None = None,
     ) -> Tracker:
         """A tracker whose map is ``init``'s landmarks (world = ``T_w_ref`` @ reference camera)."""
-        tr = cls(depth_fn, config, frontend, detector)
+        tr = cls(depth_fn, config, frontend, detector, features)
         tr.reinitialize(init, T_w_ref)
         return tr
 
@@ -359,7 +366,7 @@ class Tracker:
         c = self.config
         fc = self.frontend
         self.n_frames += 1
-        ff = prepare_frame(frame, fc, self.detector)
+        ff = self.features(frame) if self.features is not None else prepare_frame(frame, fc, self.detector)
         guess = self._guess(T_w_guess)
         if not finite_pose(guess):
             guess = np.eye(4) if self._T_last is None else self._T_last

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..data.frames import Frame
 from ..frontend.depth import sample_depth, sanitize_depth
-from ..frontend.features import FrontendConfig, FrontFrame, OrbDetector, match_descriptors, prepare_frame
+from ..frontend.features import FrameFeatures, FrontendConfig, FrontFrame, match_descriptors
 from ..frontend.geometry import essential_ransac, pnp_ransac, recover_pose
 from ..geometry import se3
 from ..geometry.camera import backproject_points
@@ -68,10 +68,15 @@ def network_in_domain(
     cfg: DomainConfig,
     start: int = 0,
     depth_of: Callable[[Frame], np.ndarray] | None = None,
+    features: FrameFeatures | None = None,
+    net_inputs: Callable[[np.ndarray], Any] | None = None,
 ) -> dict:
     """Compare the networks with two-view geometry on the first frames of ``seq``.
 
     ``depth_of``: where the depth comes from (default: the depth network; the sensor's in RGB-D mode).
+    ``features`` (a :class:`~lvo.frontend.features.FrameFeatures` of ``frontend``) and ``net_inputs``
+    (image -> the pose network's input, :class:`lvo.pipeline.networks.NetInputs`): shared with the
+    run, so the frames checked here are not detected and resized again (default: computed here).
     Returns ``{"in_domain", "pose_in_domain", "depth_in_domain", "rot_deg", "dir_deg",
     "depth_inlier_fraction", "pairs"}``.
     """
@@ -89,12 +94,17 @@ def network_in_domain(
     }
     if cfg.pairs <= 0 or k <= 0:
         return out
-    det = OrbDetector(frontend)
     count = min(len(seq) - start, max(k + n - 1, cfg.depth_pairs * gap + 1))
+    if features is None:
+        features = FrameFeatures(frontend, keep=count)
+    elif features.config != frontend:
+        raise ValueError("features must detect with the same FrontendConfig as frontend")
     frames = [seq[start + i] for i in range(count)]
-    ffs = [prepare_frame(f, frontend, det) for f in frames]
-    windows = np.stack([np.stack([frames[i + j].image for j in range(n)]) for i in range(k)])
-    preds = predictor.predict_poses_batch(windows)
+    ffs = [features(f) for f in frames]
+    # each frame resized for the pose network once (not once per window holding it)
+    prepare = net_inputs if net_inputs is not None else (lambda image: predictor.prepare_images(image[None])[0])
+    inputs = [prepare(frames[i].image) for i in range(k + n - 1)]
+    preds = [predictor.predict_poses_prepared(inputs[i : i + n]) for i in range(k)]
     rng = frontend.ransac_rng()
 
     rot, dirs = [], []
@@ -106,7 +116,7 @@ def network_in_domain(
         T_geo = recover_pose(E, uva, uvb, ffs[i].intrinsics.K, mask)
         if T_geo is None or not np.all(np.isfinite(T_geo)):
             continue
-        T_net = preds[i, 0]
+        T_net = preds[i][0]
         rot.append(float(np.degrees(se3.rotation_angle(se3.invert(T_net) @ T_geo))))
         dirs.append(_angle_between(T_net[:3, 3], T_geo[:3, 3]))
     if rot:

@@ -16,7 +16,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..frontend.depth import DepthFn
-from ..frontend.features import FrontendConfig
+from ..frontend.features import FrameFeatures, FrontendConfig
 from ..frontend.initializer import InitConfig, Initializer, InitResult
 from ..frontend.tracker import Tracker, TrackerConfig
 from .config import TrackingConfig
@@ -37,7 +37,9 @@ def _rescale_init(init: InitResult, length: float) -> InitResult:
 
 
 class Tracking:
-    """Initializer and tracker; remembers the front end's pose of every tracked frame."""
+    """Initializer and tracker; remembers the front end's pose of every tracked frame.
+
+    ``features``: the frames' ORB features, shared with the start-up check (each frame detected once)."""
 
     def __init__(
         self,
@@ -48,10 +50,12 @@ class Tracking:
         depth_fn: DepthFn | None,
         depth_aided: bool,
         guided: bool,
+        features: FrameFeatures | None = None,
     ):
         self.cfg, self.guided = cfg, guided
-        self.initializer = Initializer("depth_aided" if depth_aided else "orb_only", depth_fn, init, frontend)
-        self.tracker = Tracker(depth_fn, tracker, frontend, self.initializer.detector)
+        mode = "depth_aided" if depth_aided else "orb_only"
+        self.initializer = Initializer(mode, depth_fn, init, frontend, features=features)
+        self.tracker = Tracker(depth_fn, tracker, frontend, self.initializer.detector, features=features)
         self.initialized = False
         self.tracked: dict[int, np.ndarray] = {}  # frame -> front-end (PnP) pose, map frame
         self.init_frames: list[int] = []  # frames each initialization consumed

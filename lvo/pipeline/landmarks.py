@@ -51,6 +51,7 @@ class LandmarkAdmission:
     ):
         self.cfg, self.weighting, self.depth_priors, self.pose_of = cfg, weighting, depth_priors, pose_of
         self.first_seen: dict[int, tuple] = {}  # landmark -> (keyframe, uv, network depth) until a 2nd view
+        self._world_to_cam: dict[int, np.ndarray] = {}
 
     def keep_first_seen_at(self, frames: set[int]) -> None:
         """A new graph segment holds only ``frames``: forget first sightings elsewhere."""
@@ -69,6 +70,7 @@ class LandmarkAdmission:
         )
         order = spread_order(uvs, intr.width, intr.height)
         n_proj = n_new = 0
+        self._world_to_cam = {}  # node -> T_c_w: no estimate moves before the next graph update
         for j in order:
             lid = int(ids[j])
             if g.has_landmark(lid):
@@ -126,8 +128,11 @@ class LandmarkAdmission:
             node, d = (observations[0][0], depth_first) if depth_at is None else depth_at
             if d is not None and d > 0:
                 g.add_depth_prior(node, lid, d, self.weighting.depth_sigma(d))
-        T = self.pose_of(observations[0][0])
-        z = (se3.invert(T)[:3, :3] @ np.asarray(p_w) + se3.invert(T)[:3, 3])[2]
+        node = observations[0][0]
+        T_c_w = self._world_to_cam.get(node)
+        if T_c_w is None:
+            T_c_w = self._world_to_cam[node] = se3.invert(self.pose_of(node))
+        z = (T_c_w[:3, :3] @ np.asarray(p_w) + T_c_w[:3, 3])[2]
         ratio = self.cfg.prior_ratio if self.depth_priors else self.cfg.prior_ratio_without_depth
         g.add_point_prior(lid, p_w, max(ratio * abs(z), 1e-3))
         return True

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from typing import Any
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from .types import Predictor
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DepthCache", "PoseWindows", "SensorDepth"]
+__all__ = ["DepthCache", "NetInputs", "PoseWindows", "SensorDepth"]
 
 
 class DepthCache:
@@ -63,11 +64,44 @@ class SensorDepth:
         raise KeyError("no sensor depth for this image (not one of the recent frames)")
 
 
-class PoseWindows:
-    """Feeds the pose network frame by frame; remembers the raw chain."""
+class NetInputs:
+    """The pose network's input of each recent image (:meth:`Predictor.prepare_images`), remembered
+    by image object, so the start-up check and the sliding window resize each frame once."""
 
-    def __init__(self, predictor: Predictor):
+    def __init__(self, predictor: Predictor, keep: int = 32):
+        if keep < 1:
+            raise ValueError(f"keep must be at least 1, got {keep}")
         self.predictor = predictor
+        self.keep = int(keep)
+        self._items: dict[int, tuple[np.ndarray, Any]] = {}  # id(image) -> (image, input); the image keeps its id
+        self.calls = 0
+
+    def __call__(self, image: np.ndarray) -> Any:
+        hit = self._items.get(id(image))
+        if hit is not None and hit[0] is image:
+            return hit[1]
+        self.calls += 1
+        x = self.predictor.prepare_images(image[None])[0]
+        self._items[id(image)] = (image, x)
+        self.trim(self.keep)
+        return x
+
+    def trim(self, keep: int) -> None:
+        """Remember at most ``keep`` images from now on (the oldest go first)."""
+        if keep < 1:
+            raise ValueError(f"keep must be at least 1, got {keep}")
+        self.keep = int(keep)
+        while len(self._items) > self.keep:  # insertion order: the oldest first
+            del self._items[next(iter(self._items))]
+
+
+class PoseWindows:
+    """Feeds the pose network frame by frame; remembers the raw chain.  ``inputs``: a shared
+    :class:`NetInputs` of ``predictor`` (default: each frame prepared here)."""
+
+    def __init__(self, predictor: Predictor, inputs: NetInputs | None = None):
+        self.predictor = predictor
+        self.inputs = inputs if inputs is not None else NetInputs(predictor, keep=predictor.n_frames)
         self.n = predictor.n_frames
         self.buffer: deque = deque(maxlen=self.n)
         self.raw_adj: dict[int, np.ndarray] = {}
@@ -77,7 +111,7 @@ class PoseWindows:
     def push(self, t: int, image: np.ndarray) -> np.ndarray | None:
         """Add frame ``t``; the window's adjacent poses ``(n-1, 4, 4)`` once it is full and finite."""
         t0 = time.perf_counter()
-        self.buffer.append(self.predictor.prepare_images(image[None])[0])
+        self.buffer.append(self.inputs(image))
         if len(self.buffer) < self.n:
             return None
         adj = self.predictor.predict_poses_prepared(list(self.buffer))

@@ -45,6 +45,7 @@ from ..data.source import evaluation_reference
 from ..data.trajectory import Trajectory
 from ..errors import InputError
 from ..frontend.depth import sanitize_depth
+from ..frontend.features import FrameFeatures
 from ..geometry import se3
 from ..graph.segments import SegmentedGraph
 from .config import RunConfig, load_run_config
@@ -52,7 +53,7 @@ from .domain import network_in_domain
 from .frontend import Tracking
 from .landmarks import LandmarkAdmission
 from .metric import MetricScale
-from .networks import DepthCache, PoseWindows, SensorDepth
+from .networks import DepthCache, NetInputs, PoseWindows, SensorDepth
 from .types import FrameKind, FrontendResult, Mode, PoseEstimate, Predictor, RunResult, Sequence
 from .weighting import Weighting
 
@@ -121,6 +122,10 @@ class Pipeline:
         # frames the start-up check reads (none when it is off)
         self._check_frames = 1 if dc.pairs <= 0 else max(dc.pairs + n - 1, dc.depth_pairs * dc.depth_gap + 1)
         self._held: list[Frame] = []
+        # each frame's features and pose-network input, computed once for the check and the run
+        keep = max(self._check_frames, 1)
+        self.features = FrameFeatures(self.config.frontend, keep=keep)
+        self.net_inputs = NetInputs(predictor, keep=keep) if predictor is not None else None
         self.times: list[float] = []
         self._t0: float | None = None
         self._reported: dict[int, np.ndarray] = {}
@@ -155,10 +160,10 @@ class Pipeline:
             self.metric_depth = (
                 self.depth_fn if self.depth_fn is not None or self.predictor is None else DepthCache(self.predictor)
             )
-        self.windows = PoseWindows(self.predictor) if self.predictor is not None else None
+        self.windows = PoseWindows(self.predictor, self.net_inputs) if self.predictor is not None else None
         self.n_win = self.predictor.n_frames if self.predictor is not None else 0
         self.tracking = Tracking(
-            cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on, self.guided
+            cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on, self.guided, self.features
         )
         self.weighting = Weighting(
             cfg.weighting, cfg.graph, cfg.fusion, self.guided, self.use_net, running_scale=mode is Mode.RGBD
@@ -175,13 +180,25 @@ class Pipeline:
         assert self.predictor is not None
         held, self._held = self._held, []
         sensor = (lambda f: f.depth) if self.sensor_depth else None
-        self.domain = network_in_domain(held, self.predictor, self.config.frontend, self.config.domain, depth_of=sensor)
+        self.domain = network_in_domain(
+            held,
+            self.predictor,
+            self.config.frontend,
+            self.config.domain,
+            depth_of=sensor,
+            features=self.features,
+            net_inputs=self.net_inputs,
+        )
         if self.sensor_depth:
             self._build(Mode.RGBD, pose_ok=self.domain["pose_in_domain"])
         else:
             self._build(Mode.FULL if self.domain["in_domain"] else Mode.GEOMETRY_FIRST, self.domain["in_domain"])
         for frame in held:
             self._step(frame)
+        # the held frames are through: remember only the current frame from here on
+        self.features.trim(1)
+        if self.net_inputs is not None:
+            self.net_inputs.trim(1)
 
     # ------------------------------------------------------------------ streaming
     def push(self, frame: Frame) -> PoseEstimate:
