@@ -311,3 +311,15 @@ def test_a_depth_network_without_usable_depth_is_out_of_domain(seq, kind):
     dom = pipe.domain
     assert dom["depth_unusable"] > 0 and dom["depth_inlier_fraction"] == 0.0
     assert not dom["depth_in_domain"] and not dom["in_domain"] and pipe.mode is Mode.GEOMETRY_FIRST
+
+
+def test_a_pipeline_runs_blas_on_one_thread():
+    """Constructing a pipeline puts numpy's (and scipy's) BLAS on one thread, whatever it was."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import scipy.linalg  # noqa: F401  (scipy's own OpenBLAS loaded)
+
+    threadpool_limits(limits=2, user_api="blas")
+    Pipeline(None, RunConfig())
+    blas = [i for i in threadpool_info() if i["user_api"] == "blas"]
+    assert blas and all(i["num_threads"] == 1 for i in blas), blas

@@ -54,6 +54,7 @@ from .frontend import Tracking
 from .landmarks import LandmarkAdmission
 from .metric import MetricScale
 from .networks import DepthCache, NetInputs, PoseWindows, SensorDepth
+from .threads import one_blas_thread
 from .types import FrameKind, FrontendResult, Mode, PoseEstimate, Predictor, RunResult, Sequence
 from .weighting import Weighting
 
@@ -102,6 +103,7 @@ class Pipeline:
     ):
         self.config = config if config is not None else load_run_config()
         validate(self.config, "run config")
+        one_blas_thread()  # small products only: threads that spin cost more than they share (lvo.pipeline.threads)
         if depth_source not in ("network", "sensor"):
             raise ValueError(f"depth_source must be network or sensor, got {depth_source!r}")
         self.predictor = predictor
