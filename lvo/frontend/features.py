@@ -252,9 +252,10 @@ class OrbDetector:
         described, desc = self._orb_hi.compute(gray, chosen)
         if desc is None or len(described) == 0:
             return Features.empty()
-        uv = np.array([k.pt for k in described], dtype=np.float64)
-        octave = np.array([k.octave for k in described], dtype=int)
-        resp = np.array([k.response for k in described], dtype=np.float32)
+        n = len(described)
+        uv = np.asarray(cv2.KeyPoint.convert(described), dtype=np.float64).reshape(n, 2)  # float32 pixels, exactly
+        octave = np.fromiter((k.octave for k in described), int, n)
+        resp = np.fromiter((k.response for k in described), np.float32, n)
         return Features(uv, np.ascontiguousarray(desc, dtype=np.uint8), octave, resp)
 
 
