@@ -14,6 +14,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares  # at import: not a 0.1-0.3 s stall at a run's first initialization
 
 from ..geometry import se3
 
@@ -155,8 +156,6 @@ def refine_relative_pose(
     least squares of the Sampson distances over the 5 degrees of freedom (rotation and
     translation direction; OpenCV's RANSAC does no local optimization).  Returns the input if
     the refinement fails or does not lower the cost."""
-    from scipy.optimize import least_squares
-
     T0 = np.asarray(T_a_b, np.float64)
     if len(uv_a) < 8:
         return T0
