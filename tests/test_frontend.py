@@ -14,6 +14,7 @@ from lvo.data.kitti import KittiOdometrySequence
 from lvo.data.synthetic import SyntheticSequence
 from lvo.frontend import (FrameFeatures, Features, FrontendConfig, TrackerConfig, Initializer, OrbDetector, Tracker,
                           guided_match, match_descriptors, pnp_ransac, pnp_refine, prepare_frame, sample_depth)
+from lvo.frontend.features import lexsort_int
 from lvo.geometry import se3
 from lvo.geometry.camera import backproject_points
 
@@ -378,6 +379,18 @@ def test_frame_features_remember_each_frame(synth):
     assert cache(other) is not again and cache.misses == 6
     with pytest.raises(ValueError):
         Tracker(None, TR, FE, features=FrameFeatures(FrontendConfig()))  # another resolution: refused
+
+
+def test_lexsort_int_is_numpys_lexsort():
+    """The combined-key sort orders candidate matches exactly as np.lexsort does, ties (equal
+    major and minor keys, frequent with Hamming distances) in input order included."""
+    rng = np.random.default_rng(5)
+    for n, hi_major, hi_minor in ((0, 1, 1), (1, 3, 3), (5000, 40, 257), (20000, 3000, 9)):
+        major = rng.integers(0, hi_major, n)
+        minor = rng.integers(0, hi_minor, n)
+        assert np.array_equal(lexsort_int(minor, major), np.lexsort((minor, major)))
+    signed = rng.integers(-5, 5, 300)  # negative keys: numpy's own lexsort
+    assert np.array_equal(lexsort_int(signed, signed[::-1].copy()), np.lexsort((signed, signed[::-1])))
 
 
 def test_refill_detection_in_its_thread_gives_the_same_features(kitti_seq, monkeypatch):

@@ -331,11 +331,26 @@ def match_descriptors(
     return pairs[np.argsort(pairs[:, 0])]
 
 
+def lexsort_int(minor: np.ndarray, major: np.ndarray) -> np.ndarray:
+    """``np.lexsort((minor, major))`` (by ``major``, then ``minor``, ties in input order) for
+    non-negative integer arrays, as one stable argsort of a combined key: several times faster on
+    the tens of thousands of candidate matches of a frame."""
+    minor, major = np.asarray(minor), np.asarray(major)
+    if len(major) == 0:
+        return np.zeros(0, np.intp)
+    if minor.dtype.kind not in "iu" or major.dtype.kind not in "iu" or minor.min() < 0 or major.min() < 0:
+        return np.lexsort((minor, major))
+    span = int(minor.max()) + 1
+    if int(major.max()) >= np.iinfo(np.int64).max // span:
+        return np.lexsort((minor, major))
+    return np.argsort(major.astype(np.int64) * span + minor.astype(np.int64), kind="stable")
+
+
 def _unique_by_distance(pairs: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Keep, for every second index, the pair with the smallest distance."""
     if len(pairs) == 0:
         return pairs
-    order = np.lexsort((dist, pairs[:, 1]))
+    order = lexsort_int(dist, pairs[:, 1])
     p = pairs[order]
     first = np.ones(len(p), bool)
     first[1:] = p[1:, 1] != p[:-1, 1]
@@ -386,7 +401,7 @@ def guided_match(
     qb = nb[hit].astype(np.int64)
     d = hamming(desc_a[qa], feats.descriptors[qb])
     # best and second best per item a
-    order = np.lexsort((d, qa))
+    order = lexsort_int(d, qa)
     qa, qb, d = qa[order], qb[order], d[order]
     first = np.ones(len(qa), bool)
     first[1:] = qa[1:] != qa[:-1]

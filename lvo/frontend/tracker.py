@@ -52,6 +52,7 @@ from .features import (
     _unique_by_distance,
     guided_match,
     hamming,
+    lexsort_int,
     match_descriptors,
     prepare_frame,
 )
@@ -650,7 +651,7 @@ def _concat_new(a: NewLandmarks, b: NewLandmarks) -> NewLandmarks:
 
 def _best_with_ratio(qa: np.ndarray, qb: np.ndarray, d: np.ndarray, ratio: float, max_hamming: int) -> np.ndarray:
     """Candidate pairs (qa, qb) with distances d -> one-to-one pairs passing the ratio test per qa."""
-    order = np.lexsort((d, qa))
+    order = lexsort_int(d, qa)
     qa, qb, d = qa[order], qb[order], d[order]
     first = np.ones(len(qa), bool)
     first[1:] = qa[1:] != qa[:-1]
