@@ -393,28 +393,6 @@ def test_lexsort_int_is_numpys_lexsort():
     assert np.array_equal(lexsort_int(signed, signed[::-1].copy()), np.lexsort((signed, signed[::-1])))
 
 
-def test_refill_detection_in_its_thread_gives_the_same_features(kitti_seq, monkeypatch):
-    """The lower-threshold refill detection runs in a worker thread beside the main one: the
-    features are those of running both in turn (on a real KITTI frame, where buckets run short)."""
-    import concurrent.futures
-
-    import lvo.frontend.features as features_mod
-
-    class InTurn(concurrent.futures.Executor):
-        def submit(self, fn, *args, **kwargs):
-            done = concurrent.futures.Future()
-            done.set_result(fn(*args, **kwargs))
-            return done
-
-    fe = FrontendConfig()
-    threaded = [prepare_frame(kitti_seq[i], fe, OrbDetector(fe)) for i in (0, 20)]
-    monkeypatch.setattr(features_mod, "_refill_pool", lambda: InTurn())
-    in_turn = [prepare_frame(kitti_seq[i], fe, OrbDetector(fe)) for i in (0, 20)]
-    for a, b in zip(threaded, in_turn):
-        assert len(a.features) > 300 and _same_features(a, b)
-        assert np.array_equal(a.features.response, b.features.response)
-
-
 def test_shared_frame_features_track_the_same(synth):
     """The initializer and the tracker reading features from a FrameFeatures filled beforehand (as
     the start-up check does) give the same map and poses as detecting themselves, and detect none

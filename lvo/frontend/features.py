@@ -12,7 +12,6 @@ network's: :func:`prepare_frame` resizes the gray image and scales the intrinsic
 from __future__ import annotations
 
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -224,17 +223,12 @@ class OrbDetector:
             return Features.empty()
         rows, cols = c.grid
         per_cell = max(1, int(np.ceil(c.n_features / (rows * cols))))
-        refill = c.min_fast_threshold < c.fast_threshold
-        # the refill's detection at the lower FAST threshold runs beside the main one (OpenCV
-        # releases the GIL); some bucket is short on nearly every real image, so it is rarely wasted
-        lo_job = _refill_pool().submit(self._orb_lo.detect, gray, None) if refill else None
         kps = list(self._orb_hi.detect(gray, None))
-        lo_kps = lo_job.result() if lo_job is not None else ()
         _, cell, resp, key = _keypoint_arrays(kps, rows, cols, h, w)
         counts = np.bincount(cell, minlength=rows * cols)
-        if refill and np.any(counts < per_cell):
-            # refill the buckets left short from the detection at the lower FAST threshold
-            lo = list(lo_kps)
+        if c.min_fast_threshold < c.fast_threshold and np.any(counts < per_cell):
+            # refill the buckets left short from a detection at the lower FAST threshold
+            lo = list(self._orb_lo.detect(gray, None))
             _, cell_lo, resp_lo, key_lo = _keypoint_arrays(lo, rows, cols, h, w)
             take = (counts[cell_lo] < per_cell) & ~np.isin(key_lo, key)
             idx = np.flatnonzero(take)
@@ -257,17 +251,6 @@ class OrbDetector:
         octave = np.fromiter((k.octave for k in described), int, n)
         resp = np.fromiter((k.response for k in described), np.float32, n)
         return Features(uv, np.ascontiguousarray(desc, dtype=np.uint8), octave, resp)
-
-
-_POOL: ThreadPoolExecutor | None = None
-
-
-def _refill_pool() -> ThreadPoolExecutor:
-    """One worker thread for the refill detections (created on first use)."""
-    global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvo-orb")
-    return _POOL
 
 
 def _keypoint_arrays(kps, rows: int, cols: int, h: int, w: int):
