@@ -149,6 +149,46 @@ def prepare_frame(frame, config: FrontendConfig, detector: OrbDetector) -> Front
     return ff
 
 
+class FrameFeatures:
+    """:func:`prepare_frame` that remembers: the front frame of each of the last ``keep`` frames.
+
+    A frame is known by its ``index`` and its ``image`` object (the same array, not equal pixels),
+    so the start-up check, the initializer and the tracker, which see the same frames, detect
+    each frame's features once.  The cached :class:`FrontFrame` is shared: its users only read it.
+    """
+
+    def __init__(self, config: FrontendConfig, detector: OrbDetector | None = None, keep: int = 32):
+        if keep < 1:
+            raise ValueError(f"keep must be at least 1, got {keep}")
+        self.config = config
+        self.detector = detector if detector is not None else OrbDetector(config)
+        self.keep = int(keep)
+        self._frames: dict[int, FrontFrame] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def __call__(self, frame) -> FrontFrame:
+        key = int(frame.index)
+        ff = self._frames.get(key)
+        if ff is not None and ff.image is frame.image:
+            self.hits += 1
+            return ff
+        self.misses += 1
+        ff = prepare_frame(frame, self.config, self.detector)
+        self._frames.pop(key, None)
+        self._frames[key] = ff
+        self.trim(self.keep)
+        return ff
+
+    def trim(self, keep: int) -> None:
+        """Remember at most ``keep`` frames from now on (the oldest go first)."""
+        if keep < 1:
+            raise ValueError(f"keep must be at least 1, got {keep}")
+        self.keep = int(keep)
+        while len(self._frames) > self.keep:  # insertion order: the oldest first
+            del self._frames[next(iter(self._frames))]
+
+
 class OrbDetector:
     """Grid-bucketed ORB detection (cv2.ORB.create) so keypoints spread over the image."""
 
@@ -206,9 +246,10 @@ class OrbDetector:
         described, desc = self._orb_hi.compute(gray, chosen)
         if desc is None or len(described) == 0:
             return Features.empty()
-        uv = np.array([k.pt for k in described], dtype=np.float64)
-        octave = np.array([k.octave for k in described], dtype=int)
-        resp = np.array([k.response for k in described], dtype=np.float32)
+        n = len(described)
+        uv = np.asarray(cv2.KeyPoint.convert(described), dtype=np.float64).reshape(n, 2)  # float32 pixels, exactly
+        octave = np.fromiter((k.octave for k in described), int, n)
+        resp = np.fromiter((k.response for k in described), np.float32, n)
         return Features(uv, np.ascontiguousarray(desc, dtype=np.uint8), octave, resp)
 
 
@@ -273,11 +314,26 @@ def match_descriptors(
     return pairs[np.argsort(pairs[:, 0])]
 
 
+def lexsort_int(minor: np.ndarray, major: np.ndarray) -> np.ndarray:
+    """``np.lexsort((minor, major))`` (by ``major``, then ``minor``, ties in input order) for
+    non-negative integer arrays, as one stable argsort of a combined key: several times faster on
+    the tens of thousands of candidate matches of a frame."""
+    minor, major = np.asarray(minor), np.asarray(major)
+    if len(major) == 0:
+        return np.zeros(0, np.intp)
+    if minor.dtype.kind not in "iu" or major.dtype.kind not in "iu" or minor.min() < 0 or major.min() < 0:
+        return np.lexsort((minor, major))
+    span = int(minor.max()) + 1
+    if int(major.max()) >= np.iinfo(np.int64).max // span:
+        return np.lexsort((minor, major))
+    return np.argsort(major.astype(np.int64) * span + minor.astype(np.int64), kind="stable")
+
+
 def _unique_by_distance(pairs: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Keep, for every second index, the pair with the smallest distance."""
     if len(pairs) == 0:
         return pairs
-    order = np.lexsort((dist, pairs[:, 1]))
+    order = lexsort_int(dist, pairs[:, 1])
     p = pairs[order]
     first = np.ones(len(p), bool)
     first[1:] = p[1:, 1] != p[:-1, 1]
@@ -328,7 +384,7 @@ def guided_match(
     qb = nb[hit].astype(np.int64)
     d = hamming(desc_a[qa], feats.descriptors[qb])
     # best and second best per item a
-    order = np.lexsort((d, qa))
+    order = lexsort_int(d, qa)
     qa, qb, d = qa[order], qb[order], d[order]
     first = np.ones(len(qa), bool)
     first[1:] = qa[1:] != qa[:-1]

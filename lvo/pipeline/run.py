@@ -46,6 +46,7 @@ from ..data.source import evaluation_reference
 from ..data.trajectory import Trajectory
 from ..errors import InputError
 from ..frontend.depth import sanitize_depth
+from ..frontend.features import FrameFeatures
 from ..geometry import se3
 from ..graph.segments import SegmentedGraph
 from .config import RunConfig, load_run_config
@@ -54,7 +55,8 @@ from .domain import network_in_domain
 from .frontend import Tracking
 from .landmarks import LandmarkAdmission
 from .metric import MetricScale
-from .networks import DepthCache, PoseWindows, SensorDepth
+from .networks import DepthCache, NetInputs, PoseWindows, SensorDepth
+from .threads import one_blas_thread
 from .types import FrameKind, FrontendResult, Mode, PoseEstimate, Predictor, RunResult, Sequence
 from .weighting import Weighting
 
@@ -103,6 +105,7 @@ class Pipeline:
     ):
         self.config = config if config is not None else load_run_config()
         validate(self.config, "run config")
+        one_blas_thread()  # small products only: threads that spin cost more than they share (lvo.pipeline.threads)
         if depth_source not in ("network", "sensor"):
             raise ValueError(f"depth_source must be network or sensor, got {depth_source!r}")
         self.predictor = predictor
@@ -123,6 +126,10 @@ class Pipeline:
         # frames the start-up check reads (none when it is off)
         self._check_frames = 1 if dc.pairs <= 0 else max(dc.pairs + n - 1, dc.depth_pairs * dc.depth_gap + 1)
         self._held: list[Frame] = []
+        # each frame's features and pose-network input, computed once for the check and the run
+        keep = max(self._check_frames, 1)
+        self.features = FrameFeatures(self.config.frontend, keep=keep)
+        self.net_inputs = NetInputs(predictor, keep=keep) if predictor is not None else None
         self.times: list[float] = []
         self._t0: float | None = None
         self._reported: dict[int, np.ndarray] = {}
@@ -163,10 +170,10 @@ class Pipeline:
             self.metric_depth = (
                 self.depth_fn if self.depth_fn is not None or self.predictor is None else DepthCache(self.predictor)
             )
-        self.windows = PoseWindows(self.predictor) if self.predictor is not None else None
+        self.windows = PoseWindows(self.predictor, self.net_inputs) if self.predictor is not None else None
         self.n_win = self.predictor.n_frames if self.predictor is not None else 0
         self.tracking = Tracking(
-            cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on, self.guided
+            cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on, self.guided, self.features
         )
         self.weighting = Weighting(
             cfg.weighting,
@@ -189,7 +196,15 @@ class Pipeline:
         assert self.predictor is not None
         held, self._held = self._held, []
         sensor = (lambda f: f.depth) if self.sensor_depth else None
-        self.domain = network_in_domain(held, self.predictor, self.config.frontend, self.config.domain, depth_of=sensor)
+        self.domain = network_in_domain(
+            held,
+            self.predictor,
+            self.config.frontend,
+            self.config.domain,
+            depth_of=sensor,
+            features=self.features,
+            net_inputs=self.net_inputs,
+        )
         # the depth network decides the map (depth-aided or ORB-only), the pose network its factors beside
         # a depth-aided or metric map; beside an ORB-only map they made kitti_mini worse even where they
         # passed (docs/experiments.md)
@@ -202,6 +217,10 @@ class Pipeline:
             self._build(Mode.GEOMETRY_FIRST, False)
         for frame in held:
             self._step(frame)
+        # the held frames are through: remember only the current frame from here on
+        self.features.trim(1)
+        if self.net_inputs is not None:
+            self.net_inputs.trim(1)
 
     # ------------------------------------------------------------------ streaming
     def push(self, frame: Frame) -> PoseEstimate:
