@@ -84,14 +84,16 @@ def test_network_and_depth_scales_are_tied(seq):
 
 @pytest.mark.slow
 def test_out_of_domain_network_does_not_hurt(seq, geometry_run):
-    """A confidently wrong pose network: the geometry must dominate and the result be no worse
-    than the geometry alone."""
+    """A confidently wrong pose network beside a right depth network: the pose network is kept out
+    of the graph, the depth network keeps the map, and the result is no worse than the geometry alone."""
     pred = OraclePredictor(seq, depth_scale=0.5, seed=3)
     pred.corrupt = True
     res = run_sequence(seq, pred, RunConfig(), max_frames=N, progress=False)
     _check_trajectory(res, N)
-    assert not res.stats["domain_check"]["in_domain"]
-    assert res.stats["mode"] == "geometry_first"
+    dom = res.stats["domain_check"]
+    assert not dom["in_domain"] and not dom["pose_in_domain"] and dom["depth_in_domain"]
+    assert res.stats["mode"] == "full" and not res.stats["network_poses"]
+    assert res.sources.count("network") == 0
     assert _ate(res, res.optimized) <= 1.05 * _ate(geometry_run, geometry_run.optimized)
 
 
