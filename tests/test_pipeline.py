@@ -473,3 +473,25 @@ def test_a_pipeline_runs_blas_on_one_thread():
     Pipeline(None, RunConfig())
     blas = [i for i in threadpool_info() if i["user_api"] == "blas"]
     assert blas and all(i["num_threads"] == 1 for i in blas), blas
+
+
+@pytest.mark.slow
+def test_a_stream_reports_the_recovered_frames_once_the_map_exists(kitti_mini):
+    """Pushed one by one, the frames before a late first map come back "pending" with no estimate,
+    and their recovered poses arrive in ``updated`` when the map is built; the stream ends where
+    run_sequence does."""
+    from lvo.data.source import open_input
+
+    seq = open_input(kitti_mini / "sequences" / "seq1")
+    cfg = RunConfig()
+    cfg = dataclasses.replace(cfg, init=dataclasses.replace(cfg.init, min_parallax_deg=1.5))
+    pipe = Pipeline(None, cfg, name="seq1", report_updates=True)
+    est = [pipe.push(seq[t]) for t in range(20)]
+    pending = [e.index for e in est if e.kind == "pending"]
+    assert pending and pending == list(range(len(pending))) and not any(est[i].estimated for i in pending)
+    first = est[len(pending)]
+    assert first.kind == "init" and set(pending) <= set(first.updated)
+    res = pipe.finish(seq.ground_truth)
+    ref = run_sequence(seq, None, cfg, max_frames=20, progress=False)
+    np.testing.assert_array_equal(res.optimized.poses, ref.optimized.poses)
+    assert res.sources == ref.sources
