@@ -98,7 +98,8 @@ class PoseEstimate:
     ``T_w``: the frame's pose (4x4, camera -> world, the world being frame 0's camera as the graph
     holds it), the optimized estimate once the graph holds the frame, else the best guess;
     ``estimated``: False when nothing but a guess was available (no map yet, or tracking lost);
-    ``kind``: "init", "keyframe", "frame" or "lost"; ``updated``: earlier frames whose poses the
+    ``kind``: "held" (the start-up check holds it), "pending" (before the first map; recovered
+    once it exists), "init", "keyframe", "frame" or "lost"; ``updated``: earlier frames whose poses the
     graph changed since they were last reported, ``{frame: T_w}`` (filled when the pipeline was
     made with ``report_updates=True``).
     """

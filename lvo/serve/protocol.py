@@ -23,8 +23,9 @@ Server -> client:
 * ``{"type": "pose", "index", "timestamp", "T_w": 12 numbers, "estimated": bool, "kind": str,
   "updated": {index: 12 numbers}, "server_ms": float}``: ``T_w`` is the 3x4 top of the 4x4
   camera-to-world pose, row-major (a KITTI pose line); ``kind`` is ``held`` while the start-up
-  domain check holds the first frames (their poses come later in ``updated``), else ``init``,
-  ``keyframe``, ``frame`` or ``lost``; ``updated`` holds earlier frames the graph moved.
+  domain check holds the first frames and ``pending`` before the first map (their poses come
+  later in ``updated``), else ``init``, ``keyframe``, ``frame`` or ``lost``; ``updated`` holds
+  earlier frames the graph moved.
 * ``{"type": "dropped", "index", "dropped": total}``: a queued frame dropped by the
   ``drop-oldest`` policy (it is not part of the run).
 * ``{"type": "result", "frames": [index...], "timestamps": [...], "optimized": [12 numbers...],

@@ -322,7 +322,7 @@ class Session:
         self.t_first = now if self.t_first is None else self.t_first
         self.t_last = now
         self.kinds[est.kind] += 1
-        if est.kind != "held":
+        if est.kind not in ("held", "pending"):
             self.positions[index] = np.asarray(est.T_w)[:3, 3].copy()
         for i, T in est.updated.items():
             self.positions[self.indices[i]] = np.asarray(T)[:3, 3].copy()
@@ -420,7 +420,7 @@ class Session:
             "dropped": self.dropped,
             "refused": self.refused,
             "mode": mode,
-            "kinds": {k: int(self.kinds.get(k, 0)) for k in ("held", "init", "keyframe", "frame", "lost")},
+            "kinds": {k: int(self.kinds.get(k, 0)) for k in ("held", "pending", "init", "keyframe", "frame", "lost")},
             "fps": fps,
             "latency_ms": {"median": statistics.median(lat) if lat else None, "p95": _percentile(lat, 95)},
             "decode_s": self.decode_s,
