@@ -257,8 +257,10 @@ class Pipeline:
         if front is not None and front.init_depths is not None and self.metric_unit:
             self.weighting.set_unit(front.init_depths, self.config.tracking.nominal_depth)
         if front is None and not self.tracking.initialized and self.config.tracking.recover_frames > 0:
-            # before the first map: the graph waits for the poses the map will recover
-            self._pending.append((frame, adj, motion))
+            # before the first map: the graph waits for the poses the map will recover (the frame without
+            # its images: a waiting frame is never a keyframe, and a long start would fill the memory)
+            light = dataclasses.replace(frame, image=_NO_IMAGE, gray=_NO_GRAY, depth=None)
+            self._pending.append((light, adj, motion))
             if len(self._pending) > self.config.tracking.recover_frames:
                 self._graph_step(*self._pending.pop(0), None)
             self._last_estimate = PoseEstimate(t, frame.timestamp, self.last_pose, False, "pending")
@@ -566,6 +568,9 @@ class Pipeline:
             "peak_mb": peak_memory_mb(),
         }
 
+
+_NO_IMAGE = np.zeros((0, 0, 3), np.float32)
+_NO_GRAY = np.zeros((0, 0), np.uint8)
 
 #: below this fraction of frames estimated by the front end a run is not reported as a result
 MIN_ESTIMATED = 0.5
