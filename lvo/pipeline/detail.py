@@ -24,6 +24,7 @@ import logging
 import numpy as np
 
 from ..geometry import se3
+from .weighting import difference_noise
 
 logger = logging.getLogger(__name__)
 
@@ -39,11 +40,6 @@ def _moving_average(x: np.ndarray, half: int) -> np.ndarray:
     return (c[hi] - c[lo]) / (hi - lo)[:, None]
 
 
-def _robust_var(x: np.ndarray) -> np.ndarray:
-    m = np.median(x, axis=0)
-    return (1.4826 * np.median(np.abs(x - m), axis=0)) ** 2
-
-
 def detail_weights(graph_steps: np.ndarray, net_steps: np.ndarray) -> np.ndarray:
     """Per axis, the share of the network in the high-frequency part: ``s_g^2 / (s_g^2 + s_n^2)``
     with each source's step-to-step noise measured from the two alone (the true motion is common
@@ -52,10 +48,7 @@ def detail_weights(graph_steps: np.ndarray, net_steps: np.ndarray) -> np.ndarray
     steps are too few to tell, none."""
     if len(graph_steps) < 8:
         return np.zeros(3)
-    dg, dn = np.diff(graph_steps, axis=0), np.diff(net_steps, axis=0)
-    cov = (_robust_var(dg + dn) - _robust_var(dg - dn)) / 4.0
-    var_g = np.maximum(_robust_var(dg) - cov, 0.0)
-    var_n = np.maximum(_robust_var(dn) - cov, 0.0)
+    var_g, var_n = difference_noise(np.diff(graph_steps, axis=0), np.diff(net_steps, axis=0))
     total = var_g + var_n
     return np.where(total > 0, var_g / np.where(total > 0, total, 1.0), 0.0)
 

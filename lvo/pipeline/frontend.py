@@ -32,8 +32,9 @@ logger = logging.getLogger(__name__)
 __all__ = ["Tracking"]
 
 
-_EMPTY_GRAY = np.zeros((0, 0), np.uint8)
-_EMPTY_IMAGE = np.zeros((0, 0, 3), np.float32)
+#: stand-ins for the images of frames kept only for their features or index
+NO_GRAY = np.zeros((0, 0), np.uint8)
+NO_IMAGE = np.zeros((0, 0, 3), np.float32)
 
 
 def _rescale_init(init: InitResult, length: float) -> InitResult:
@@ -116,7 +117,7 @@ class Tracking:
         ff = self.initializer.last_frame
         if not self.initialized and self.cfg.recover_frames > 0 and ff is not None:
             # its features only: the images of a long start would fill the memory
-            self._before.append(dataclasses.replace(ff, gray=_EMPTY_GRAY, image=_EMPTY_IMAGE))
+            self._before.append(dataclasses.replace(ff, gray=NO_GRAY, image=NO_IMAGE))
         att = self.initializer.last_attempt
         if att is not None and att.stage == "attempt":
             self.init_attempts += 1

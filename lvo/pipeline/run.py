@@ -52,7 +52,7 @@ from ..graph.segments import SegmentedGraph
 from .config import RunConfig, load_run_config
 from .detail import network_detail
 from .domain import network_in_domain
-from .frontend import Tracking
+from .frontend import NO_GRAY, NO_IMAGE, Tracking
 from .landmarks import LandmarkAdmission
 from .metric import MetricScale
 from .networks import DepthCache, NetInputs, PoseWindows, SensorDepth
@@ -259,7 +259,7 @@ class Pipeline:
         if front is None and not self.tracking.initialized and self.config.tracking.recover_frames > 0:
             # before the first map: the graph waits for the poses the map will recover (the frame without
             # its images: a waiting frame is never a keyframe, and a long start would fill the memory)
-            light = dataclasses.replace(frame, image=_NO_IMAGE, gray=_NO_GRAY, depth=None)
+            light = dataclasses.replace(frame, image=NO_IMAGE, gray=NO_GRAY, depth=None)
             self._pending.append((light, adj, motion))
             if len(self._pending) > self.config.tracking.recover_frames:
                 self._graph_step(*self._pending.pop(0), None)
@@ -457,6 +457,7 @@ class Pipeline:
         assert self._t0 is not None
         seconds = time.perf_counter() - self._t0
         seconds_online = t_end_online - self._t0
+        sources = self.sources(n)
         optimized = Trajectory(est, times, name=f"{self.name}_optimized")
         raw = None if raw_poses is None else Trajectory(raw_poses, times, name=f"{self.name}_raw")
         gt = ground_truth
@@ -467,10 +468,10 @@ class Pipeline:
             raw,
             optimized,
             gt,
-            self._stats(n, len(known), seconds, seconds_online),
+            self._stats(n, len(known), seconds, seconds_online, sources),
             evaluation,
             max_diff,
-            self.sources(n),
+            sources,
         )
 
     def _verdict(self, n: int) -> tuple[str, str]:
@@ -512,18 +513,13 @@ class Pipeline:
                 out.append("unestimated")
         return out
 
-    def unestimated(self, n: int) -> list[int]:
-        """Frames no measurement reached: neither the front end (tracked, recovered, initialized)
-        nor a network factor; their poses are bridged (constant velocity) or interpolated."""
-        tracked = self.tracking.tracked
-        return [t for t in range(n) if t not in tracked and t not in self._net_frames]
-
-    def _stats(self, n: int, n_known: int, seconds: float, seconds_online: float) -> dict:
+    def _stats(self, n: int, n_known: int, seconds: float, seconds_online: float, sources: list[str]) -> dict:
         assert self.mode is not None
         gs = self.graph.stats()
         tr = self.tracking
         verdict, why = self._verdict(n)
-        unestimated = self.unestimated(n)
+        # no measurement reached them (neither the front end nor a network factor): bridged or interpolated
+        unestimated = [t for t, src in enumerate(sources) if src == "unestimated"]
         return {
             "verdict": verdict,
             "verdict_reason": why,
@@ -568,9 +564,6 @@ class Pipeline:
             "peak_mb": peak_memory_mb(),
         }
 
-
-_NO_IMAGE = np.zeros((0, 0, 3), np.float32)
-_NO_GRAY = np.zeros((0, 0), np.uint8)
 
 #: below this fraction of frames estimated by the front end a run is not reported as a result
 MIN_ESTIMATED = 0.5

@@ -57,10 +57,19 @@ class RunningMedian:
         return len(self.values)
 
 
-def _robust_var(x: np.ndarray) -> np.ndarray:
+def robust_var(x: np.ndarray) -> np.ndarray:
     """Per column: the variance a normal distribution with the column's median absolute deviation has."""
     m = np.median(x, axis=0)
     return (1.4826 * np.median(np.abs(x - m), axis=0)) ** 2
+
+
+def difference_noise(dA: np.ndarray, dB: np.ndarray, floor: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per column, the noise variances of two sources measuring one smooth quantity, from their
+    frame-to-frame differences ``dA``, ``dB``: the truth is common and the noises independent, so
+    ``var(D) - cov(dA, dB)`` is twice a source's noise variance (robust variances; each at least
+    ``floor`` before halving)."""
+    cov = (robust_var(dA + dB) - robust_var(dA - dB)) / 4.0
+    return np.maximum(robust_var(dA) - cov, floor) / 2.0, np.maximum(robust_var(dB) - cov, floor) / 2.0
 
 
 class MeasuredNoise:
@@ -92,11 +101,8 @@ class MeasuredNoise:
         if len(consecutive) < self.min_samples:
             return
         dA, dB = A[consecutive + 1] - A[consecutive], B[consecutive + 1] - B[consecutive]
-        cov = (_robust_var(dA + dB) - _robust_var(dA - dB)) / 4.0
-        tiny = 1e-12
-        geo = np.maximum(_robust_var(dB) - cov, tiny) / 2.0
-        net_white = np.maximum(_robust_var(dA) - cov, tiny) / 2.0
-        net = np.maximum(_robust_var(A - B) - geo, net_white)
+        net_white, geo = difference_noise(dA, dB, floor=1e-12)
+        net = np.maximum(robust_var(A - B) - geo, net_white)
         self.geo, self.net = np.sqrt(geo), np.sqrt(net)
 
     def ready(self) -> bool:
