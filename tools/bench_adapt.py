@@ -95,7 +95,7 @@ def open_sequences(names: list[str], frames: int, tmp: Path) -> dict:
             seq = open_input(SHARED / "tum_mini" / "rgbd_dataset_freiburg1_rpy", depth=True)
             out[name] = (seq, {"gt": seq.ground_truth_raw, "fmt": "tum", "max_diff": 0.02, "depth": (10.0, False)})
         elif name in ("09", "10"):
-            root = tmp / "synth"
+            root = tmp / f"synth_{name}"  # one dataset folder per sequence: a written folder is not written into
             if not (root / "sequences" / name).is_dir():
                 write_synthetic_dataset(root, [int(name)], frames=frames, height=128, width=416, texture="normal",
                                         lighting="normal", seed=0, progress=False)
