@@ -36,7 +36,6 @@ init:  # Algorithm 1 (lvo.frontend.InitConfig)
   min_flow_px: 1.0                   # median match displacement below this is no motion, px
 tracker:  # tracking and keyframes (lvo.frontend.TrackerConfig)
   min_inliers: 30                    # PnP inliers of a tracked frame at least
-  weak_min_inliers: 10               # a frame that fails with at least this many PnP inliers keeps its pose as a weak measurement
   pnp_threshold_px: 2.5              # PnP inlier threshold, px
   pnp_iterations: 200                # PnP RANSAC iterations
   keyframe_min_tracked_ratio: 0.6    # keyframe when fewer of the last keyframe's landmarks are tracked

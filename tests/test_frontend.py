@@ -355,57 +355,6 @@ def test_tracking_falls_back_to_constant_velocity(synth, monkeypatch):
         assert _rot_err_deg(r.T_w_c, T_gt) < 0.5
 
 
-def test_too_few_inliers_keeps_a_weak_pose(synth):
-    """A frame below min_inliers fails (the tracker keeps its last good pose and counts the failure),
-    but with at least weak_min_inliers inliers its PnP pose comes back as a weak measurement, close
-    to the truth; below weak_min_inliers it does not."""
-    seq, frames = synth
-    init = Initializer("depth_aided", GTDepth(frames), frontend=FE)
-    res = next(r for r in (init.push(f) for f in frames) if r is not None)
-    tr = Tracker.from_init(res, depth_fn=GTDepth(frames), config=TR, frontend=FE)
-    start = res.cur_index + 1
-    assert tr.track(frames[start]).ok
-    last = tr.pose.copy()
-    n = tr.localize(frames[start + 1], tr.pose)[1]  # the frame's inliers at full strength (tracker untouched)
-    need = n + 50
-    tr.config = dataclasses.replace(TR, min_inliers=need, weak_min_inliers=30)
-    r = tr.track(frames[start + 1])
-    assert not r.ok and tr.consecutive_failures == 1 and np.array_equal(tr.pose, last)
-    assert r.weak_T is not None and 30 <= r.n_inliers < need
-    T_gt = se3.relative(seq.poses[res.ref_index], seq.poses[start + 1])
-    assert _rot_err_deg(r.weak_T, T_gt) < 0.5
-    assert np.linalg.norm(r.weak_T[:3, 3] - T_gt[:3, 3]) < 0.05 * max(np.linalg.norm(T_gt[:3, 3]), 1e-3) + 0.02
-    tr.config = dataclasses.replace(TR, min_inliers=need, weak_min_inliers=need - 1)
-    r = tr.track(frames[start + 2])
-    assert not r.ok and r.weak_T is None
-
-
-def test_tracking_weighs_a_weak_pose_by_its_inliers(synth):
-    """The pipeline's front-end stage keeps a weak pose as the frame's measurement (not lost), with
-    the sigma multiplier sqrt(min_inliers / inliers); full-strength frames keep 1."""
-    from lvo.frontend import InitConfig
-    from lvo.pipeline.config import TrackingConfig
-    from lvo.pipeline.frontend import Tracking
-
-    seq, frames = synth
-    tracking = Tracking(TrackingConfig(), FE, InitConfig(), TR, GTDepth(frames), True, False)
-    t = 0
-    while not tracking.initialized:
-        tracking.step(t, frames[t], None, lambda i: np.eye(4))
-        t += 1
-    assert tracking.step(t, frames[t], None, lambda i: np.eye(4)) is not None
-    assert tracking.weak_scale(t) == 1.0
-    need = tracking.tracker.localize(frames[t + 1], tracking.tracker.pose)[1] + 50
-    tracking.tracker.config = dataclasses.replace(TR, min_inliers=need, weak_min_inliers=30)
-    tracking.min_inliers = need
-    out = tracking.step(t + 1, frames[t + 1], None, lambda i: np.eye(4))
-    assert out is not None and not out.is_keyframe and len(out.landmark_ids) == 0
-    n = tracking.weak[t + 1]
-    assert n >= 30 and t + 1 in tracking.tracked and t + 1 not in tracking.lost
-    assert tracking.weak_scale(t + 1) == pytest.approx(np.sqrt(need / n))
-    assert tracking.weak_scale(t + 1) > 1
-
-
 # ----------------------------------------------------------------------------- detected once per frame
 def _same_features(a, b):
     fa, fb = a.features, b.features

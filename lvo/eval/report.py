@@ -206,7 +206,6 @@ _RUN_ROWS = (
     ("frames_lost", "frames lost"),
     ("frames_unestimated", "frames unestimated"),
     ("frames_recovered", "frames recovered before the first map"),
-    ("frames_weak", "frames with a weak PnP pose"),
     ("init_frames", "initialization frames"),
     ("peak_mb", "peak memory [MB]"),
     ("seconds", "wall time [s]"),
@@ -276,9 +275,6 @@ STAT_MEANINGS = {
     "their poses are bridged at constant velocity or interpolated, not estimated",
     "unestimated_frames": "indices of the unestimated frames (the first 200)",
     "frames_recovered": "frames before the first initialization localized against its map afterwards",
-    "frames_weak": "frames whose PnP pose had fewer inliers than tracking needs (at least "
-    "tracker.weak_min_inliers): kept as a measurement, its sigmas scaled by sqrt(min_inliers / inliers)",
-    "weak_frames": "indices of the weak frames (the first 200)",
     "network_detail_frames": "half width (frames) of the moving average the optimized translations keep; "
     "the rest of each step is the network's (0: the graph's trajectory as it is)",
     "network_detail_weights": "the network's share of the translation detail per camera axis (x, y, z), "

@@ -69,10 +69,6 @@ class TrackerConfig:
     """Tracking thresholds (pixels at the front-end resolution); see the module docstring."""
 
     min_inliers: Annotated[int, at_least(6, "PnP inliers of a tracked frame at least")] = 30
-    weak_min_inliers: Annotated[
-        int,
-        at_least(6, "a frame that fails with at least this many PnP inliers keeps its pose as a weak measurement"),
-    ] = 10
     pnp_threshold_px: Annotated[float, positive("PnP inlier threshold, px")] = 2.5
     pnp_iterations: Annotated[int, at_least(1, "PnP RANSAC iterations")] = 200
     keyframe_min_tracked_ratio: Annotated[
@@ -165,9 +161,6 @@ class TrackResult:
     new_landmarks: NewLandmarks
     intrinsics: Intrinsics
     reason: str = ""
-    #: a failed frame's PnP pose with ``weak_min_inliers`` to ``min_inliers`` inliers (``n_inliers``):
-    #: too weak to track from, still a measurement (weighted by its inliers by the caller)
-    weak_T: np.ndarray | None = None
 
 
 class LocalMap:
@@ -387,10 +380,7 @@ class Tracker:
             return self._fail(ff, guess, found)
         best_T, best, visible, n_matches = found
         if len(best) < c.min_inliers or not finite_pose(best_T):
-            res = self._fail(ff, guess, f"too few inliers ({len(best)})", n_matches)
-            if finite_pose(best_T) and c.weak_min_inliers <= len(best):
-                res.weak_T, res.n_inliers = best_T.copy(), len(best)
-            return res
+            return self._fail(ff, guess, f"too few inliers ({len(best)})", n_matches)
         # map bookkeeping
         self.map.n_visible[visible] += 1
         self.map.n_found[best[:, 0]] += 1

@@ -7,10 +7,7 @@ is anchored at the current estimate of its reference frame, and an ORB-only re-i
 kept (``tracking.recover_frames`` of them) and, once the first map exists, localized against it
 by PnP: backwards from the reference frame, and between the reference and the current frame
 around the interpolated pose (:meth:`Tracking.recovered`).  Otherwise the tracker localizes the frame by
-PnP against the map, guided by the pose network's motion when the networks are in their domain;
-a frame that fails with fewer than ``min_inliers`` but at least ``weak_min_inliers`` PnP inliers keeps
-its pose as a weak measurement (the tracker goes on from the last good pose; the graph weighs it by
-:meth:`Tracking.weak_scale`).
+PnP against the map, guided by the pose network's motion when the networks are in their domain.
 """
 
 from __future__ import annotations
@@ -82,14 +79,6 @@ class Tracking:
         self._before: deque = deque(maxlen=cfg.recover_frames or None)  # frames before the first map
         self.recovered: list[int] = []  # frames localized against the first map after it was built
         self.unrecovered: list[int] = []  # frames before the first map that could not be
-        self.weak: dict[int, int] = {}  # frames whose PnP pose had fewer than min_inliers inliers -> inliers
-        self.min_inliers = tracker.min_inliers
-
-    def weak_scale(self, t: int) -> float:
-        """The sigma multiplier of frame ``t``'s PnP pose: sqrt(min_inliers / inliers) for a weak pose
-        (its information grows with its inliers), else 1."""
-        n = self.weak.get(t)
-        return 1.0 if n is None else float(np.sqrt(self.min_inliers / n))
 
     def step(
         self, t: int, frame, motion: np.ndarray | None, pose_of: Callable[[int], np.ndarray]
@@ -105,15 +94,6 @@ class Tracking:
         if motion is not None and tr.pose is not None and self.guided:
             guess = tr.pose @ motion
         res = tr.track(frame, guess)
-        if not res.ok and res.weak_T is not None:
-            # too few inliers to track from, enough for a pose: the graph weighs it by its inliers
-            self.tracked[t] = res.weak_T
-            self.weak[t] = int(res.n_inliers)
-            logger.debug("frame %d: weak pose (%s)", t, res.reason)
-            none = np.zeros(0, np.int64)
-            return FrontendResult(
-                FrameKind.FRAME, res.weak_T, res.intrinsics, res.new_landmarks, none, np.zeros((0, 2)), np.zeros((0, 3))
-            )
         if not res.ok:
             self.lost.append(t)
             logger.debug("frame %d: tracking lost (%s)", t, res.reason)

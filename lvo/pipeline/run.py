@@ -328,10 +328,8 @@ class Pipeline:
             g.add_node(t, self.last_pose, prior=(t == 0))
         init = front is not None and front.kind is FrameKind.INIT
         T_geo = se3.relative(tracked[t - 1], tracked[t]) if t in tracked and (t - 1) in tracked and not init else None
-        # a weak PnP pose at either end (fewer inliers than tracking needs) loosens the pair by its inliers
-        weak = max(self.tracking.weak_scale(t - 1), self.tracking.weak_scale(t)) if T_geo is not None else 1.0
-        # how well the network agrees with the geometry, and the scale between them (full-strength pairs only)
-        if adj is not None and T_geo is not None and weak == 1.0:
+        # how well the network agrees with the geometry, and the scale between them
+        if adj is not None and T_geo is not None:
             w.observe_pair(adj[-1], T_geo, t)
         # the network window: adjacent and composed between factors
         net_factors = self.use_net and w.scale_ready()
@@ -352,14 +350,7 @@ class Pipeline:
             # does not drift
             loose = self.use_net and self.mode is not Mode.RGBD
             trans = fu.geometry_trans_sigma_fused if loose else fu.geometry_trans_sigma
-            g.add_between(
-                t - 1,
-                t,
-                T_geo,
-                sigmas=w.geometry_sigmas(fu.geometry_rot_sigma, trans),
-                sigma_scale=weak,
-                source="geometry",
-            )
+            g.add_between(t - 1, t, T_geo, sigmas=w.geometry_sigmas(fu.geometry_rot_sigma, trans), source="geometry")
         elif not net_factors and t > 0 and g.has_node(t - 1) and not init:
             # no network and no geometry between t-1 and t: bridge them with constant velocity, loosely
             g.add_between(
@@ -514,8 +505,6 @@ class Pipeline:
                 out.append("init")
             elif t in recovered:
                 out.append("recovered")
-            elif t in tr.weak:
-                out.append("weak")
             elif t in tr.tracked:
                 out.append("tracked")
             elif t in self._net_frames:
@@ -547,8 +536,6 @@ class Pipeline:
             "frames_unestimated": len(unestimated),
             "unestimated_frames": unestimated[:200],
             "frames_recovered": len(tr.recovered),
-            "frames_weak": len(tr.weak),
-            "weak_frames": sorted(tr.weak)[:200],
             "frames_tracked": len(tr.tracked),
             "frames_static": len(tr.static_frames),
             "init_frames": tr.init_frames,

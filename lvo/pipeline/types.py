@@ -126,8 +126,7 @@ class RunResult:
     evaluation: str = "frames"
     max_diff: float = 0.02
     #: where each frame's pose came from: "init", "tracked", "recovered" (localized against the first
-    #: map after it was built), "weak" (a PnP pose from fewer inliers than tracking needs, loosened by
-    #: them), "network" (network factors only) or "unestimated" (bridged at constant
+    #: map after it was built), "network" (network factors only) or "unestimated" (bridged at constant
     #: velocity or interpolated: no measurement reached it)
     sources: list[str] | None = None
 
