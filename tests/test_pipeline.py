@@ -411,7 +411,8 @@ def test_network_detail_takes_the_smooth_network_locally_and_the_graph_at_large(
         return _ate_traj(gt, tr), snippet_ate(gt, tr, fmt="kitti")["mean"]
 
     fused, w = network_detail(graph, net_steps, half=16)
-    assert np.all(w > 0.8)  # the network is the smoother here
+    assert w["halves"] == [1, 2, 4, 8, 16]
+    assert np.all(w["network"] >= w["graph"])  # the network is the smoother here, in every band
     (a_f, s_f), (a_g, s_g), (a_n, s_n) = figs(fused), figs(graph), figs(network)
     assert s_f < 0.2 * s_g and s_f < s_n
     assert a_f < a_g and a_f < 0.01 * a_n
@@ -455,12 +456,83 @@ def test_network_detail_leaves_a_smooth_graph_to_a_jittery_network():
     net_steps = steps.copy()
     net_steps[:, :3, 3] += rng.normal(0, 0.1, (n - 1, 3))  # white jitter
     fused, w = network_detail(graph, net_steps, half=16)
-    assert np.all(w < 0.2)
+    assert np.all(w["network"] < 0.2)
     t = np.arange(n, dtype=float)
     gt = Trajectory(truth, t, name="gt")
     s_f = snippet_ate(gt, Trajectory(fused, t, name="f"), fmt="kitti")["mean"]
     s_g = snippet_ate(gt, Trajectory(graph, t, name="g"), fmt="kitti")["mean"]
     assert s_f < 1.5 * s_g
+
+
+def test_detail_bands_sum_to_the_steps():
+    from lvo.pipeline.detail import band_halves, bands
+
+    assert band_halves(32) == [1, 2, 4, 8, 16, 32] and band_halves(5) == [1, 2, 4, 5] and band_halves(0) == []
+    x = np.random.default_rng(3).normal(size=(200, 3))
+    parts, rest = bands(x, band_halves(32))
+    np.testing.assert_allclose(sum(parts) + rest, x, atol=1e-12)
+
+
+def test_detail_band_weights_are_the_least_squares_estimate_of_the_motion():
+    """Two noisy measurements of one band: against the closed form from the true power and noises
+    (S/N_g : S/N_n : 1), a band both see clearly is kept whole, a band of noise only is dropped."""
+    from lvo.pipeline.detail import band_weights
+
+    rng = np.random.default_rng(4)
+    m = 20000
+    d = rng.normal(0, 1.0, (m, 1))  # the motion's part, power 1
+    g = d + rng.normal(0, 0.5, (m, 1))  # N_g = 0.25
+    n = d + rng.normal(0, 1.0, (m, 1))  # N_n = 1
+    a, b = band_weights(g, n)
+    den = 1 + 1 / 0.25 + 1 / 1.0
+    assert a[0] == pytest.approx(4 / den, abs=0.03) and b[0] == pytest.approx(1 / den, abs=0.03)
+    # the estimate beats either measurement and the plain mean
+    est = a * g + b * n
+    mse = lambda x: float(np.mean((x - d) ** 2))  # noqa: E731
+    assert mse(est) < min(mse(g), mse(n), mse((g + n) / 2))
+    clear = d + rng.normal(0, 0.01, (m, 1))
+    a, b = band_weights(clear, d + rng.normal(0, 0.01, (m, 1)))
+    assert a[0] + b[0] > 0.99
+    a, b = band_weights(rng.normal(size=(m, 1)), rng.normal(size=(m, 1)))
+    assert a[0] + b[0] < 0.05
+    a, b = band_weights(g[:5], n[:5])  # too few to tell: the graph's as it is
+    assert (a[0], b[0]) == (1.0, 0.0)
+
+
+def test_network_detail_keeps_real_motion_and_drops_shared_noise():
+    """A weaving path (a real 12-step oscillation) seen by a graph and a network, each with white
+    step noise: the fused steps are closer to the truth than either, over snippets and at large."""
+    from lvo.data.trajectory import Trajectory
+    from lvo.eval import snippet_ate
+    from lvo.geometry import se3
+    from lvo.pipeline.detail import network_detail
+
+    rng = np.random.default_rng(5)
+    n = 400
+    k = np.arange(n - 1)
+    steps = np.tile(np.eye(4), (n - 1, 1, 1))
+    steps[:, :3, 3] = np.stack([0.3 * np.sin(2 * np.pi * k / 12), np.zeros(n - 1), np.ones(n - 1)], axis=1)
+    truth = se3.chain(steps)
+    noisy = []
+    for sd in (0.05, 0.08):
+        s = steps.copy()
+        s[:, :3, 3] += rng.normal(0, sd, (n - 1, 3))
+        noisy.append(se3.chain(s))
+    graph, network = noisy
+    fused, w = network_detail(graph, se3.relative(network[:-1], network[1:]), half=32)
+    t = np.arange(n, dtype=float)
+    gt = Trajectory(truth, t, name="gt")
+
+    def snip(P):
+        return snippet_ate(gt, Trajectory(P, t, name="x"), fmt="kitti")["mean"]
+
+    assert snip(fused) < 0.8 * min(snip(graph), snip(network))
+    assert _ate_traj(gt, Trajectory(fused, t, name="f")) < _ate_traj(gt, Trajectory(graph, t, name="g"))
+    # the band of the weave is kept (the x weights of the 4- and 8-step bands sum to nearly 1), the
+    # y axis (no motion, noise only) is dropped
+    x = w["graph"][:, 0] + w["network"][:, 0]
+    assert x[2] > 0.8 and x[3] > 0.8
+    assert np.all(w["graph"][:, 1] + w["network"][:, 1] < 0.3)
 
 
 def test_a_pipeline_runs_blas_on_one_thread():

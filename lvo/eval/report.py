@@ -277,8 +277,11 @@ STAT_MEANINGS = {
     "frames_recovered": "frames before the first initialization localized against its map afterwards",
     "network_detail_frames": "half width (frames) of the moving average the optimized translations keep; "
     "the rest of each step is the network's (0: the graph's trajectory as it is)",
-    "network_detail_weights": "the network's share of the translation detail per camera axis (x, y, z), "
-    "from the measured step-to-step noise of the network and the graph",
+    "network_detail_weights": "the translation detail's bands and each source's weight in them",
+    "network_detail_weights.halves": "the detail bands: half widths of their moving averages, in steps",
+    "network_detail_weights.graph": "per band and camera axis (x, y, z), the weight of the graph's part in "
+    "the least-squares estimate of the motion's part (from both sources' measured power and noise)",
+    "network_detail_weights.network": "per band and camera axis, the weight of the network's part",
     "noise_measured": "the noise of the network and PnP relative motions was measured (full mode)",
     "noise_sets_sigmas": "the measured noise set the factors' sigmas (weighting.noise: measured)",
     "noise_network_rot_deg": "measured noise of one network relative rotation, per axis, deg",

@@ -137,7 +137,7 @@ class Pipeline:
             tuple[Frame, np.ndarray | None, np.ndarray | None]
         ] = []  # graph steps waiting for the first map (frame, window, motion)
         self._net_frames: set[int] = set()  # frames a network between factor reached
-        self._detail_weights: list[float] | None = None  # the network's share of the translation detail
+        self._detail_weights: dict | None = None  # the graph's and the network's weights per detail band
         self._fill: dict[int, np.ndarray] = {}  # frames before the first localized one: extrapolated poses
         self._last_estimate: PoseEstimate | None = None
         if mode is not None:
@@ -443,7 +443,11 @@ class Pipeline:
             adj = self.windows.raw_adj
             steps = np.array([adj.get(i, np.eye(4)) for i in range(n - 1)])
             est, w = network_detail(est, steps, half, valid=[i in adj for i in range(n - 1)])
-            self._detail_weights = [round(float(x), 4) for x in w]
+            self._detail_weights = {
+                "halves": w["halves"],
+                "graph": np.round(w["graph"], 4).tolist(),
+                "network": np.round(w["network"], 4).tolist(),
+            }
         est = se3.invert(est[0]) @ est  # first pose is the identity (KITTI convention)
         verdict, why = self._verdict(n)
         if verdict == "static":  # the images say the camera stood still, whatever the network chained
