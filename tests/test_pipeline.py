@@ -315,6 +315,39 @@ def test_a_depth_network_without_usable_depth_is_out_of_domain(seq, kind):
     assert not dom["depth_in_domain"] and not dom["in_domain"] and pipe.mode is Mode.GEOMETRY_FIRST
 
 
+def test_geometry_first_still_takes_the_detail_of_a_pose_network_that_passed(seq):
+    """Depth out of domain, poses in: the run goes geometry first without network factors, and the
+    final trajectory takes its translation detail with the network's (closer to the truth over
+    5-frame snippets than the graph's alone)."""
+    from lvo.data.trajectory import Trajectory
+    from lvo.eval import snippet_ate
+
+    class NoDepth(OraclePredictor):
+        def predict_depth(self, images):
+            return np.full_like(super().predict_depth(images), np.nan)
+
+    results = {}
+    for half in (32, 0):
+        cfg = dataclasses.replace(RunConfig(), fusion=dataclasses.replace(FusionConfig(), network_detail_frames=half))
+        pred = NoDepth(seq, depth_scale=0.5, trans_noise=0.01, rot_noise=0.002, seed=5)
+        pipe = Pipeline(pred, cfg, name="09")
+        for t in range(N):
+            pipe.push(seq[t])
+        results[half] = pipe.finish(seq.ground_truth)
+    on, off = results[32], results[0]
+    assert on.stats["mode"] == "geometry_first" and not on.stats["network_poses"]
+    assert on.stats["domain_check"]["pose_in_domain"]
+    assert on.stats["network_detail_frames"] == 32 and on.stats["network_detail_weights"]["halves"][-1] == 32
+    assert off.stats["network_detail_weights"] is None
+    gt = Trajectory(seq.ground_truth.poses[:N], name="gt")
+
+    def snip(r):
+        return snippet_ate(gt, Trajectory(r.optimized.poses, name="x"), fmt="kitti")["mean"]
+
+    assert not np.allclose(on.optimized.poses, off.optimized.poses)
+    assert snip(on) < snip(off), (snip(on), snip(off))
+
+
 @pytest.mark.slow
 def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path):
     """A late first initialization (a stricter parallax test than the default) on real KITTI: the

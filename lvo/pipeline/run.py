@@ -144,14 +144,17 @@ class Pipeline:
             self._build(mode, pose_ok=mode is Mode.FULL)
 
     # ------------------------------------------------------------------ set-up
-    def _build(self, mode: Mode, pose_ok: bool) -> None:
-        """The stages for ``mode``; ``pose_ok``: the pose network passed the start-up check."""
+    def _build(self, mode: Mode, pose_ok: bool, detail: bool | None = None) -> None:
+        """The stages for ``mode``; ``pose_ok``: the pose network passed the start-up check (its motion
+        guides tracking and enters the graph).  ``detail``: the final trajectory takes its translation
+        detail with the network's (:mod:`lvo.pipeline.detail`; default: where its factors are in)."""
         cfg = self.config
         self.mode = mode
         depth_on = mode in (Mode.FULL, Mode.RGBD)  # depth-aided initialization, seeded landmarks, priors
         self.guided = pose_ok and self.predictor is not None  # network motion as guesses and weights
         self.depth_priors = depth_on and cfg.fusion.use_depth_priors
         self.use_net = self.guided and cfg.fusion.use_network_poses
+        self.net_detail = self.use_net if detail is None else bool(detail and self.predictor is not None)
         tracker_cfg = cfg.tracker
         if not depth_on:  # without depth seeding, triangulation is the only source of landmarks
             tracker_cfg = dataclasses.replace(
@@ -207,14 +210,14 @@ class Pipeline:
         )
         # the depth network decides the map (depth-aided or ORB-only), the pose network its factors beside
         # a depth-aided or metric map; beside an ORB-only map they made kitti_mini worse even where they
-        # passed (docs/experiments.md)
+        # passed (docs/experiments.md), but its steps still fuse into the final trajectory's detail
         pose_ok = bool(self.domain["pose_in_domain"])
         if self.sensor_depth:
             self._build(Mode.RGBD, pose_ok=pose_ok)
         elif self.domain["depth_in_domain"]:
             self._build(Mode.FULL, pose_ok)
         else:
-            self._build(Mode.GEOMETRY_FIRST, False)
+            self._build(Mode.GEOMETRY_FIRST, False, detail=pose_ok)
         for frame in held:
             self._step(frame)
         # the held frames are through: remember only the current frame from here on
@@ -439,7 +442,7 @@ class Pipeline:
         else:
             est = se3.interpolate(times[known], np.array([final[i] for i in known]), times)
         half = self.config.fusion.network_detail_frames
-        if self.use_net and half > 0 and self.windows is not None and self.windows.raw_adj:
+        if self.net_detail and half > 0 and self.windows is not None and self.windows.raw_adj:
             adj = self.windows.raw_adj
             steps = np.array([adj.get(i, np.eye(4)) for i in range(n - 1)])
             est, w = network_detail(est, steps, half, valid=[i in adj for i in range(n - 1)])
@@ -556,7 +559,7 @@ class Pipeline:
             "graph_segments": gs["segments"],
             "failed_updates": gs["failed_updates"],
             "network_poses": self.use_net,
-            "network_detail_frames": self.config.fusion.network_detail_frames if self.use_net else 0,
+            "network_detail_frames": self.config.fusion.network_detail_frames if self.net_detail else 0,
             "network_detail_weights": self._detail_weights,
             "depth_source": "sensor" if self.sensor_depth else ("network" if self.predictor is not None else None),
             **(self.metric.stats() if self.metric is not None else {}),
