@@ -89,7 +89,7 @@ fusion:  # the factors beside the networks
   use_depth_priors: true           # learned depth priors on landmarks
   network_scale_frames: 0          # >0: rescale network translations by |t_PnP|/|t_net| measured over N frames (0: trust the joint training)
   feedback_landmarks: true         # optimized landmarks go back into the tracker's map
-  network_detail_frames: 32        # with network poses in the graph: the optimized translations keep their moving average over 2N+1 frames and take the rest from the network (lvo.pipeline.detail); 0: the graph's as they are
+  network_detail_frames: 32        # where the pose network passed its check: the optimized translations keep their moving average over 2N+1 frames, their detail fused with the network's band by band (lvo.pipeline.detail); 0: the graph's as they are
   keyframe_pose_from_graph: false  # the next PnP relative pose starts from the optimized keyframe
   geometry_rot_sigma: 0.01         # rad: PnP relative pose between consecutive tracked frames
   geometry_trans_sigma: 0.05       # m (map units): the same, geometry alone

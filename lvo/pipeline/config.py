@@ -85,8 +85,9 @@ class FusionConfig:
         int,
         at_least(
             0,
-            "with network poses in the graph: the optimized translations keep their moving average over "
-            "2N+1 frames and take the rest from the network (lvo.pipeline.detail); 0: the graph's as they are",
+            "where the pose network passed its check: the optimized translations keep their moving average "
+            "over 2N+1 frames, their detail fused with the network's band by band (lvo.pipeline.detail); "
+            "0: the graph's as they are",
         ),
     ] = 32
     keyframe_pose_from_graph: Annotated[bool, doc("the next PnP relative pose starts from the optimized keyframe")] = (
