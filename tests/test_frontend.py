@@ -362,6 +362,23 @@ def _same_features(a, b):
             and np.array_equal(fa.octave, fb.octave) and np.array_equal(a.intrinsics.K, b.intrinsics.K))
 
 
+def test_recent_keeps_the_last_entries_put():
+    from lvo.recent import Recent
+
+    r = Recent(2)
+    r.put("a", 1)
+    r.put("b", 2)
+    r.put("a", 3)  # put again: the newest
+    r.put("c", 4)  # forgets the oldest, "b"
+    assert (r.get("a"), r.get("b"), r.get("c"), len(r)) == (3, None, 4, 2)
+    r.trim(1)
+    assert (r.get("a"), r.get("c"), r.keep) == (None, 4, 1)
+    with pytest.raises(ValueError):
+        r.trim(0)
+    with pytest.raises(ValueError):
+        Recent(0)
+
+
 def test_frame_features_remember_each_frame(synth):
     """FrameFeatures hands back the front frame of a frame it has seen (same index and image
     object), identical to a fresh detection; another image is detected anew; at most ``keep``."""

@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 
 from ..config import Annotated, Check, at_least, doc, positive
 from ..geometry.camera import Intrinsics
+from ..recent import Recent
 
 logger = logging.getLogger(__name__)
 
@@ -158,12 +159,9 @@ class FrameFeatures:
     """
 
     def __init__(self, config: FrontendConfig, detector: OrbDetector | None = None, keep: int = 32):
-        if keep < 1:
-            raise ValueError(f"keep must be at least 1, got {keep}")
+        self._frames: Recent[int, FrontFrame] = Recent(keep)
         self.config = config
         self.detector = detector if detector is not None else OrbDetector(config)
-        self.keep = int(keep)
-        self._frames: dict[int, FrontFrame] = {}
         self.hits = 0
         self.misses = 0
 
@@ -175,18 +173,12 @@ class FrameFeatures:
             return ff
         self.misses += 1
         ff = prepare_frame(frame, self.config, self.detector)
-        self._frames.pop(key, None)
-        self._frames[key] = ff
-        self.trim(self.keep)
+        self._frames.put(key, ff)
         return ff
 
     def trim(self, keep: int) -> None:
         """Remember at most ``keep`` frames from now on (the oldest go first)."""
-        if keep < 1:
-            raise ValueError(f"keep must be at least 1, got {keep}")
-        self.keep = int(keep)
-        while len(self._frames) > self.keep:  # insertion order: the oldest first
-            del self._frames[next(iter(self._frames))]
+        self._frames.trim(keep)
 
 
 class OrbDetector:

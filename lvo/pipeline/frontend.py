@@ -6,7 +6,7 @@ is anchored at the current estimate of its reference frame, and an ORB-only re-i
 (unit baseline) is rescaled to the recent speed.  The frames before the first initialization are
 kept (``tracking.recover_frames`` of them) and, once the first map exists, localized against it
 by PnP: backwards from the reference frame, and between the reference and the current frame
-around the interpolated pose (:meth:`Tracking.recovered`).  Otherwise the tracker localizes the frame by
+around the interpolated pose (:meth:`Tracking._recover`).  Otherwise the tracker localizes the frame by
 PnP against the map, guided by the pose network's motion when the networks are in their domain.
 """
 

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..geometry import se3
+from ..recent import Recent
 from .types import Predictor
 
 logger = logging.getLogger(__name__)
@@ -69,11 +70,9 @@ class NetInputs:
     by image object, so the start-up check and the sliding window resize each frame once."""
 
     def __init__(self, predictor: Predictor, keep: int = 32):
-        if keep < 1:
-            raise ValueError(f"keep must be at least 1, got {keep}")
+        # id(image) -> (image, input); the image held keeps its id from being reused
+        self._items: Recent[int, tuple[np.ndarray, Any]] = Recent(keep)
         self.predictor = predictor
-        self.keep = int(keep)
-        self._items: dict[int, tuple[np.ndarray, Any]] = {}  # id(image) -> (image, input); the image keeps its id
         self.calls = 0
 
     def __call__(self, image: np.ndarray) -> Any:
@@ -82,17 +81,12 @@ class NetInputs:
             return hit[1]
         self.calls += 1
         x = self.predictor.prepare_images(image[None])[0]
-        self._items[id(image)] = (image, x)
-        self.trim(self.keep)
+        self._items.put(id(image), (image, x))
         return x
 
     def trim(self, keep: int) -> None:
         """Remember at most ``keep`` images from now on (the oldest go first)."""
-        if keep < 1:
-            raise ValueError(f"keep must be at least 1, got {keep}")
-        self.keep = int(keep)
-        while len(self._items) > self.keep:  # insertion order: the oldest first
-            del self._items[next(iter(self._items))]
+        self._items.trim(keep)
 
 
 class PoseWindows:

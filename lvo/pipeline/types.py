@@ -45,7 +45,6 @@ class FrameKind(enum.StrEnum):
     INIT = "init"
     KEYFRAME = "keyframe"
     FRAME = "frame"
-    RECOVERED = "recovered"  # before the first initialization, localized against its map afterwards
 
 
 @dataclass
