@@ -600,3 +600,34 @@ def test_a_stream_reports_the_recovered_frames_once_the_map_exists(kitti_mini):
     ref = run_sequence(seq, None, cfg, max_frames=20, progress=False)
     np.testing.assert_array_equal(res.optimized.poses, ref.optimized.poses)
     assert res.sources == ref.sources
+
+
+def test_the_bridge_over_lost_frames_is_weighted_by_its_measured_disagreement():
+    """The constant-velocity bridge takes the configured sigmas until its predictions have been compared
+    with PnP, then the network's base sigmas times its disagreement, as the network's factors do: the
+    predictor that agreed better with the geometry carries the frames PnP lost."""
+    from lvo.geometry import se3
+    from lvo.graph import GraphConfig
+    from lvo.pipeline.config import WeightingConfig
+    from lvo.pipeline.weighting import Weighting
+
+    gc = GraphConfig()
+    w = Weighting(WeightingConfig(), gc, FusionConfig(), full=True, use_net=True)
+    sig, measured = w.bridge_sigmas(0.2, 2.0)
+    assert not measured and np.allclose(sig, [0.2] * 3 + [2.0] * 3)
+    assert w.bridge_multiplier() is None
+
+    def pose(yaw, z):
+        return se3.make(se3.so3_exp(np.array([0.0, yaw, 0.0])), np.array([0.0, 0.0, z]))
+
+    for k in range(WeightingConfig().min_samples):
+        geo = pose(0.03, 1.0)
+        w.observe_velocity(pose(0.03 + 0.05, 1.02), geo)  # 0.05 rad, 0.02 m off
+        w.observe_pair(pose(0.03 + 0.2, 1.0), geo, t=k + 1)  # the network: 0.2 rad off
+    sig, measured = w.bridge_sigmas(0.2, 2.0)
+    # multiplier max(1, 0.05 / rot_sigma, 0.02 / trans_sigma) = 5 on the network's base sigmas
+    assert measured and w.bridge_multiplier() == pytest.approx(0.05 / gc.rot_sigma)
+    np.testing.assert_allclose(sig, [5 * gc.rot_sigma] * 3 + [5 * gc.trans_sigma] * 3)
+    net, mult = w.network_sigmas(gc.rot_sigma, gc.trans_sigma)
+    assert mult == pytest.approx(0.2 / gc.rot_sigma)
+    assert np.all(sig < net * mult)  # the better predictor gets the tighter factor

@@ -98,7 +98,13 @@ class FusionConfig:
     geometry_trans_sigma_fused: Annotated[
         float, positive("m: the same beside the networks (the PnP translation carries the map's drifting scale)")
     ] = 1.0
-    bridge_rot_sigma: Annotated[float, positive("rad: constant-velocity bridge over lost frames (no network)")] = 0.2
+    bridge_rot_sigma: Annotated[
+        float,
+        positive(
+            "rad: constant-velocity bridge over lost frames until its disagreement with PnP is measured "
+            "(then the network's base sigmas times that disagreement, as the network's own)"
+        ),
+    ] = 0.2
     bridge_trans_sigma: Annotated[float, positive("m: the same")] = 2.0
 
 

@@ -334,6 +334,8 @@ class Pipeline:
         # how well the network agrees with the geometry, and the scale between them
         if adj is not None and T_geo is not None:
             w.observe_pair(adj[-1], T_geo, t)
+        if T_geo is not None and (t - 2) in tracked:
+            w.observe_velocity(se3.relative(tracked[t - 2], tracked[t - 1]), T_geo)
         # the network window: adjacent and composed between factors
         net_factors = self.use_net and w.scale_ready()
         if adj is not None and net_factors:
@@ -354,15 +356,12 @@ class Pipeline:
             loose = self.use_net and self.mode is not Mode.RGBD
             trans = fu.geometry_trans_sigma_fused if loose else fu.geometry_trans_sigma
             g.add_between(t - 1, t, T_geo, sigmas=w.geometry_sigmas(fu.geometry_rot_sigma, trans), source="geometry")
-        elif not net_factors and t > 0 and g.has_node(t - 1) and not init:
-            # no network and no geometry between t-1 and t: bridge them with constant velocity, loosely
-            g.add_between(
-                t - 1,
-                t,
-                self._bridge(t),
-                sigmas=w.sigmas(fu.bridge_rot_sigma, fu.bridge_trans_sigma),
-                source="bridge",
-            )
+        elif t > 0 and g.has_node(t - 1) and not init:
+            # no geometry between t-1 and t: bridge them with constant velocity, weighted by how well it
+            # predicted PnP so far; beside network factors (weighted by the same measure) only once measured
+            sig, measured = w.bridge_sigmas(fu.bridge_rot_sigma, fu.bridge_trans_sigma)
+            if measured or not net_factors:
+                g.add_between(t - 1, t, self._bridge(t), sigmas=sig, source="bridge")
         if front is not None and init:
             # the initialization's relative pose: with the first prior it fixes the map's gauge and scale
             if g.calibration is None:
@@ -551,6 +550,7 @@ class Pipeline:
             "network_scale": self.weighting.net_scale(),
             "network_scale_measured": self.weighting.measured_scale(),
             "network_sigma_multiplier": self.weighting.net_multiplier() if self.predictor is not None else None,
+            "bridge_sigma_multiplier": self.weighting.bridge_multiplier(),
             **self.weighting.noise_stats(),
             "domain_check": self.domain,
             "depth_calls": self.depth_fn.calls if self.depth_fn is not None else 0,

@@ -4,7 +4,10 @@ The running median disagreement between the network's ``T_t-1->t`` and the PnP r
 (rotation angle, translation difference) over recent frames sets a sigma multiplier
 ``max(1, rot_err / rot_sigma, trans_err / trans_sigma)`` for every new network factor; the running
 median of ``|log(z_map / d_net)|`` on re-observed landmarks inflates the depth-prior sigmas
-likewise.  Out of the networks' domain the multipliers grow and the geometry dominates.
+likewise.  Out of the networks' domain the multipliers grow and the geometry dominates.  The
+constant-velocity prediction (the last PnP step) is measured against the next PnP step in the same
+way: its multiplier sets the sigmas of the bridge over frames PnP lost, so beside the network's
+factors there the better predictor of the two carries the frames.
 
 In full mode each source's own noise is also measured (and reported), per
 tangent component (rotation vector, translation), over the last ``weighting.noise_window`` frame
@@ -124,6 +127,8 @@ class Weighting:
         self.cfg, self.graph, self.full = cfg, graph, full
         self.unit = 1.0  # map units per metre (set at the first initialization)
         self.rot_dis, self.trans_dis = RunningMedian(cfg.window), RunningMedian(cfg.window)
+        # the constant-velocity prediction's disagreement with PnP: the bridge over lost frames
+        self.cv_rot_dis, self.cv_trans_dis = RunningMedian(cfg.window), RunningMedian(cfg.window)
         self.depth_dis = RunningMedian(cfg.window * 10)
         # measured in full mode whatever sets the sigmas: the run reports it
         self.noise = MeasuredNoise(cfg.noise_window, cfg.min_samples) if full and use_net else None
@@ -170,6 +175,34 @@ class Weighting:
         self.rot_dis.add(float(se3.rotation_angle(se3.invert(Tn) @ T_geo)))
         self.trans_dis.add(float(np.linalg.norm(Tn[:3, 3] - T_geo[:3, 3])))
 
+    def observe_velocity(self, T_cv: np.ndarray, T_geo: np.ndarray) -> None:
+        """The constant-velocity prediction ``T_t-2->t-1`` and the geometry's ``T_t-1->t`` of one frame."""
+        self.cv_rot_dis.add(float(se3.rotation_angle(se3.invert(T_cv) @ T_geo)))
+        self.cv_trans_dis.add(float(np.linalg.norm(T_cv[:3, 3] - T_geo[:3, 3])))
+
+    def _multiplier(self, rot: RunningMedian, trans: RunningMedian) -> float | None:
+        """``max(1, rot / rot_sigma, trans / trans_sigma)`` of running disagreements, None before
+        ``min_samples`` of them."""
+        r, t = rot.median(), trans.median()
+        if len(rot) < self.cfg.min_samples or r is None or t is None:
+            return None
+        gc = self.graph
+        return float(min(max(1.0, r / gc.rot_sigma, t / (gc.trans_sigma * self.unit)), self.cfg.max_multiplier))
+
+    def bridge_multiplier(self) -> float | None:
+        """The constant-velocity bridge's sigma multiplier, None before it is measured."""
+        return self._multiplier(self.cv_rot_dis, self.cv_trans_dis)
+
+    def bridge_sigmas(self, rot: float, trans: float) -> tuple[np.ndarray, bool]:
+        """``(sigmas, measured)`` of a constant-velocity bridge ``t-1 -> t``: the network factors' base
+        sigmas loosened by the prediction's measured disagreement with PnP (so a bridge beside network
+        factors is weighted against them by the same measure), else the configured ``rot``/``trans``."""
+        m = self.bridge_multiplier()
+        if m is None:
+            return self.sigmas(rot, trans), False
+        gc = self.graph
+        return self.sigmas(gc.rot_sigma * m, gc.trans_sigma * m), True
+
     def observe_depth(self, z_map: float, z_net: float) -> None:
         self.depth_dis.add(float(abs(np.log(z_map / z_net))))
 
@@ -209,12 +242,8 @@ class Weighting:
         w = self.cfg
         if not self.full:
             return w.max_multiplier
-        rot, trans = self.rot_dis.median(), self.trans_dis.median()
-        if len(self.rot_dis) < w.min_samples or rot is None or trans is None:
-            return 1.0
-        gc = self.graph
-        m = max(1.0, rot / gc.rot_sigma, trans / (gc.trans_sigma * self.unit))
-        return float(min(m, w.max_multiplier))
+        m = self._multiplier(self.rot_dis, self.trans_dis)
+        return 1.0 if m is None else m
 
     def depth_sigma(self, d: float) -> float:
         gc = self.graph
