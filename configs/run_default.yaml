@@ -93,7 +93,7 @@ fusion:  # the factors beside the networks
   keyframe_pose_from_graph: false  # the next PnP relative pose starts from the optimized keyframe
   geometry_rot_sigma: 0.01         # rad: PnP relative pose between consecutive tracked frames
   geometry_trans_sigma: 0.05       # m (map units): the same, geometry alone
-  geometry_trans_sigma_fused: 1.0  # m: the same beside the networks (the PnP translation carries the map's drifting scale)
+  geometry_trans_sigma_fused: 1.0  # m: the same beside the networks (the PnP translation carries the map's drifting scale), divided by the network's rotation disagreement beyond graph.rot_sigma, at least geometry_trans_sigma
   bridge_rot_sigma: 0.2            # rad: constant-velocity bridge over lost frames until its disagreement with PnP is measured (then the network's base sigmas times that disagreement, as the network's own)
   bridge_trans_sigma: 2.0          # m: the same
 landmarks:  # landmark admission per keyframe

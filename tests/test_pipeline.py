@@ -631,3 +631,34 @@ def test_the_bridge_over_lost_frames_is_weighted_by_its_measured_disagreement():
     net, mult = w.network_sigmas(gc.rot_sigma, gc.trans_sigma)
     assert mult == pytest.approx(0.2 / gc.rot_sigma)
     assert np.all(sig < net * mult)  # the better predictor gets the tighter factor
+
+
+def test_pnp_translation_is_loosened_beside_the_network_only_while_its_rotations_agree():
+    """Beside the pose network's factors the PnP translation is loose so that the network carries the
+    map's scale; a network whose rotations disagree with PnP beyond their nominal sigma (scale-free, so
+    not the map's drift) loses that trust in proportion."""
+    from lvo.geometry import se3
+    from lvo.graph import GraphConfig
+    from lvo.pipeline.config import WeightingConfig
+    from lvo.pipeline.weighting import Weighting
+
+    gc, fu = GraphConfig(), FusionConfig()
+
+    def pose(yaw, z):
+        return se3.make(se3.so3_exp(np.array([0.0, yaw, 0.0])), np.array([0.0, 0.0, z]))
+
+    def weighting(rot_err):
+        w = Weighting(WeightingConfig(), gc, fu, full=True, use_net=True)
+        for k in range(WeightingConfig().min_samples):
+            # translations 0.3 m apart: the translation disagreement (scale) does not enter this rule
+            w.observe_pair(pose(0.02 + rot_err, 1.3), pose(0.02, 1.0), t=k + 1)
+        return w
+
+    alone, fused = fu.geometry_trans_sigma, fu.geometry_trans_sigma_fused
+    fresh = Weighting(WeightingConfig(), gc, fu, full=True, use_net=True)
+    assert fresh.fused_geometry_trans_sigma(alone, fused) == fused  # nothing measured yet
+    assert weighting(0.5 * gc.rot_sigma).fused_geometry_trans_sigma(alone, fused) == pytest.approx(fused)
+    w = weighting(4 * gc.rot_sigma)
+    assert w.net_rotation_multiplier() == pytest.approx(4.0)
+    assert w.fused_geometry_trans_sigma(alone, fused) == pytest.approx(fused / 4)
+    assert weighting(50 * gc.rot_sigma).fused_geometry_trans_sigma(alone, fused) == alone

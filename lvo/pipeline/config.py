@@ -96,7 +96,11 @@ class FusionConfig:
     geometry_rot_sigma: Annotated[float, positive("rad: PnP relative pose between consecutive tracked frames")] = 0.01
     geometry_trans_sigma: Annotated[float, positive("m (map units): the same, geometry alone")] = 0.05
     geometry_trans_sigma_fused: Annotated[
-        float, positive("m: the same beside the networks (the PnP translation carries the map's drifting scale)")
+        float,
+        positive(
+            "m: the same beside the networks (the PnP translation carries the map's drifting scale), divided "
+            "by the network's rotation disagreement beyond graph.rot_sigma, at least geometry_trans_sigma"
+        ),
     ] = 1.0
     bridge_rot_sigma: Annotated[
         float,

@@ -354,7 +354,11 @@ class Pipeline:
             # beside the networks the PnP translation carries the map's drifting scale; a sensor-depth map
             # does not drift
             loose = self.use_net and self.mode is not Mode.RGBD
-            trans = fu.geometry_trans_sigma_fused if loose else fu.geometry_trans_sigma
+            trans = (
+                w.fused_geometry_trans_sigma(fu.geometry_trans_sigma, fu.geometry_trans_sigma_fused)
+                if loose
+                else fu.geometry_trans_sigma
+            )
             g.add_between(t - 1, t, T_geo, sigmas=w.geometry_sigmas(fu.geometry_rot_sigma, trans), source="geometry")
         elif t > 0 and g.has_node(t - 1) and not init:
             # no geometry between t-1 and t: bridge them with constant velocity, weighted by how well it
@@ -551,6 +555,9 @@ class Pipeline:
             "network_scale_measured": self.weighting.measured_scale(),
             "network_sigma_multiplier": self.weighting.net_multiplier() if self.predictor is not None else None,
             "bridge_sigma_multiplier": self.weighting.bridge_multiplier(),
+            "network_rotation_multiplier": (
+                self.weighting.net_rotation_multiplier() if self.predictor is not None else None
+            ),
             **self.weighting.noise_stats(),
             "domain_check": self.domain,
             "depth_calls": self.depth_fn.calls if self.depth_fn is not None else 0,

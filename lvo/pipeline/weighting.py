@@ -5,6 +5,9 @@ The running median disagreement between the network's ``T_t-1->t`` and the PnP r
 ``max(1, rot_err / rot_sigma, trans_err / trans_sigma)`` for every new network factor; the running
 median of ``|log(z_map / d_net)|`` on re-observed landmarks inflates the depth-prior sigmas
 likewise.  Out of the networks' domain the multipliers grow and the geometry dominates.  The
+PnP relative translation is loosened beside the network's factors (``geometry_trans_sigma_fused``)
+so that the network's translations carry the map's scale, less so as the network's rotations
+disagree with PnP beyond their nominal sigma (:meth:`Weighting.fused_geometry_trans_sigma`).  The
 constant-velocity prediction (the last PnP step) is measured against the next PnP step in the same
 way: its multiplier sets the sigmas of the bridge over frames PnP lost, so beside the network's
 factors there the better predictor of the two carries the frames.
@@ -244,6 +247,22 @@ class Weighting:
             return w.max_multiplier
         m = self._multiplier(self.rot_dis, self.trans_dis)
         return 1.0 if m is None else m
+
+    def net_rotation_multiplier(self) -> float:
+        """``max(1, rot_err / rot_sigma)``: the network's running rotation disagreement with PnP beyond its
+        nominal sigma (1 before ``min_samples``).  Rotation is scale-free, so unlike the translation's
+        this measure carries none of the monocular map's scale drift."""
+        r = self.rot_dis.median()
+        if len(self.rot_dis) < self.cfg.min_samples or r is None:
+            return 1.0
+        return float(min(max(1.0, r / self.graph.rot_sigma), self.cfg.max_multiplier))
+
+    def fused_geometry_trans_sigma(self, alone: float, fused: float) -> float:
+        """The PnP translation's sigma beside the pose network's factors: ``fused`` (loose, so the
+        network's translations set the drifting map's scale) divided by the network's rotation
+        multiplier, at least ``alone``: a network whose rotations disagree with the geometry beyond
+        their nominal sigma is out of its domain, and its translations are not trusted over PnP's."""
+        return max(alone, fused / self.net_rotation_multiplier())
 
     def depth_sigma(self, d: float) -> float:
         gc = self.graph
