@@ -295,6 +295,10 @@ STAT_MEANINGS = {
     "network_scale_measured": "the map-to-network scale measured from the geometry (median over tracked pairs)",
     "network_sigma_multiplier": "how much the network's between factors were loosened for their "
     "disagreement with the geometry (1: as configured)",
+    "bridge_sigma_multiplier": "how much the constant-velocity bridge over frames PnP lost was loosened for its "
+    "disagreement with the next PnP step (none: not measured, the configured sigmas)",
+    "network_rotation_multiplier": "the network's rotation disagreement with the geometry over its nominal sigma "
+    "(at least 1): the PnP translation beside the network is loosened by the configured factor divided by it",
     "domain_check": "the start-up check of the networks against two-view geometry on the first frames",
     "domain_check.in_domain": "both networks passed the check (network priors on)",
     "domain_check.pose_in_domain": "the pose network's rotation and direction agreed with the geometry",
