@@ -115,6 +115,12 @@ class MeasuredNoise:
         return self.net is not None
 
 
+def _disagree(rot: RunningMedian, trans: RunningMedian, T_pred: np.ndarray, T_geo: np.ndarray) -> None:
+    """Record how far a predicted relative pose is from the geometry's: rotation angle, translation distance."""
+    rot.add(float(se3.rotation_angle(se3.invert(T_pred) @ T_geo)))
+    trans.add(float(np.linalg.norm(T_pred[:3, 3] - T_geo[:3, 3])))
+
+
 class Weighting:
     """Sigma multipliers and depth sigmas from measured disagreement; the network translation scale."""
 
@@ -175,18 +181,17 @@ class Weighting:
         Tn = self.scaled(T_net)
         if self.noise is not None and t is not None:
             self.noise.observe(t, Tn, T_geo)
-        self.rot_dis.add(float(se3.rotation_angle(se3.invert(Tn) @ T_geo)))
-        self.trans_dis.add(float(np.linalg.norm(Tn[:3, 3] - T_geo[:3, 3])))
+        _disagree(self.rot_dis, self.trans_dis, Tn, T_geo)
 
     def observe_velocity(self, T_cv: np.ndarray, T_geo: np.ndarray) -> None:
         """The constant-velocity prediction ``T_t-2->t-1`` and the geometry's ``T_t-1->t`` of one frame."""
-        self.cv_rot_dis.add(float(se3.rotation_angle(se3.invert(T_cv) @ T_geo)))
-        self.cv_trans_dis.add(float(np.linalg.norm(T_cv[:3, 3] - T_geo[:3, 3])))
+        _disagree(self.cv_rot_dis, self.cv_trans_dis, T_cv, T_geo)
 
-    def _multiplier(self, rot: RunningMedian, trans: RunningMedian) -> float | None:
-        """``max(1, rot / rot_sigma, trans / trans_sigma)`` of running disagreements, None before
-        ``min_samples`` of them."""
-        r, t = rot.median(), trans.median()
+    def _multiplier(self, rot: RunningMedian, trans: RunningMedian | None = None) -> float | None:
+        """``max(1, rot / rot_sigma, trans / trans_sigma)`` of running disagreements (without ``trans``:
+        the rotation's alone), at most ``max_multiplier``; None before ``min_samples`` of them."""
+        r = rot.median()
+        t = trans.median() if trans is not None else 0.0
         if len(rot) < self.cfg.min_samples or r is None or t is None:
             return None
         gc = self.graph
@@ -252,10 +257,8 @@ class Weighting:
         """``max(1, rot_err / rot_sigma)``: the network's running rotation disagreement with PnP beyond its
         nominal sigma (1 before ``min_samples``).  Rotation is scale-free, so unlike the translation's
         this measure carries none of the monocular map's scale drift."""
-        r = self.rot_dis.median()
-        if len(self.rot_dis) < self.cfg.min_samples or r is None:
-            return 1.0
-        return float(min(max(1.0, r / self.graph.rot_sigma), self.cfg.max_multiplier))
+        m = self._multiplier(self.rot_dis)
+        return 1.0 if m is None else m
 
     def fused_geometry_trans_sigma(self, alone: float, fused: float) -> float:
         """The PnP translation's sigma beside the pose network's factors: ``fused`` (loose, so the
