@@ -44,6 +44,7 @@ tracker:  # tracking and keyframes (lvo.frontend.TrackerConfig)
   keyframe_rotation_deg: 10.0        # keyframe after this much rotation, deg
   keyframe_max_interval: 8           # frames between keyframes at most
   new_landmarks: auto                # new landmarks: auto (both with depth, else triangulate), depth, triangulate, both
+  triangulate_keyframes: 1           # earlier keyframes a new keyframe's unmatched features are triangulated against
   triangulate_min_parallax_deg: 1.0  # parallax a triangulated landmark needs, deg (beside depth)
   reproj_threshold_px: 2.0           # largest reprojection error of a new landmark, px
   epipolar_threshold_px: 2.0         # epipolar gate of new-landmark matches, px

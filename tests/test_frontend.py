@@ -461,3 +461,37 @@ def test_tracking_orb_only_up_to_scale(synth):
     ate = np.sqrt(np.mean(np.sum((est @ (s * R).T + t - gt) ** 2, 1)))
     path = np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1))
     assert ate < 0.02 * path, (ate, path)
+
+
+def test_new_landmarks_are_triangulated_against_the_keyframe_before_last_too(synth):
+    seq, frames = synth
+    init = Initializer("orb_only", None, frontend=FE)
+    res = next(r for r in (init.push(f) for f in frames[:18]) if r is not None)
+    kfs = {}
+    for k in (1, 2):
+        tr = Tracker.from_init(res, config=dataclasses.replace(TR, triangulate_keyframes=k), frontend=FE)
+        results = [tr.track(f) for f in frames[res.cur_index + 1:18]]
+        assert all(r.ok for r in results)
+        kfs[k] = [r for r in results if r.is_keyframe]
+        assert len(kfs[k]) >= 3
+    # the keyframes before each keyframe (the initialization's current frame is the first)
+    for k, rs in kfs.items():
+        chain = [res.cur_index] + [r.frame_index for r in rs]
+        for j, r in enumerate(rs):
+            assert set(r.new_landmarks.other_views()) <= set(chain[max(0, j + 1 - k): j + 1])
+    # the new landmarks' depth against the synthetic world's, in the map's unit (the median ratio over
+    # the tracked landmarks), by the keyframe they were triangulated against (0: previous, 1: before)
+    err: dict = {(k, b): [] for k in kfs for b in (0, 1)}
+    for k, rs in kfs.items():
+        chain = [res.cur_index] + [r.frame_index for r in rs]
+        for j, r in enumerate(rs):
+            nl, gt = r.new_landmarks, frames[r.frame_index].depth
+            z_tr, ok_tr = sample_depth(gt, r.uv, W, H)
+            s = np.median(se3.transform_points(se3.invert(r.T_w_c), r.points_w)[ok_tr, 2] / z_tr[ok_tr])
+            z_gt, ok = sample_depth(gt, nl.uv, W, H)
+            for b, f in ((0, chain[j]), (1, chain[j - 1] if j else -2)):
+                sel = ok & (nl.frames_before() == f)
+                err[k, b] += list(np.abs(nl.depth[sel] / (s * z_gt[sel]) - 1))
+    assert not err[1, 1] and len(err[2, 1]) >= 20
+    # the longer baseline's landmarks are as good as one keyframe back (measured: 9 % against 15 %)
+    assert np.median(err[2, 1]) < np.median(err[1, 0]), (np.median(err[2, 1]), np.median(err[1, 0]))

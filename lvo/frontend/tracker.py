@@ -14,7 +14,10 @@ of the inliers of the last keyframe, fewer than ``keyframe_min_inliers`` inliers
 ``keyframe_baseline_ratio`` of the median landmark depth or turned more than
 ``keyframe_rotation_deg`` since the last keyframe, or is ``keyframe_max_interval`` frames after
 it.  On a keyframe, unmatched features get new landmarks: triangulated against the previous
-keyframe where the parallax allows, and seeded from ``depth_fn`` otherwise.
+``triangulate_keyframes`` keyframes (newest first; an older one has the longer baseline, so the
+features the previous keyframe saw too little parallax for, or did not see, can still get a
+point, as ORB-SLAM's local mapping does) where the parallax allows, and seeded from
+``depth_fn`` otherwise.
 
 Scale: the map's unit is fixed at initialization (the depth function's unit for the depth-aided
 initializer, the unit initial baseline for ORB-only).  Depth-seeded landmarks added later are
@@ -84,6 +87,9 @@ class TrackerConfig:
         Literal["auto", "depth", "triangulate", "both"],
         doc("new landmarks: auto (both with depth, else triangulate), depth, triangulate, both"),
     ] = "auto"
+    triangulate_keyframes: Annotated[
+        int, at_least(1, "earlier keyframes a new keyframe's unmatched features are triangulated against")
+    ] = 1
     triangulate_min_parallax_deg: Annotated[
         float, at_least(0, "parallax a triangulated landmark needs, deg (beside depth)")
     ] = 1.0
@@ -110,9 +116,9 @@ class NewLandmarks:
         ids: (K,) int64; points_w: (K, 3) world positions; uv: (K, 2) pixels in this keyframe;
         depth: (K,) z in this keyframe's camera (map units; for depth-seeded ones the rescaled
         predicted depth, usable as a depth prior); source: (K,) "depth" | "triangulated".
-        prev_frame: index of the previous keyframe (the triangulation's other view) or -1;
-        prev_uv: (K, 2) pixels there, meaningful only where source == "triangulated" (a copy
-        of ``uv`` elsewhere).
+        prev_frame: (K,) int64 index of each landmark's other view (the earlier keyframe it was
+        triangulated against, the initialization's reference frame) or -1 (depth-seeded);
+        prev_uv: (K, 2) pixels there (a copy of ``uv`` where ``prev_frame`` is -1).
     """
 
     ids: np.ndarray
@@ -120,8 +126,15 @@ class NewLandmarks:
     uv: np.ndarray
     depth: np.ndarray
     source: np.ndarray
-    prev_frame: int = -1
+    prev_frame: np.ndarray | int = -1
     prev_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def __post_init__(self):
+        k = len(self.ids)
+        self.prev_frame = np.broadcast_to(np.asarray(self.prev_frame, np.int64), (k,)).copy()
+        self.prev_uv = np.asarray(self.prev_uv, np.float64).reshape(-1, 2)
+        if len(self.prev_uv) != k:
+            self.prev_uv = np.asarray(self.uv, np.float64).reshape(-1, 2).copy()
 
     @classmethod
     def empty(cls) -> NewLandmarks:
@@ -129,6 +142,14 @@ class NewLandmarks:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def frames_before(self) -> np.ndarray:
+        """``prev_frame`` as a (K,) array."""
+        return np.asarray(self.prev_frame, np.int64)
+
+    def other_views(self) -> list[int]:
+        """The earlier frames these landmarks were triangulated against (sorted, without -1)."""
+        return sorted({int(f) for f in self.frames_before() if f >= 0})
 
 
 @dataclass
@@ -247,6 +268,7 @@ class Tracker:
         self._T_w_kf = np.eye(4)
         self._kf_inliers = 0
         self._kf_frame_no = 0
+        self._older_kfs: list[_Keyframe] = []  # the keyframes before the last one, newest first
         self._T_prev: np.ndarray | None = None
         self._T_last: np.ndarray | None = None
 
@@ -281,6 +303,7 @@ class Tracker:
         self.n_frames += 1
         self.map.add(ids, pts_w, init.descriptors, init.source, self.n_frames)
         cur = init.cur_frame
+        self._older_kfs = []
         self._kf = cur
         self._kf_assoc = np.full(len(cur.features), -1, np.int64)
         self._kf_assoc[init.cur_feature_idx] = ids
@@ -535,11 +558,14 @@ class Tracker:
         mode = self._landmark_mode()
         out = NewLandmarks.empty()
         if mode in ("triangulate", "both") and self._kf is not None:
-            out = self._triangulate_new(ff, T_w_c, assoc)
+            views = [_Keyframe(self._kf, self._kf_assoc, self._T_w_kf)] + self._older_kfs
+            for kf in views[: self.config.triangulate_keyframes]:
+                out = _concat_new(out, self._triangulate_new(ff, T_w_c, assoc, kf))
         if mode in ("depth", "both"):
-            extra = self._seed_from_depth(ff, T_w_c, best[:, 1], best[:, 0], assoc)
-            if len(extra):
-                out = _concat_new(out, extra) if len(out) else extra
+            out = _concat_new(out, self._seed_from_depth(ff, T_w_c, best[:, 1], best[:, 0], assoc))
+        if self._kf is not None and self.config.triangulate_keyframes > 1:
+            self._older_kfs = [_Keyframe(self._kf, self._kf_assoc, self._T_w_kf)] + self._older_kfs
+            del self._older_kfs[self.config.triangulate_keyframes - 1 :]
         self._kf = ff
         self._kf_assoc = assoc
         self._T_w_kf = T_w_c.copy()
@@ -553,17 +579,18 @@ class Tracker:
         self.next_id += k
         return ids
 
-    def _triangulate_new(self, ff: FrontFrame, T_w_c: np.ndarray, assoc: np.ndarray) -> NewLandmarks:
+    def _triangulate_new(self, ff: FrontFrame, T_w_c: np.ndarray, assoc: np.ndarray, view: _Keyframe) -> NewLandmarks:
+        """Landmarks from the features free in both this frame (``assoc`` < 0) and the earlier
+        keyframe ``view``; both associations are marked with the new ids."""
         c = self.config
         fc = self.frontend
-        kf = self._kf
+        kf = view.frame
         K = ff.intrinsics.K
-        free_kf = np.nonzero(self._kf_assoc < 0)[0]
+        free_kf = np.nonzero(view.assoc < 0)[0]
         free_cur = np.nonzero(assoc < 0)[0]
         if len(free_kf) < 2 or len(free_cur) < 2:
             return NewLandmarks.empty()
-        assert kf is not None  # free keyframe features imply a keyframe (set together)
-        T_kf_c = se3.invert(self._T_w_kf) @ T_w_c
+        T_kf_c = se3.invert(view.T_w) @ T_w_c
         if np.linalg.norm(T_kf_c[:3, 3]) < 1e-9:
             return NewLandmarks.empty()
         # epipolar-guided search (ORB-SLAM's SearchForTriangulation): a free keyframe feature is
@@ -591,10 +618,11 @@ class Tracker:
         if not np.any(good):
             return NewLandmarks.empty()
         ia, ib = ia[good], ib[good]
-        pts_w = tri.points_a[good] @ self._T_w_kf[:3, :3].T + self._T_w_kf[:3, 3]
+        pts_w = tri.points_a[good] @ view.T_w[:3, :3].T + view.T_w[:3, 3]
         ids = self._new_ids(len(ib))
         self.map.add(ids, pts_w, ff.features.descriptors[ib], np.full(len(ib), "triangulated"), self.n_frames)
         assoc[ib] = ids
+        view.assoc[ia] = ids
         return NewLandmarks(
             ids,
             pts_w,
@@ -654,9 +682,10 @@ class Tracker:
         if not keep.all():
             m.keep(keep)
             # keyframe associations to culled landmarks are dropped
-            if len(self._kf_assoc):
-                gone = (self._kf_assoc >= 0) & (m.rows(np.maximum(self._kf_assoc, 0)) < 0)
-                self._kf_assoc[gone] = -1
+            for assoc in [self._kf_assoc] + [kf.assoc for kf in self._older_kfs]:
+                if len(assoc):
+                    gone = (assoc >= 0) & (m.rows(np.maximum(assoc, 0)) < 0)
+                    assoc[gone] = -1
 
 
 def _in_image(uv: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -664,17 +693,29 @@ def _in_image(uv: np.ndarray, w: int, h: int) -> np.ndarray:
         return np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
 
 
+@dataclass
+class _Keyframe:
+    """A keyframe kept for triangulation: its features, their landmark ids (-1: none; updated as
+    later keyframes triangulate against it) and its pose T_w_c."""
+
+    frame: FrontFrame
+    assoc: np.ndarray
+    T_w: np.ndarray
+
+
 def _concat_new(a: NewLandmarks, b: NewLandmarks) -> NewLandmarks:
-    prev_uv_b = b.prev_uv if len(b.prev_uv) == len(b) else b.uv
-    prev_uv_a = a.prev_uv if len(a.prev_uv) == len(a) else a.uv
+    if not len(b):
+        return a
+    if not len(a):
+        return b
     return NewLandmarks(
         np.concatenate([a.ids, b.ids]),
         np.concatenate([a.points_w, b.points_w]),
         np.concatenate([a.uv, b.uv]),
         np.concatenate([a.depth, b.depth]),
         np.concatenate([a.source, b.source]),
-        a.prev_frame if len(a) else b.prev_frame,
-        np.concatenate([prev_uv_a, prev_uv_b]),
+        np.concatenate([a.frames_before(), b.frames_before()]),
+        np.concatenate([a.prev_uv, b.prev_uv]),
     )
 
 

@@ -100,11 +100,13 @@ class LandmarkAdmission:
                 if depth_map is not None
                 else (np.zeros(len(nl)), np.zeros(len(nl), bool))
             )
-            prev = nl.prev_frame if g.has_node(nl.prev_frame) else None
+            in_graph = {f: g.has_node(f) for f in nl.other_views()}
             n_both = res.n_two_view if res.kind is FrameKind.INIT else 0
+            prev_frames = nl.frames_before()
             for j, lid in enumerate(nl.ids):
                 d = float(z_new[j]) if ok_new[j] else None
-                two_view = prev is not None and prev != t and (j < n_both or nl.source[j] == "triangulated")
+                prev = int(prev_frames[j])
+                two_view = in_graph.get(prev, False) and prev != t and (j < n_both or nl.source[j] == "triangulated")
                 if two_view and n_new < self.cfg.max_new:
                     if self._add_landmark(
                         g, int(lid), nl.points_w[j], [(prev, nl.prev_uv[j]), (t, nl.uv[j])], None, depth_at=(t, d)

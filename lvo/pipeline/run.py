@@ -383,9 +383,10 @@ class Pipeline:
             self.keyframes.append(t)
             depth_map = sanitize_depth(self.depth_fn(frame.image)) if self.depth_priors and self.depth_fn else None
             self.landmarks.add_keyframe(g, t, front, depth_map)
-            prev = front.new_landmarks.prev_frame
-            if init and g.has_node(prev) and prev not in self.keyframes:
-                self.keyframes.append(prev)
+            if init:
+                for prev in front.new_landmarks.other_views():
+                    if g.has_node(prev) and prev not in self.keyframes:
+                        self.keyframes.append(prev)
             if self.metric is not None and self.metric_depth is not None:
                 d = depth_map if depth_map is not None else sanitize_depth(self.metric_depth(frame.image))
                 if d is not None:
