@@ -45,7 +45,6 @@ tracker:  # tracking and keyframes (lvo.frontend.TrackerConfig)
   keyframe_max_interval: 8           # frames between keyframes at most
   new_landmarks: auto                # new landmarks: auto (both with depth, else triangulate), depth, triangulate, both
   triangulate_keyframes: 1           # earlier keyframes a new keyframe's unmatched features are triangulated against
-  refine_keyframe_pair: false        # triangulate with the keyframe pair's rotation and direction refined on its shared landmarks
   triangulate_min_parallax_deg: 1.0  # parallax a triangulated landmark needs, deg (beside depth)
   reproj_threshold_px: 2.0           # largest reprojection error of a new landmark, px
   epipolar_threshold_px: 2.0         # epipolar gate of new-landmark matches, px
@@ -82,11 +81,10 @@ graph:  # the keyframe graph (lvo.graph.GraphConfig)
   min_landmark_projections: 2    # projections that determine a landmark
   segment_frames: 100            # close the graph every N frames and continue from its last poses (0: one graph)
 tracking:  # the pipeline's use of the front end
-  reinit_after_failures: 3          # tracking failures in a row before Algorithm 1 re-initializes
-  nominal_depth: 15.0               # m: median landmark depth of a street scene; translation sigmas are scaled by median initial depth / this (the map unit)
-  parallax_without_depth_deg: 0.3   # triangulation parallax without depth seeding (geometry first/only), replacing tracker.triangulate_min_parallax_deg
-  refine_pairs_without_depth: true  # without depth seeding (geometry first/only), new landmarks are triangulated with the keyframe pair's pose refined on its epipolar geometry, replacing tracker.refine_keyframe_pair
-  recover_frames: 100               # frames before the first initialization kept to be localized against its map (every frame gets a pose; older ones are bridged and flagged); 0: off
+  reinit_after_failures: 3         # tracking failures in a row before Algorithm 1 re-initializes
+  nominal_depth: 15.0              # m: median landmark depth of a street scene; translation sigmas are scaled by median initial depth / this (the map unit)
+  parallax_without_depth_deg: 0.3  # triangulation parallax without depth seeding (geometry first/only), replacing tracker.triangulate_min_parallax_deg
+  recover_frames: 100              # frames before the first initialization kept to be localized against its map (every frame gets a pose; older ones are bridged and flagged); 0: off
 fusion:  # the factors beside the networks
   use_network_poses: true          # pose-network windows as between factors
   use_depth_priors: true           # learned depth priors on landmarks

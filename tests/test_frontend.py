@@ -448,16 +448,10 @@ def _umeyama_sim3(src, dst):
     return s, R, mu_d - s * R @ mu_s
 
 
-@pytest.mark.parametrize("refine, bound", [(False, 0.02), (True, 0.05)])
-def test_tracking_orb_only_up_to_scale(synth, monkeypatch, refine, bound):
+def test_tracking_orb_only_up_to_scale(synth):
     seq, frames = synth
     # the front end alone has no bundle adjustment (the pipeline's keyframe graph is that): an
-    # ORB-only map drifts in scale, so it is checked over 16 tracked frames, up to Sim(3).  The
-    # keyframe pair's refinement places new points from the earlier keyframe, slightly off the
-    # current PnP pose, which the graph settles; alone, at this resolution, the front end drifts
-    # more with it (measured over 6 synthetic worlds: 1.6 % of the path without, 3.4 % with; this
-    # world 1.2 % and 4.0 %), while lvo-run on kitti_mini seq1 gains (docs/experiments.md)
-    monkeypatch.setattr("test_frontend.TR", dataclasses.replace(TR, refine_keyframe_pair=refine))
+    # ORB-only map drifts in scale, so it is checked over 16 tracked frames, up to Sim(3)
     res, tr, poses, results = _track(frames[:18], "orb_only", None)
     assert len(results) >= 15 and all(r.ok for r in results)
     idx = [i for i in sorted(poses)]
@@ -466,7 +460,7 @@ def test_tracking_orb_only_up_to_scale(synth, monkeypatch, refine, bound):
     s, R, t = _umeyama_sim3(est, gt)
     ate = np.sqrt(np.mean(np.sum((est @ (s * R).T + t - gt) ** 2, 1)))
     path = np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1))
-    assert ate < bound * path, (ate, path)
+    assert ate < 0.02 * path, (ate, path)
 
 
 def test_new_landmarks_are_triangulated_against_the_keyframe_before_last_too(synth):
@@ -501,38 +495,3 @@ def test_new_landmarks_are_triangulated_against_the_keyframe_before_last_too(syn
     assert not err[1, 1] and len(err[2, 1]) >= 20
     # the longer baseline's landmarks are as good as one keyframe back (measured: 9 % against 15 %)
     assert np.median(err[2, 1]) < np.median(err[1, 0]), (np.median(err[2, 1]), np.median(err[1, 0]))
-
-
-def test_the_keyframe_pair_is_refined_on_its_own_epipolar_geometry(monkeypatch):
-    # at KITTI's resolution, ORB only: the relative pose new landmarks are triangulated with, refined
-    # on the landmarks tracked in both keyframes, is closer to the truth than the two PnP poses'
-    seq = SyntheticSequence(9, 30, 370, 1226, seed=0)
-    frames = [seq.frame(i) for i in range(30)]
-    fe = FrontendConfig()
-    init = Initializer("orb_only", None, frontend=fe)
-    res = next(r for r in (init.push(f) for f in frames) if r is not None)
-    seen = []
-    refine = Tracker._refined_pair
-
-    def record(self, view, ff, assoc, T_kf_c):
-        out = refine(self, view, ff, assoc, T_kf_c)
-        seen.append((view.frame.index, ff.index, T_kf_c, out))
-        return out
-
-    monkeypatch.setattr(Tracker, "_refined_pair", record)
-    cfg = TrackerConfig(triangulate_min_parallax_deg=0.3, refine_keyframe_pair=True)
-    tr = Tracker.from_init(res, config=cfg, frontend=fe)
-    assert all(tr.track(f).ok for f in frames[res.cur_index + 1:])
-    assert len(seen) >= 10
-
-    def errors(a, b, T):
-        G = se3.relative(seq.poses[a], seq.poses[b])
-        return _rot_err_deg(T, G), _angle_deg(T[:3, 3], G[:3, 3])
-
-    pnp = np.array([errors(a, b, T) for a, b, T, _ in seen])
-    refined = np.array([errors(a, b, T) for a, b, _, T in seen])
-    # the baseline's length is the map's (PnP's): only its direction and the rotation change
-    assert all(np.isclose(np.linalg.norm(o[:3, 3]), np.linalg.norm(T[:3, 3])) for _, _, T, o in seen)
-    # measured: rotation 0.33 -> 0.12 deg, direction 2.7 -> 1.35 deg (medians)
-    assert np.median(refined[:, 0]) < 0.6 * np.median(pnp[:, 0]), (np.median(refined, 0), np.median(pnp, 0))
-    assert np.median(refined[:, 1]) < 0.7 * np.median(pnp[:, 1]), (np.median(refined, 0), np.median(pnp, 0))

@@ -131,28 +131,13 @@ def test_geometry_only_tracks_real_kitti(kitti_mini):
     """The real KITTI sample at full resolution, ORB features alone: low-parallax triangulation
     (``parallax_without_depth_deg``) keeps the map populated, so tracking holds through the 51
     frames (with the tracker's 1 degree it lost 38 of them) and the graph stays within 2 % of
-    the path.  Triangulating from the keyframe pair's own epipolar geometry
-    (``refine_pairs_without_depth``) holds the map's scale: measured, the path length per 10
-    frames against the ground truth spreads by 2.9 % instead of 5.3 %, and over RANSAC seeds 0-6
-    of ``tools/bench_real.py`` every seed's ATE is lower (median 0.042 against 0.088 m)."""
+    the path."""
     seq = KittiOdometrySequence(kitti_mini, "seq1", load_depth=False)
-    runs = {}
-    for refine in (True, False):
-        cfg = RunConfig()
-        cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, refine_pairs_without_depth=refine))
-        runs[refine] = res = run_sequence(seq, None, cfg, progress=False)
-        _check_trajectory(res, len(seq))
-        assert res.stats["mode"] == "geometry_only"
-        assert res.stats["initializations"] == 1 and res.stats["frames_lost"] <= 3
-        assert _ate(res, res.optimized) < 0.02 * res.ground_truth.path_lengths()[-1]
-
-    def scale_spread(res):
-        steps = [np.linalg.norm(np.diff(p[:, :3, 3], axis=0), axis=1) for p in (res.optimized.poses, res.ground_truth.poses)]
-        s = np.array([steps[0][i : i + 10].sum() / steps[1][i : i + 10].sum() for i in range(0, len(seq) - 1, 10)])
-        return s.max() / s.min()
-
-    assert _ate(runs[True], runs[True].optimized) < _ate(runs[False], runs[False].optimized)
-    assert scale_spread(runs[True]) < scale_spread(runs[False])
+    res = run_sequence(seq, None, RunConfig(), progress=False)
+    _check_trajectory(res, len(seq))
+    assert res.stats["mode"] == "geometry_only"
+    assert res.stats["initializations"] == 1 and res.stats["frames_lost"] <= 3
+    assert _ate(res, res.optimized) < 0.02 * res.ground_truth.path_lengths()[-1]
 
 
 class _Faulty:

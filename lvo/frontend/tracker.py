@@ -59,15 +59,7 @@ from .features import (
     match_descriptors,
     prepare_frame,
 )
-from .geometry import (
-    finite_pose,
-    pnp_ransac,
-    pnp_refine,
-    project_world,
-    refine_relative_pose,
-    sampson_errors,
-    triangulate,
-)
+from .geometry import finite_pose, pnp_ransac, pnp_refine, project_world, triangulate
 from .initializer import InitResult
 
 logger = logging.getLogger(__name__)
@@ -98,9 +90,6 @@ class TrackerConfig:
     triangulate_keyframes: Annotated[
         int, at_least(1, "earlier keyframes a new keyframe's unmatched features are triangulated against")
     ] = 1
-    refine_keyframe_pair: Annotated[
-        bool, doc("triangulate with the keyframe pair's rotation and direction refined on its shared landmarks")
-    ] = False
     triangulate_min_parallax_deg: Annotated[
         float, at_least(0, "parallax a triangulated landmark needs, deg (beside depth)")
     ] = 1.0
@@ -604,8 +593,6 @@ class Tracker:
         T_kf_c = se3.invert(view.T_w) @ T_w_c
         if np.linalg.norm(T_kf_c[:3, 3]) < 1e-9:
             return NewLandmarks.empty()
-        if c.refine_keyframe_pair:
-            T_kf_c = self._refined_pair(view, ff, assoc, T_kf_c)
         # epipolar-guided search (ORB-SLAM's SearchForTriangulation): a free keyframe feature is
         # matched to the best free current feature within epipolar_threshold_px of its epipolar line
         T_c_kf = se3.invert(T_kf_c)
@@ -645,39 +632,6 @@ class Tracker:
             kf.index,
             kf.features.uv[ia].copy(),
         )
-
-    def _refined_pair(self, view: _Keyframe, ff: FrontFrame, assoc: np.ndarray, T_kf_c: np.ndarray) -> np.ndarray:
-        """The keyframe pair's relative pose for triangulation: the PnP poses' relative pose refined on
-        the epipolar geometry of the landmarks tracked in both keyframes (Sampson distances, robust:
-        :func:`~lvo.frontend.geometry.refine_relative_pose`), the PnP baseline's length kept.
-
-        Each PnP pose carries its own error against a drifting map; between two keyframes these errors
-        add up to a relative rotation error comparable to a distant point's parallax, and the points
-        whose parallax the error enlarges pass the parallax gate while those it shrinks do not: new
-        landmarks come out too near, the next PnP baselines follow them and the map shrinks
-        (kitti_mini seq1, ORB only, the front end alone: 2x over 51 frames).  The pair's own epipolar
-        geometry has no share in that error: against the ground truth, medians over seq1's keyframe
-        pairs, the rotation error goes from 0.12 to 0.06 deg and the direction error from 2.2 to
-        0.7 deg.  The new points are placed from the earlier keyframe, so they disagree slightly with
-        the current PnP pose; the graph's bundle adjustment settles that (without it, the front end
-        alone at 192x640 drifts more: docs/experiments.md)."""
-        c = self.config
-        K = ff.intrinsics.K
-        _, ia, ib = np.intersect1d(view.assoc, assoc, return_indices=True)
-        keep = view.assoc[ia] >= 0
-        ia, ib = ia[keep], ib[keep]
-        if len(ia) < c.min_inliers:
-            return T_kf_c
-        base = float(np.linalg.norm(T_kf_c[:3, 3]))
-        T_unit = T_kf_c.copy()
-        T_unit[:3, 3] /= base
-        ua, ub = view.frame.features.uv[ia], ff.features.uv[ib]
-        inl = np.abs(sampson_errors(T_unit, ua, ub, K)) < c.epipolar_threshold_px
-        if inl.sum() < c.min_inliers:
-            return T_kf_c
-        T = refine_relative_pose(T_unit, ua[inl], ub[inl], K)
-        T[:3, 3] *= base
-        return T
 
     def _seed_from_depth(
         self, ff: FrontFrame, T_w_c: np.ndarray, inl_feat: np.ndarray, inl_rows: np.ndarray, assoc: np.ndarray

@@ -57,13 +57,6 @@ class TrackingConfig:
             "tracker.triangulate_min_parallax_deg",
         ),
     ] = 0.3
-    refine_pairs_without_depth: Annotated[
-        bool,
-        doc(
-            "without depth seeding (geometry first/only), new landmarks are triangulated with the keyframe "
-            "pair's pose refined on its epipolar geometry, replacing tracker.refine_keyframe_pair"
-        ),
-    ] = True
     recover_frames: Annotated[
         int,
         at_least(

@@ -156,11 +156,9 @@ class Pipeline:
         self.use_net = self.guided and cfg.fusion.use_network_poses
         self.net_detail = self.use_net if detail is None else bool(detail and self.predictor is not None)
         tracker_cfg = cfg.tracker
-        if not depth_on:  # without depth seeding, triangulation is the only source of landmarks (and of scale)
+        if not depth_on:  # without depth seeding, triangulation is the only source of landmarks
             tracker_cfg = dataclasses.replace(
-                tracker_cfg,
-                triangulate_min_parallax_deg=float(cfg.tracking.parallax_without_depth_deg),
-                refine_keyframe_pair=cfg.tracking.refine_pairs_without_depth,
+                tracker_cfg, triangulate_min_parallax_deg=float(cfg.tracking.parallax_without_depth_deg)
             )
         if mode is Mode.RGBD:  # the sensor's depth is metric: it sets the map's unit, it is not rescaled to it
             tracker_cfg = dataclasses.replace(tracker_cfg, metric_depth=True)
