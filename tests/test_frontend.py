@@ -474,17 +474,14 @@ def test_new_landmarks_are_triangulated_against_the_keyframe_before_last_too(syn
         assert all(r.ok for r in results)
         kfs[k] = [r for r in results if r.is_keyframe]
         assert len(kfs[k]) >= 3
-    # the keyframes before each keyframe (the initialization's current frame is the first)
-    for k, rs in kfs.items():
-        chain = [res.cur_index] + [r.frame_index for r in rs]
-        for j, r in enumerate(rs):
-            assert set(r.new_landmarks.other_views()) <= set(chain[max(0, j + 1 - k): j + 1])
-    # the new landmarks' depth against the synthetic world's, in the map's unit (the median ratio over
-    # the tracked landmarks), by the keyframe they were triangulated against (0: previous, 1: before)
+    # each landmark's other view is one of the k keyframes before (the initialization's current frame
+    # is the first); its depth against the synthetic world's, in the map's unit (the median ratio over
+    # the tracked landmarks), by the keyframe it was triangulated against (0: previous, 1: before)
     err: dict = {(k, b): [] for k in kfs for b in (0, 1)}
     for k, rs in kfs.items():
         chain = [res.cur_index] + [r.frame_index for r in rs]
         for j, r in enumerate(rs):
+            assert set(r.new_landmarks.other_views()) <= set(chain[max(0, j + 1 - k): j + 1])
             nl, gt = r.new_landmarks, frames[r.frame_index].depth
             z_tr, ok_tr = sample_depth(gt, r.uv, W, H)
             s = np.median(se3.transform_points(se3.invert(r.T_w_c), r.points_w)[ok_tr, 2] / z_tr[ok_tr])

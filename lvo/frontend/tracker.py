@@ -557,15 +557,14 @@ class Tracker:
         assoc[best[:, 1]] = self.map.ids[best[:, 0]]
         mode = self._landmark_mode()
         out = NewLandmarks.empty()
-        if mode in ("triangulate", "both") and self._kf is not None:
-            views = [_Keyframe(self._kf, self._kf_assoc, self._T_w_kf)] + self._older_kfs
-            for kf in views[: self.config.triangulate_keyframes]:
+        n_views = self.config.triangulate_keyframes
+        views = [] if self._kf is None else [_Keyframe(self._kf, self._kf_assoc, self._T_w_kf)] + self._older_kfs
+        if mode in ("triangulate", "both"):
+            for kf in views[:n_views]:
                 out = _concat_new(out, self._triangulate_new(ff, T_w_c, assoc, kf))
         if mode in ("depth", "both"):
             out = _concat_new(out, self._seed_from_depth(ff, T_w_c, best[:, 1], best[:, 0], assoc))
-        if self._kf is not None and self.config.triangulate_keyframes > 1:
-            self._older_kfs = [_Keyframe(self._kf, self._kf_assoc, self._T_w_kf)] + self._older_kfs
-            del self._older_kfs[self.config.triangulate_keyframes - 1 :]
+        self._older_kfs = views[: n_views - 1]  # the last keyframe joins them
         self._kf = ff
         self._kf_assoc = assoc
         self._T_w_kf = T_w_c.copy()
