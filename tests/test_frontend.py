@@ -4,6 +4,7 @@ References: the synthetic world's exact depth and poses (lvo.data.synthetic) and
 KITTI sample's ground-truth poses (epipolar geometry).
 """
 import dataclasses
+from pathlib import Path
 import hashlib
 
 import numpy as np
@@ -120,6 +121,33 @@ def test_pnp_ransac_and_refine_recover_the_pose():
     lost = T_true @ se3.vec_to_mat(np.array([3.0, 0.0, 0.0, 0.0, 0.3, 0.0]))
     assert pnp_refine(pts, uv, K, lost, 2.5, 30)[0] is None
 
+
+
+def test_pnp_ransac_survives_a_consensus_set_epnp_cannot_fit():
+    """353 guided matches of TUM fr1/rpy frame 198 against its depth-seeded map (recorded from
+    ``lvo-run`` with RANSAC seed 2; points 0.05-36 m from the camera).  OpenCV's pose is its final
+    EPnP fit to the RANSAC consensus set, which explains about 15 of its 225; refined from there,
+    9 of 10 seeds lost the frame.  pnp_ransac solves the set again (SQPnP) and keeps the pose that
+    explains it, on every seed."""
+    import cv2
+
+    from lvo.frontend.geometry import reprojection_errors
+
+    d = np.load(Path(__file__).parent / "data" / "tum_rpy_pnp_epnp_trap.npz")
+    P, U, K = d["points_w"].astype(np.float64), d["uv"].astype(np.float64), d["K"]
+    # the premise: OpenCV's RANSAC pose explains a small part of its own consensus set
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(P[:, None], U[:, None], K, None, iterationsCount=200,
+                                             reprojectionError=2.5, confidence=0.999, flags=cv2.SOLVEPNP_AP3P)
+    R, _ = cv2.Rodrigues(rvec)
+    T_cv = se3.invert(np.r_[np.c_[R, tvec], [[0, 0, 0, 1]]])
+    assert ok and np.sum(reprojection_errors(P, U, T_cv, K) < 2.5) < 0.2 * len(inl)
+    poses = []
+    for seed in range(10):
+        T, mask = pnp_ransac(P, U, K, 2.5, 200, rng=np.random.default_rng(seed))
+        assert T is not None and mask.sum() >= 230
+        poses.append(T)
+    for T in poses[1:]:  # one pose, whatever the seed
+        assert np.linalg.norm(T[:3, 3] - poses[0][:3, 3]) < 2e-3 and _rot_err_deg(T, poses[0]) < 0.1
 
 def test_guided_match_finds_the_true_keypoint_among_dense_distractors():
     rng = np.random.default_rng(5)
@@ -354,6 +382,35 @@ def test_tracking_falls_back_to_constant_velocity(synth, monkeypatch):
         T_gt = se3.relative(seq.poses[res.ref_index], seq.poses[f.index])
         assert _rot_err_deg(r.T_w_c, T_gt) < 0.5
 
+
+
+def test_tracking_falls_back_to_the_last_pose(synth, monkeypatch):
+    """The motion changed (a shake, a stop) and no caller's guess: the constant-velocity
+    prediction is 5 m off, the last pose itself is tried next, and the frame tracks to the true
+    pose without the global descriptor matching (made to find nothing here)."""
+    import lvo.frontend.tracker as tracker_mod
+
+    seq, frames = synth
+    init = Initializer("depth_aided", GTDepth(frames), frontend=FE)
+    res = next(r for r in (init.push(f) for f in frames) if r is not None)
+    tr = Tracker.from_init(res, depth_fn=GTDepth(frames), config=TR, frontend=FE)
+    start = res.cur_index + 1
+    for f in frames[start:start + 3]:
+        assert tr.track(f).ok
+    calls = []
+    def no_global(*args, **kwargs):
+        calls.append(1)
+        return np.zeros((0, 2), np.int64)
+    monkeypatch.setattr(tracker_mod, "match_descriptors", no_global)
+    for f in frames[start + 3:start + 7]:
+        # a velocity of 5 m and 11 degrees a frame the camera did not have
+        tr._T_prev = tr._T_last @ se3.vec_to_mat(np.array([-5.0, 0.0, 5.0, 0.0, -0.2, 0.0]))
+        r = tr.track(f)
+        assert r.ok and r.n_inliers >= 30
+        T_gt = se3.relative(seq.poses[res.ref_index], seq.poses[f.index])
+        assert _rot_err_deg(r.T_w_c, T_gt) < 0.5
+        assert np.linalg.norm(r.T_w_c[:3, 3] - T_gt[:3, 3]) < 0.05 * max(1.0, np.linalg.norm(T_gt[:3, 3]))
+    assert len(calls) == 4  # the global matching was tried beside it and found nothing
 
 # ----------------------------------------------------------------------------- detected once per frame
 def _same_features(a, b):

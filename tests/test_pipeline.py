@@ -384,6 +384,60 @@ def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path):
     assert lines[1 + rec.stats["unestimated_frames"][0]].endswith(",unestimated")
 
 
+
+@pytest.mark.parametrize("n_fail", [4, 2], ids=["reinitialized", "resumed"])
+def test_lost_frames_are_recovered(seq, monkeypatch, n_fail):
+    """Tracking is made to fail from frame 30 on: four frames, so the map is rebuilt, or two, so
+    tracking resumes on the same map.  The frames lost before the new map's reference (or before the
+    frame tracking resumed on) are localized afterwards (flagged "recovered", not "unestimated"),
+    close to their true poses, and their relative poses enter the graph; with ``recover_frames: 0``
+    only the network's factors reach them."""
+    from lvo.frontend.tracker import Tracker
+    from lvo.geometry import se3
+
+    fail = set(range(30, 30 + n_fail))
+    real_track = Tracker.track
+
+    def track(self, frame, T_w_guess=None):
+        if frame.index not in fail:
+            return real_track(self, frame, T_w_guess)
+        ff = self.features(frame)  # what a real failure leaves: the frame prepared, no pose
+        self.last_frame = ff
+        return self._fail(ff, self._guess(T_w_guess), "made to fail")
+
+    monkeypatch.setattr(Tracker, "track", track)
+    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
+    runs = {}
+    for keep in (100, 0):
+        cfg = RunConfig()
+        cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, recover_frames=keep))
+        runs[keep] = run_sequence(seq, pred, cfg, max_frames=N, progress=False)
+    on, off = runs[100], runs[0]
+    reinit = n_fail > 2  # the default re-initializes after three failures in a row
+    assert on.stats["initializations"] == off.stats["initializations"] == 1 + reinit
+    # the frame they were localized from: the lost frame the new map was built from, or the next one
+    ref = 29 + n_fail if reinit else 30 + n_fail
+    lost = [i for i in on.stats["lost_frames"] if i < ref]
+    assert lost == list(range(30, ref)) and on.stats["lost_frames"] == off.stats["lost_frames"]
+    assert [on.sources[i] for i in lost] == ["recovered"] * len(lost) and on.stats["frames_unestimated"] == 0
+    assert all(off.sources[i] in ("network", "unestimated") for i in lost)  # no PnP pose without it
+    # their poses relative to the reference's, against the ground truth's (the direction: up to scale)
+    def errors(r):
+        G, P = r.ground_truth.poses, r.optimized.poses
+        rot, cos = [], []
+        for i in lost:
+            T, T_gt = se3.relative(P[i], P[ref]), se3.relative(G[i], G[ref])
+            rot.append(np.degrees(se3.rotation_angle(se3.invert(T_gt) @ T)))
+            cos.append(T[:3, 3] @ T_gt[:3, 3] / np.linalg.norm(T[:3, 3]) / np.linalg.norm(T_gt[:3, 3]))
+        return np.array(rot), np.array(cos)
+
+    rot_on, cos_on = errors(on)
+    rot_off, _ = errors(off)
+    assert np.all(rot_on < 1.0) and np.all(cos_on > 0.95), (rot_on, cos_on)
+    if reinit:  # across a new map the bridge and the network alone place them worse
+        assert rot_on.mean() < rot_off.mean(), (rot_on, rot_off)
+    assert _ate(on, on.optimized) <= 1.05 * _ate(off, off.optimized)
+
 def test_measured_noise_recovers_each_sources_noise():
     """Two independent noisy measurements of a smoothly varying relative motion: the noise of each
     is recovered from the two alone (no ground truth), per tangent component."""

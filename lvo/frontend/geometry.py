@@ -295,6 +295,8 @@ def pnp_ransac(
 ) -> tuple[np.ndarray | None, np.ndarray]:
     """Camera pose from 3-D-2-D matches: cv2.solvePnPRansac with AP3P hypotheses, then
     Levenberg-Marquardt refinement on the inliers (cv2.solvePnPRefineLM) and a final inlier test.
+    Where the refined pose explains fewer matches than RANSAC's consensus set, the set is solved
+    again with SQPnP and the pose that explains more is kept.
 
     Args:
         points_w: (N, 3) world points; uv: (N, 2) their pixels in the camera.
@@ -334,16 +336,21 @@ def pnp_ransac(
     if not ok or inl is None or len(inl) < min_inliers:
         return none
     inl = inl.ravel() if order is None else np.sort(order[inl.ravel()])
-    try:
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-    except cv2.error as exc:
-        logger.debug("pnp_ransac: LM refinement failed, the RANSAC pose is kept: %s", _cv_reason(exc))
-    T_w_c = _pose_from_opencv(rvec, tvec)
-    if not finite_pose(T_w_c):
-        return none
-    err = reprojection_errors(points_w, uv, T_w_c, K)
-    mask = err < threshold_px
-    if mask.sum() < min_inliers:
+    T_w_c, mask, rvec, tvec = _refined_on(obj, img, points_w, uv, K, inl, rvec, tvec, threshold_px)
+    if T_w_c is None or mask.sum() < len(inl):
+        # OpenCV's pose is its final fit (EPnP) to the consensus set, not the hypothesis that found
+        # it, and that fit can miss most of the set (on TUM fr1/rpy 14 of 365 calls explained under
+        # half their own set): the set solved again with SQPnP, the pose explaining more kept
+        try:
+            ok2, rvec2, tvec2 = cv2.solvePnP(obj[inl], img[inl], K, None, flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error as exc:
+            logger.debug("pnp_ransac: SQPnP on the consensus set failed: %s", _cv_reason(exc))
+            ok2 = False
+        if ok2:
+            T2, mask2, rvec2, tvec2 = _refined_on(obj, img, points_w, uv, K, inl, rvec2, tvec2, threshold_px)
+            if T2 is not None and (T_w_c is None or mask2.sum() > mask.sum()):
+                T_w_c, mask, rvec, tvec = T2, mask2, rvec2, tvec2
+    if T_w_c is None or mask.sum() < min_inliers:
         return none
     if mask.sum() >= 6:  # second refinement on the final inlier set
         try:
@@ -356,6 +363,20 @@ def pnp_ransac(
         except cv2.error as exc:
             logger.debug("pnp_ransac: second LM refinement failed, the first is kept: %s", _cv_reason(exc))
     return T_w_c, mask
+
+
+def _refined_on(obj, img, points_w, uv, K, rows, rvec, tvec, threshold_px: float):
+    """A pose ``(rvec, tvec)`` (OpenCV's camera_T_world) Levenberg-Marquardt refined on the matches
+    ``rows``: ``(T_w_c or None when not finite, inlier mask at threshold_px over all matches, the
+    refined rvec, tvec)``."""
+    try:
+        rvec, tvec = cv2.solvePnPRefineLM(obj[rows], img[rows], K, None, rvec.copy(), tvec.copy())
+    except cv2.error as exc:
+        logger.debug("pnp_ransac: LM refinement failed, the pose is kept unrefined: %s", _cv_reason(exc))
+    T_w_c = _pose_from_opencv(rvec, tvec)
+    if not finite_pose(T_w_c):
+        return None, np.zeros(len(points_w), bool), rvec, tvec
+    return T_w_c, reprojection_errors(points_w, uv, T_w_c, K) < threshold_px, rvec, tvec
 
 
 def pnp_refine(

@@ -271,6 +271,7 @@ class Tracker:
         self._older_kfs: list[_Keyframe] = []  # the keyframes before the last one, newest first
         self._T_prev: np.ndarray | None = None
         self._T_last: np.ndarray | None = None
+        self.last_frame: FrontFrame | None = None  # the last frame track() prepared, tracked or not
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -391,6 +392,7 @@ class Tracker:
         fc = self.frontend
         self.n_frames += 1
         ff = self.features(frame) if self.features is not None else prepare_frame(frame, fc, self.detector)
+        self.last_frame = ff
         guess = self._guess(T_w_guess)
         if not finite_pose(guess):
             guess = np.eye(4) if self._T_last is None else self._T_last
@@ -439,7 +441,8 @@ class Tracker:
         """The pose of a prepared frame against the map: ``(T_w_c, inlier pairs (map row, feature),
         landmarks predicted in view, matches)``, or the reason there is none.  Guided matching
         around ``guess``, then around the constant-velocity prediction when ``T_w_guess`` was
-        given and poor, then global descriptor matching; PnP RANSAC and a guided refinement."""
+        given and poor, then global descriptor matching and guided matching around the last pose,
+        the one with more inliers; PnP RANSAC and a guided refinement."""
         c = self.config
         fc = self.frontend
         K = ff.intrinsics.K
@@ -453,22 +456,30 @@ class Tracker:
                 pairs_cv, T_cv, inl_cv = self._localize(ff, cv, 3.0 * radius)
                 if T_cv is not None and (T is None or inl_cv.sum() > inl.sum()):
                     pairs, T, inl = pairs_cv, T_cv, inl_cv
-        if T is None or inl.sum() < c.min_inliers:  # no guess explains the matches: global descriptor matching
-            pairs = match_descriptors(
+        if T is None or inl.sum() < c.min_inliers:
+            # no prediction explains the matches: the motion changed (a shake, a stop) or the map was
+            # passed by; global descriptor matching, and guided matching around the last pose itself
+            # (as ORB-SLAM searches around the last frame's); the inliers decide between them
+            pairs_g = match_descriptors(
                 self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check
             )
-            T, inl = (
+            T_g, inl_g = (
                 pnp_ransac(
-                    self.map.points[pairs[:, 0]],
-                    ff.features.uv[pairs[:, 1]],
+                    self.map.points[pairs_g[:, 0]],
+                    ff.features.uv[pairs_g[:, 1]],
                     K,
                     c.pnp_threshold_px,
                     c.pnp_iterations,
                     rng=self.rng,
                 )
-                if len(pairs) >= 6
+                if len(pairs_g) >= 6
                 else (None, None)
             )
+            pairs, T, inl = pairs_g, T_g, inl_g
+            if self._T_last is not None and finite_pose(self._T_last):
+                pairs_0, T_0, inl_0 = self._localize(ff, self._T_last, 3.0 * radius)
+                if T_0 is not None and (T is None or inl is None or inl_0.sum() > inl.sum()):
+                    pairs, T, inl = pairs_0, T_0, inl_0
         if T is None:
             return "PnP failed"
         best_T, best = T, pairs[inl]

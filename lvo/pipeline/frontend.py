@@ -77,8 +77,13 @@ class Tracking:
         self.init_no_motion = 0  # initialization attempts that found no motion
         self._last_uv: dict[int, np.ndarray] = {}  # landmark -> pixel in the previous tracked frame
         self._before: deque = deque(maxlen=cfg.recover_frames or None)  # frames before the first map
-        self.recovered: list[int] = []  # frames localized against the first map after it was built
-        self.unrecovered: list[int] = []  # frames before the first map that could not be
+        self.recovered: list[int] = []  # frames localized against a map after it was built
+        self.unrecovered: list[int] = []  # frames kept for a new map that could not be localized against it
+        # the frames lost since the last tracked one (features only), localized against the next map
+        self._since_lost: deque = deque(maxlen=cfg.recover_frames or None)
+        # lost frames localized after the fact, per event: (the frame before them, the frame that
+        # localized them, the frames); the pipeline takes them into the graph
+        self.recoveries: list[tuple[int, int, list[int]]] = []
 
     def step(
         self, t: int, frame, motion: np.ndarray | None, pose_of: Callable[[int], np.ndarray]
@@ -96,9 +101,22 @@ class Tracking:
         res = tr.track(frame, guess)
         if not res.ok:
             self.lost.append(t)
+            self._keep_lost(tr.last_frame)
             logger.debug("frame %d: tracking lost (%s)", t, res.reason)
             return None
         self.tracked[t] = res.T_w_c
+        if self._since_lost:
+            # tracking resumed on the same map: the frames lost in between, around the poses interpolated
+            # between the last tracked frame before them and this one (a better guess than the motion
+            # model had)
+            first = min(f.index for f in self._since_lost)
+            before = max((i for i in self.tracked if i < first), default=None)
+            if before is not None:
+                done = self._recover(self._since_lost, before, t)
+                if done:
+                    self.recoveries.append((before, t, done))
+                    logger.debug("frame %d: %d of the lost frames since %d localized", t, len(done), before)
+            self._since_lost.clear()
         out = FrontendResult.from_track(res)
         out.static = self._no_motion(out)
         if out.static:
@@ -125,6 +143,7 @@ class Tracking:
         if init is None:
             if self.initialized:
                 self.lost.append(t)
+                self._keep_lost(ff)
             return None
         T_w_ref = pose_of(init.ref_index)
         if init.scale == "unit_baseline" and self.initialized:
@@ -138,7 +157,22 @@ class Tracking:
         self.tracked[t] = T_w_ref @ init.T_ref_cur
         self._last_uv = {int(i): uv for i, uv in zip(created.ids, created.uv)}
         if first:
-            self._recover(init.ref_index, t)
+            self._recover(self._before, init.ref_index, t)
+            self._before.clear()
+            logger.info(
+                "frames before the first map: %d localized against it, %d not",
+                len(self.recovered),
+                len(self.unrecovered),
+            )
+        elif self._since_lost:
+            # the frames lost since the last tracked one: the new map is anchored at the reference's
+            # estimate, so their poses against it join the graph's frame there
+            n = len(self._since_lost)
+            done = self._recover(self._since_lost, init.ref_index, t)
+            self._since_lost.clear()
+            if done:
+                self.recoveries.append((init.ref_index, t, done))
+            logger.info("frame %d: %d of the %d frames lost before the new map localized against it", t, len(done), n)
         logger.info(
             "frame %d: map initialized from frames %d-%d (%d landmarks, %s)",
             t,
@@ -161,25 +195,30 @@ class Tracking:
             init_depths=init.points[:, 2] if first else None,
         )
 
-    def _recover(self, ref: int, cur: int) -> None:
-        """Localize the kept frames before the first map against it: between ``ref`` and ``cur`` around
-        the pose interpolated between theirs, before ``ref`` backwards from the nearest later pose."""
-        frames = {f.index: f for f in self._before if f.index not in (ref, cur)}
-        self._before.clear()
+    def _recover(self, kept, ref: int, cur: int) -> list[int]:
+        """Localize ``kept`` frames (features only) against the map just built from ``ref`` and ``cur``:
+        between them around the pose interpolated between theirs, before ``ref`` backwards from the
+        nearest later pose.  The frames localized, in that order."""
+        frames = {f.index: f for f in kept if f.index not in (ref, cur)}
         T_ref, T_cur = self.tracked[ref], self.tracked[cur]
+        done = []
         between = [i for i in sorted(frames) if ref < i < cur]
         if between:
             guesses = se3.interpolate(np.array([ref, cur], float), np.array([T_ref, T_cur]), np.array(between, float))
             for i, guess in zip(between, guesses):
-                self._recover_one(frames[i], guess)
+                if self._recover_one(frames[i], guess) is not None:
+                    done.append(i)
         guess = T_ref
         for i in sorted((i for i in frames if i < ref), reverse=True):
             T = self._recover_one(frames[i], guess)
             if T is not None:
                 guess = T
-        logger.info(
-            "frames before the first map: %d localized against it, %d not", len(self.recovered), len(self.unrecovered)
-        )
+                done.append(i)
+        return done
+
+    def _keep_lost(self, ff) -> None:
+        if ff is not None and self.cfg.recover_frames > 0:
+            self._since_lost.append(dataclasses.replace(ff, gray=NO_GRAY, image=NO_IMAGE))
 
     def _recover_one(self, frame, guess: np.ndarray) -> np.ndarray | None:
         found = self.tracker.localize(frame, guess)

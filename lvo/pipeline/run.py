@@ -351,15 +351,7 @@ class Pipeline:
             self._net_frames.update(range(t - self.n_win + 1, t + 1))
         # geometry between consecutive tracked frames
         if T_geo is not None:
-            # beside the networks the PnP translation carries the map's drifting scale; a sensor-depth map
-            # does not drift
-            loose = self.use_net and self.mode is not Mode.RGBD
-            trans = (
-                w.fused_geometry_trans_sigma(fu.geometry_trans_sigma, fu.geometry_trans_sigma_fused)
-                if loose
-                else fu.geometry_trans_sigma
-            )
-            g.add_between(t - 1, t, T_geo, sigmas=w.geometry_sigmas(fu.geometry_rot_sigma, trans), source="geometry")
+            g.add_between(t - 1, t, T_geo, sigmas=self._geometry_sigmas(), source="geometry")
         elif t > 0 and g.has_node(t - 1) and not init:
             # no geometry between t-1 and t: bridge them with constant velocity, weighted by how well it
             # predicted PnP so far; beside network factors (weighted by the same measure) only once measured
@@ -379,6 +371,8 @@ class Pipeline:
                     sigmas=w.sigmas(fu.geometry_rot_sigma, fu.geometry_trans_sigma),
                     source="geometry",
                 )
+        if front is not None and self.tracking.recoveries:
+            self._add_recovered(t, init, T_geo is not None)
         if front is not None and front.is_keyframe:
             self.keyframes.append(t)
             depth_map = sanitize_depth(self.depth_fn(frame.image)) if self.depth_priors and self.depth_fn else None
@@ -407,6 +401,34 @@ class Pipeline:
                 ids, pts = g.landmark_estimates(front.landmark_ids)
                 if len(ids):
                     self.tracking.tracker.update_landmarks(ids, pts)
+
+    def _geometry_sigmas(self) -> np.ndarray:
+        """The sigmas of a PnP relative pose: beside the networks the PnP translation carries the map's
+        drifting scale and is loosened by their measured agreement (a sensor-depth map does not drift)."""
+        w, fu = self.weighting, self.config.fusion
+        loose = self.use_net and self.mode is not Mode.RGBD
+        trans = (
+            w.fused_geometry_trans_sigma(fu.geometry_trans_sigma, fu.geometry_trans_sigma_fused)
+            if loose
+            else fu.geometry_trans_sigma
+        )
+        return w.geometry_sigmas(fu.geometry_rot_sigma, trans)
+
+    def _add_recovered(self, t: int, init: bool, geometry_added: bool) -> None:
+        """Frame ``t`` localized frames lost before it (a re-initialization, or tracking resumed): their
+        PnP poses, chained with the frame before them and ``t``, as relative poses into the graph (their
+        nodes hold the constant-velocity bridge of the time they were lost).  The pairs this step
+        already measured are left out: the re-initialization's own, or PnP's ``t-1 -> t``."""
+        g, tracked = self.graph.current, self.tracking.tracked
+        for before, cur, done in self.tracking.recoveries:
+            chain = sorted({*done, before, cur})
+            skip = {(before, cur)} if init else ({(t - 1, t)} if geometry_added else set())
+            for a, b in zip(chain, chain[1:]):
+                if (a, b) not in skip and g.has_node(a) and g.has_node(b):
+                    g.add_between(
+                        a, b, se3.relative(tracked[a], tracked[b]), sigmas=self._geometry_sigmas(), source="geometry"
+                    )
+        self.tracking.recoveries.clear()
 
     def _bridge(self, t: int) -> np.ndarray:
         """The motion that bridges ``t-1`` and ``t``: from the backward extrapolation before the first
