@@ -205,7 +205,7 @@ _RUN_ROWS = (
     ("keyframes", "keyframes"),
     ("frames_lost", "frames lost"),
     ("frames_unestimated", "frames unestimated"),
-    ("frames_recovered", "frames recovered before the first map"),
+    ("frames_recovered", "frames recovered after the fact"),
     ("init_frames", "initialization frames"),
     ("peak_mb", "peak memory [MB]"),
     ("seconds", "wall time [s]"),
@@ -274,7 +274,8 @@ STAT_MEANINGS = {
     "frames_unestimated": "frames no measurement reached (neither the front end nor a network factor): "
     "their poses are bridged at constant velocity or interpolated, not estimated",
     "unestimated_frames": "indices of the unestimated frames (the first 200)",
-    "frames_recovered": "frames before the first initialization localized against its map afterwards",
+    "frames_recovered": "frames localized after the fact: before the first initialization against its map, "
+    "lost ones against the map rebuilt after them or the map tracking resumed on",
     "network_detail_frames": "half width (frames) of the moving average the optimized translations keep; "
     "the rest of each step is the network's (0: the graph's trajectory as it is)",
     "network_detail_weights": "the translation detail's bands and each source's weight in them",

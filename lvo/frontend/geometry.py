@@ -295,8 +295,8 @@ def pnp_ransac(
 ) -> tuple[np.ndarray | None, np.ndarray]:
     """Camera pose from 3-D-2-D matches: cv2.solvePnPRansac with AP3P hypotheses, then
     Levenberg-Marquardt refinement on the inliers (cv2.solvePnPRefineLM) and a final inlier test.
-    Where the refined pose explains fewer matches than RANSAC's consensus set, the set is solved
-    again with SQPnP and the pose that explains more is kept.
+    Where the refined pose has lost most of RANSAC's consensus set (explains under half of it), the
+    set is solved again with SQPnP and the pose that explains more is kept.
 
     Args:
         points_w: (N, 3) world points; uv: (N, 2) their pixels in the camera.
@@ -337,10 +337,11 @@ def pnp_ransac(
         return none
     inl = inl.ravel() if order is None else np.sort(order[inl.ravel()])
     T_w_c, mask, rvec, tvec = _refined_on(obj, img, points_w, uv, K, inl, rvec, tvec, threshold_px)
-    if T_w_c is None or mask.sum() < len(inl):
+    if T_w_c is None or 2 * mask.sum() < len(inl):
         # OpenCV's pose is its final fit (EPnP) to the consensus set, not the hypothesis that found
-        # it, and that fit can miss most of the set (on TUM fr1/rpy 14 of 365 calls explained under
-        # half their own set): the set solved again with SQPnP, the pose explaining more kept
+        # it, and that fit can lose most of the set (on TUM fr1/rpy 14 of 365 calls explained under
+        # half their own set, against 0.9-1.1 of it normally): the set solved again with SQPnP, the
+        # pose explaining more kept
         try:
             ok2, rvec2, tvec2 = cv2.solvePnP(obj[inl], img[inl], K, None, flags=cv2.SOLVEPNP_SQPNP)
         except cv2.error as exc:

@@ -441,8 +441,8 @@ class Tracker:
         """The pose of a prepared frame against the map: ``(T_w_c, inlier pairs (map row, feature),
         landmarks predicted in view, matches)``, or the reason there is none.  Guided matching
         around ``guess``, then around the constant-velocity prediction when ``T_w_guess`` was
-        given and poor, then global descriptor matching and guided matching around the last pose,
-        the one with more inliers; PnP RANSAC and a guided refinement."""
+        given and poor, then global descriptor matching, then guided matching around the last pose;
+        PnP RANSAC and a guided refinement."""
         c = self.config
         fc = self.frontend
         K = ff.intrinsics.K
@@ -458,8 +458,9 @@ class Tracker:
                     pairs, T, inl = pairs_cv, T_cv, inl_cv
         if T is None or inl.sum() < c.min_inliers:
             # no prediction explains the matches: the motion changed (a shake, a stop) or the map was
-            # passed by; global descriptor matching, and guided matching around the last pose itself
-            # (as ORB-SLAM searches around the last frame's); the inliers decide between them
+            # passed by; global descriptor matching, and where that fails too, guided matching around
+            # the last pose itself (as ORB-SLAM searches around the last frame's), the one with more
+            # inliers kept
             pairs_g = match_descriptors(
                 self.map.descriptors, ff.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check
             )
@@ -476,7 +477,9 @@ class Tracker:
                 else (None, None)
             )
             pairs, T, inl = pairs_g, T_g, inl_g
-            if self._T_last is not None and finite_pose(self._T_last):
+            if (T is None or inl is None or inl.sum() < c.min_inliers) and (
+                self._T_last is not None and finite_pose(self._T_last)
+            ):
                 pairs_0, T_0, inl_0 = self._localize(ff, self._T_last, 3.0 * radius)
                 if T_0 is not None and (T is None or inl is None or inl_0.sum() > inl.sum()):
                     pairs, T, inl = pairs_0, T_0, inl_0

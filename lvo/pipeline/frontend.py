@@ -7,7 +7,10 @@ is anchored at the current estimate of its reference frame, and an ORB-only re-i
 kept (``tracking.recover_frames`` of them) and, once the first map exists, localized against it
 by PnP: backwards from the reference frame, and between the reference and the current frame
 around the interpolated pose (:meth:`Tracking._recover`).  Otherwise the tracker localizes the frame by
-PnP against the map, guided by the pose network's motion when the networks are in their domain.
+PnP against the map, guided by the pose network's motion when the networks are in their domain.  The
+frames lost on the way are kept too and localized the same way once a frame is placed again: against
+the new map after a re-initialization, or against the map around the interpolated pose when
+tracking resumes (:attr:`Tracking.recoveries`, which the pipeline takes into the graph).
 """
 
 from __future__ import annotations

@@ -124,9 +124,10 @@ class RunResult:
     stats: dict
     evaluation: str = "frames"
     max_diff: float = 0.02
-    #: where each frame's pose came from: "init", "tracked", "recovered" (localized against the first
-    #: map after it was built), "network" (network factors only) or "unestimated" (bridged at constant
-    #: velocity or interpolated: no measurement reached it)
+    #: where each frame's pose came from: "init", "tracked", "recovered" (localized after the fact:
+    #: against the first map once it was built, against a new map after a re-initialization, or
+    #: against the map when tracking resumed), "network" (network factors only) or "unestimated"
+    #: (bridged at constant velocity or interpolated: no measurement reached it)
     sources: list[str] | None = None
 
 
