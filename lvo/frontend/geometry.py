@@ -340,7 +340,7 @@ def pnp_ransac(
     if T_w_c is None or 2 * mask.sum() < len(inl):
         # OpenCV's pose is its final fit (EPnP) to the consensus set, not the hypothesis that found
         # it, and that fit can lose most of the set (on TUM fr1/rpy 14 of 365 calls explained under
-        # half their own set, against 0.9-1.1 of it normally): the set solved again with SQPnP, the
+        # half their own set; the median call explains 1.02-1.04 of it): the set solved again with SQPnP, the
         # pose explaining more kept
         try:
             ok2, rvec2, tvec2 = cv2.solvePnP(obj[inl], img[inl], K, None, flags=cv2.SOLVEPNP_SQPNP)
