@@ -4,8 +4,8 @@ References: the synthetic world's exact depth and poses (lvo.data.synthetic) and
 KITTI sample's ground-truth poses (epipolar geometry).
 """
 import dataclasses
-from pathlib import Path
 import hashlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -122,7 +122,6 @@ def test_pnp_ransac_and_refine_recover_the_pose():
     assert pnp_refine(pts, uv, K, lost, 2.5, 30)[0] is None
 
 
-
 def test_pnp_ransac_survives_a_consensus_set_epnp_cannot_fit():
     """353 guided matches of TUM fr1/rpy frame 198 against its depth-seeded map (recorded from
     ``lvo-run`` with RANSAC seed 2; points 0.05-36 m from the camera).  OpenCV's pose is its final
@@ -148,6 +147,7 @@ def test_pnp_ransac_survives_a_consensus_set_epnp_cannot_fit():
         poses.append(T)
     for T in poses[1:]:  # one pose, whatever the seed
         assert np.linalg.norm(T[:3, 3] - poses[0][:3, 3]) < 2e-3 and _rot_err_deg(T, poses[0]) < 0.1
+
 
 def test_guided_match_finds_the_true_keypoint_among_dense_distractors():
     rng = np.random.default_rng(5)
@@ -360,28 +360,34 @@ def test_tracking_depth_aided_metric(synth):
             assert any(np.array_equal(tr.map.descriptors[row], ff.features.descriptors[k]) for k in at)
 
 
-def test_tracking_falls_back_to_constant_velocity(synth, monkeypatch):
-    """A caller's guess 5 m off: the constant-velocity prediction is tried next, and tracking
-    holds without the global descriptor matching (disabled here)."""
-    import lvo.frontend.tracker as tracker_mod
-
-    seq, frames = synth
+def _tracking_three_frames(frames):
+    """A depth-aided map and a tracker that has tracked the three frames after it: (the
+    initialization, the tracker, the index of the next frame)."""
     init = Initializer("depth_aided", GTDepth(frames), frontend=FE)
     res = next(r for r in (init.push(f) for f in frames) if r is not None)
     tr = Tracker.from_init(res, depth_fn=GTDepth(frames), config=TR, frontend=FE)
     start = res.cur_index + 1
     for f in frames[start:start + 3]:
         assert tr.track(f).ok
+    return res, tr, start + 3
+
+
+def test_tracking_falls_back_to_constant_velocity(synth, monkeypatch):
+    """A caller's guess 5 m off: the constant-velocity prediction is tried next, and tracking
+    holds without the global descriptor matching (disabled here)."""
+    import lvo.frontend.tracker as tracker_mod
+
+    seq, frames = synth
+    res, tr, start = _tracking_three_frames(frames)
     def no_global(*args, **kwargs):
         raise AssertionError("global matching was used")
     monkeypatch.setattr(tracker_mod, "match_descriptors", no_global)
-    for f in frames[start + 3:start + 7]:
+    for f in frames[start:start + 4]:
         wrong = tr._T_last @ se3.vec_to_mat(np.array([5.0, 0.0, -5.0, 0.0, 0.2, 0.0]))
         r = tr.track(f, wrong)
         assert r.ok and r.n_inliers >= 30
         T_gt = se3.relative(seq.poses[res.ref_index], seq.poses[f.index])
         assert _rot_err_deg(r.T_w_c, T_gt) < 0.5
-
 
 
 def test_tracking_falls_back_to_the_last_pose(synth, monkeypatch):
@@ -391,18 +397,13 @@ def test_tracking_falls_back_to_the_last_pose(synth, monkeypatch):
     import lvo.frontend.tracker as tracker_mod
 
     seq, frames = synth
-    init = Initializer("depth_aided", GTDepth(frames), frontend=FE)
-    res = next(r for r in (init.push(f) for f in frames) if r is not None)
-    tr = Tracker.from_init(res, depth_fn=GTDepth(frames), config=TR, frontend=FE)
-    start = res.cur_index + 1
-    for f in frames[start:start + 3]:
-        assert tr.track(f).ok
+    res, tr, start = _tracking_three_frames(frames)
     calls = []
     def no_global(*args, **kwargs):
         calls.append(1)
         return np.zeros((0, 2), np.int64)
     monkeypatch.setattr(tracker_mod, "match_descriptors", no_global)
-    for f in frames[start + 3:start + 7]:
+    for f in frames[start:start + 4]:
         # a velocity of 5 m and 11 degrees a frame the camera did not have
         tr._T_prev = tr._T_last @ se3.vec_to_mat(np.array([-5.0, 0.0, 5.0, 0.0, -0.2, 0.0]))
         r = tr.track(f)
@@ -410,7 +411,8 @@ def test_tracking_falls_back_to_the_last_pose(synth, monkeypatch):
         T_gt = se3.relative(seq.poses[res.ref_index], seq.poses[f.index])
         assert _rot_err_deg(r.T_w_c, T_gt) < 0.5
         assert np.linalg.norm(r.T_w_c[:3, 3] - T_gt[:3, 3]) < 0.05 * max(1.0, np.linalg.norm(T_gt[:3, 3]))
-    assert len(calls) == 4  # the global matching was tried beside it and found nothing
+    assert len(calls) == 4  # the global matching was tried before it and found nothing
+
 
 # ----------------------------------------------------------------------------- detected once per frame
 def _same_features(a, b):

@@ -384,7 +384,6 @@ def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path):
     assert lines[1 + rec.stats["unestimated_frames"][0]].endswith(",unestimated")
 
 
-
 @pytest.mark.parametrize("n_fail", [4, 2], ids=["reinitialized", "resumed"])
 def test_lost_frames_are_recovered(seq, monkeypatch, n_fail):
     """Tracking is made to fail from frame 30 on: four frames, so the map is rebuilt, or two, so
@@ -437,6 +436,7 @@ def test_lost_frames_are_recovered(seq, monkeypatch, n_fail):
     if reinit:  # across a new map the bridge and the network alone place them worse
         assert rot_on.mean() < rot_off.mean(), (rot_on, rot_off)
     assert _ate(on, on.optimized) <= 1.05 * _ate(off, off.optimized)
+
 
 def test_measured_noise_recovers_each_sources_noise():
     """Two independent noisy measurements of a smoothly varying relative motion: the noise of each

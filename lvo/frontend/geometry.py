@@ -340,8 +340,8 @@ def pnp_ransac(
     if T_w_c is None or 2 * mask.sum() < len(inl):
         # OpenCV's pose is its final fit (EPnP) to the consensus set, not the hypothesis that found
         # it, and that fit can lose most of the set (on TUM fr1/rpy 14 of 365 calls explained under
-        # half their own set; the median call explains 1.02-1.04 of it): the set solved again with SQPnP, the
-        # pose explaining more kept
+        # half their own set; the median call explains 1.02-1.04 of it): the set solved again with
+        # SQPnP, the pose explaining more kept
         try:
             ok2, rvec2, tvec2 = cv2.solvePnP(obj[inl], img[inl], K, None, flags=cv2.SOLVEPNP_SQPNP)
         except cv2.error as exc:
@@ -354,15 +354,9 @@ def pnp_ransac(
     if T_w_c is None or mask.sum() < min_inliers:
         return none
     if mask.sum() >= 6:  # second refinement on the final inlier set
-        try:
-            rvec, tvec = cv2.solvePnPRefineLM(obj[mask], img[mask], K, None, rvec, tvec)
-            T2 = _pose_from_opencv(rvec, tvec)
-            if finite_pose(T2):
-                m2 = reprojection_errors(points_w, uv, T2, K) < threshold_px
-                if m2.sum() >= mask.sum():
-                    T_w_c, mask = T2, m2
-        except cv2.error as exc:
-            logger.debug("pnp_ransac: second LM refinement failed, the first is kept: %s", _cv_reason(exc))
+        T2, m2, _, _ = _refined_on(obj, img, points_w, uv, K, mask, rvec, tvec, threshold_px)
+        if T2 is not None and m2.sum() >= mask.sum():
+            T_w_c, mask = T2, m2
     return T_w_c, mask
 
 
