@@ -2,6 +2,8 @@
 
 Depth is the true depth times ``depth_scale``; poses are the true relative poses with their
 translation times ``depth_scale * bias`` and seeded noise.  Frames are recognised by content.
+Like a network, it is a function of its input: a pair's noise is drawn from ``(seed, i, j)``, so
+the order and the thread of the calls do not matter (run_sequence prepares frames ahead).
 """
 import numpy as np
 from lvo.geometry import se3
@@ -11,7 +13,7 @@ class OraclePredictor:
     def __init__(self, seq, n_frames=3, depth_scale=0.5, rot_noise=0.002, trans_noise=0.03, seed=0, bias=1.0):
         self.seq, self.n_frames, self.s = seq, n_frames, depth_scale
         self.rn, self.tn = rot_noise, trans_noise
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
         self.bias = bias
         self.height, self.width = 128, 416
         self._index = {}
@@ -46,7 +48,8 @@ class OraclePredictor:
                 continue
             T = se3.relative(gt[a], gt[b])
             T[:3, 3] *= self.s * self.bias
-            noise = se3.vec_to_mat(np.concatenate([self.rng.normal(0, self.tn, 3), self.rng.normal(0, self.rn, 3)]))
+            rng = np.random.default_rng([self.seed, a, b])
+            noise = se3.vec_to_mat(np.concatenate([rng.normal(0, self.tn, 3), rng.normal(0, self.rn, 3)]))
             out.append(T @ noise)
         return np.array(out)
     def prepare_images(self, images):
@@ -61,5 +64,7 @@ class OraclePredictor:
     def _corrupt(self, window):
         """Out of domain: confident but wrong motion (random rotations, random translations)."""
         n = len(window) - 1
-        v = np.concatenate([self.rng.normal(0, 0.5, (n, 3)), self.rng.normal(0, 0.05, (n, 3))], 1)
+        ids = [self._find(im) for im in window]
+        rng = np.random.default_rng([self.seed, 1_000_003] + [1_000_003 if i is None else i for i in ids])
+        v = np.concatenate([rng.normal(0, 0.5, (n, 3)), rng.normal(0, 0.05, (n, 3))], 1)
         return se3.vec_to_mat(v)

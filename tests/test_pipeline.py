@@ -1,6 +1,7 @@
 """The run-time pipeline end to end on the synthetic world, with stand-in networks (tests/oracle.py)."""
 
 import dataclasses
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -161,7 +162,8 @@ class _Faulty:
 class _NaNPredictor(OraclePredictor):
     def predict_poses(self, window):
         out = super().predict_poses(window)
-        if self.rng.random() < 0.2:
+        ids = [1_000_003 if i is None else i for i in map(self._find, window)]
+        if np.random.default_rng([self.seed, 99, *ids]).random() < 0.2:  # a function of the window
             out[0, 0, 3] = np.nan
         return out
 
@@ -716,3 +718,30 @@ def test_pnp_translation_is_loosened_beside_the_network_only_while_its_rotations
     assert w.net_rotation_multiplier() == pytest.approx(4.0)
     assert w.fused_geometry_trans_sigma(alone, fused) == pytest.approx(fused / 4)
     assert weighting(50 * gc.rot_sigma).fused_geometry_trans_sigma(alone, fused) == alone
+
+
+def test_frames_prepared_ahead_change_nothing(seq, full_run):
+    """run_sequence prepares each next frame in a worker thread (its features, the pose network's
+    input and the window it ends): the pipeline's own stages then compute none of them, every
+    prepared window is used, and the trajectories are those of the serial run."""
+    from lvo.pipeline.prefetch import Prefetch
+
+    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
+    pipe = Pipeline(pred, RunConfig(), name="09")
+    predicted = []
+    window = pred.predict_poses_prepared
+    pred.predict_poses_prepared = lambda w: predicted.append(threading.current_thread().name) or window(w)
+    for frame in Prefetch(seq, N, pipe).frames():
+        pipe.push(frame)
+    res = pipe.finish(seq.ground_truth)
+    assert pipe.features.misses == 0 and pipe.features.hits >= N
+    assert pipe.net_inputs.calls == 0
+    assert not pipe._windows_ahead  # each window predicted ahead was taken by its frame
+    # the windows ending at each frame were predicted in the worker; the start-up check's own in the main thread
+    ahead = [name for name in predicted if name.startswith("lvo-prefetch")]
+    assert len(ahead) == N - pred.n_frames + 1
+    serial = run_sequence(seq, pred, RunConfig(), max_frames=N, progress=False, prefetch=False)
+    for r in (res, full_run):  # full_run: run_sequence's default, prepared ahead
+        np.testing.assert_array_equal(r.optimized.poses, serial.optimized.poses)
+        np.testing.assert_array_equal(r.raw.poses, serial.raw.poses)
+        assert r.stats["keyframes_list"] == serial.stats["keyframes_list"]

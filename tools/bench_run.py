@@ -7,6 +7,9 @@ one's own.  Prints one JSON object::
     {"lvo": {"fps", "peak_mb", "ate_rmse", ...}, "baseline": {"fps", "peak_mb", "ate_rmse", ...},
      "fps_ratio": lvo_fps / baseline_fps, ...}
 
+``--serial`` adds lvo without the next frame prepared ahead on a second core
+(:mod:`lvo.pipeline.prefetch`) and ``prefetch_speedup``, the ratio of the two frame rates.
+
 ATE is Sim(3)-aligned (evo); for paths over 100 m the KITTI devkit's t_err/r_err (Sim(3)-aligned)
 of the optimized and the raw network trajectory are added.  Default data: a synthetic 128x416
 sequence rendered here.  A KITTI-length run: ``lvo-synth /tmp/long --sequences 00 --frames 4541
@@ -22,7 +25,7 @@ import tempfile
 import time
 
 
-def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q):
+def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q, prefetch=True):
     from lvo import pipeline
     from lvo.eval import ate
     from lvo.eval.kitti_metric import kitti_metric
@@ -30,7 +33,7 @@ def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q):
     cfg = pipeline.load_run_config()
     seq = pipeline.open_sequence(root, sequence, cfg)
     predictor = None if geometry_only else pipeline.load_predictor(checkpoint)
-    res = pipeline.run_sequence(seq, predictor, cfg, max_frames=max_frames, progress=False)
+    res = pipeline.run_sequence(seq, predictor, cfg, max_frames=max_frames, progress=False, prefetch=prefetch)
     out = {"fps": res.stats["fps"], "peak_mb": pipeline.peak_memory_mb(), "frames": res.stats["frames"],
            "keyframes": res.stats["keyframes"], "frames_lost": res.stats["frames_lost"],
            "mode": res.stats["mode"]}
@@ -65,10 +68,10 @@ def _baseline(root, sequence, max_frames, q):
     q.put(out)
 
 
-def _in_child(target, *args):
+def _in_child(target, *args, **kwargs):
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=target, args=(*args, q))
+    p = ctx.Process(target=target, args=(*args, q), kwargs=kwargs)
     p.start()
     while True:
         try:
@@ -86,6 +89,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-frames", type=int)
     ap.add_argument("--checkpoint")
     ap.add_argument("--geometry-only", action="store_true")
+    ap.add_argument("--serial", action="store_true",
+                    help="also run lvo without preparing the next frame ahead (lvo.pipeline.prefetch): "
+                         "'serial' and 'prefetch_speedup' in the output")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="lvo-bench-run-") as tmp:
         root = args.root
@@ -96,10 +102,15 @@ def main(argv=None) -> int:
             write_synthetic_dataset(tmp, [int(args.sequence)], frames=args.frames, height=128, width=416,
                                     texture="normal", lighting="normal", seed=0, progress=False)
         lvo = _in_child(_lvo, root, args.sequence, args.checkpoint, args.max_frames, args.geometry_only)
+        serial = (_in_child(_lvo, root, args.sequence, args.checkpoint, args.max_frames, args.geometry_only,
+                            prefetch=False) if args.serial else None)
         base = _in_child(_baseline, root, args.sequence, args.max_frames)
     result = {"lvo": lvo, "baseline": base, "fps_ratio": lvo["fps"] / base["fps"],
               "data": {"root": args.root or "synthetic", "sequence": args.sequence,
                        "resolution": "128x416" if args.root is None else "native"}}
+    if serial is not None:
+        result["serial"] = serial
+        result["prefetch_speedup"] = lvo["fps"] / serial["fps"]
     json.dump(result, sys.stdout, indent=2)
     print()
     return 0

@@ -176,6 +176,10 @@ class FrameFeatures:
         self._frames.put(key, ff)
         return ff
 
+    def put(self, ff: FrontFrame) -> None:
+        """Remember ``ff`` (prepared ahead, with its own detector: :mod:`lvo.pipeline.prefetch`)."""
+        self._frames.put(int(ff.index), ff)
+
     def trim(self, keep: int) -> None:
         """Remember at most ``keep`` frames from now on (the oldest go first)."""
         self._frames.trim(keep)

@@ -44,6 +44,10 @@ class DepthCache:
         self.cache.append((image, depth))
         return depth
 
+    def put(self, image: np.ndarray, depth: np.ndarray) -> None:
+        """Remember ``depth`` as the network's map of ``image`` (computed ahead: :mod:`lvo.pipeline.prefetch`)."""
+        self.cache.append((image, depth))
+
 
 class SensorDepth:
     """The sensor's depth as the front end's ``depth_fn``: the depth of the recent frame with that image."""
@@ -84,6 +88,10 @@ class NetInputs:
         self._items.put(id(image), (image, x))
         return x
 
+    def put(self, image: np.ndarray, x: Any) -> None:
+        """Remember ``x`` as the input of ``image`` (computed ahead: :mod:`lvo.pipeline.prefetch`)."""
+        self._items.put(id(image), (image, x))
+
     def trim(self, keep: int) -> None:
         """Remember at most ``keep`` images from now on (the oldest go first)."""
         self._items.trim(keep)
@@ -93,8 +101,10 @@ class PoseWindows:
     """Feeds the pose network frame by frame; remembers the raw chain.  ``inputs``: a shared
     :class:`NetInputs` of ``predictor`` (default: each frame prepared here)."""
 
-    def __init__(self, predictor: Predictor, inputs: NetInputs | None = None):
+    def __init__(self, predictor: Predictor, inputs: NetInputs | None = None, ahead: dict | None = None):
         self.predictor = predictor
+        # frame -> the adjacent poses of the window ending there, predicted ahead (lvo.pipeline.prefetch)
+        self.ahead: dict[int, np.ndarray] = ahead if ahead is not None else {}
         self.inputs = inputs if inputs is not None else NetInputs(predictor, keep=predictor.n_frames)
         self.n = predictor.n_frames
         self.buffer: deque = deque(maxlen=self.n)
@@ -106,10 +116,14 @@ class PoseWindows:
         """Add frame ``t``; the window's adjacent poses ``(n-1, 4, 4)`` once it is full and finite."""
         t0 = time.perf_counter()
         self.buffer.append(self.inputs(image))
+        ready = self.ahead.pop(t, None)
         if len(self.buffer) < self.n:
             return None
-        adj = self.predictor.predict_poses_prepared(list(self.buffer))
-        self.seconds += time.perf_counter() - t0
+        if ready is not None:
+            adj = ready
+        else:
+            adj = self.predictor.predict_poses_prepared(list(self.buffer))
+            self.seconds += time.perf_counter() - t0
         if not np.all(np.isfinite(adj)):
             self.failures += 1
             logger.debug("pose network: non-finite window ending at frame %d", t)

@@ -30,10 +30,12 @@ apart).  Network priors are weighted by their agreement with the geometry
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import resource
 import time
+from collections.abc import Generator
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +58,7 @@ from .frontend import NO_GRAY, NO_IMAGE, Tracking
 from .landmarks import LandmarkAdmission
 from .metric import MetricScale
 from .networks import DepthCache, NetInputs, PoseWindows, SensorDepth
+from .prefetch import Prefetch, Prepared
 from .threads import one_blas_thread
 from .types import FrameKind, FrontendResult, Mode, PoseEstimate, Predictor, RunResult, Sequence
 from .weighting import Weighting
@@ -140,6 +143,7 @@ class Pipeline:
         self._detail_weights: dict | None = None  # the graph's and the network's weights per detail band
         self._fill: dict[int, np.ndarray] = {}  # frames before the first localized one: extrapolated poses
         self._last_estimate: PoseEstimate | None = None
+        self._windows_ahead: dict[int, np.ndarray] = {}  # pose-network windows predicted ahead, by last frame
         if mode is not None:
             self._build(mode, pose_ok=mode is Mode.FULL)
 
@@ -173,7 +177,11 @@ class Pipeline:
             self.metric_depth = (
                 self.depth_fn if self.depth_fn is not None or self.predictor is None else DepthCache(self.predictor)
             )
-        self.windows = PoseWindows(self.predictor, self.net_inputs) if self.predictor is not None else None
+        self.windows = (
+            PoseWindows(self.predictor, self.net_inputs, ahead=self._windows_ahead)
+            if self.predictor is not None
+            else None
+        )
         self.n_win = self.predictor.n_frames if self.predictor is not None else 0
         self.tracking = Tracking(
             cfg.tracking, cfg.frontend, cfg.init, tracker_cfg, self.depth_fn, depth_on, self.guided, self.features
@@ -226,6 +234,27 @@ class Pipeline:
             self.net_inputs.trim(1)
 
     # ------------------------------------------------------------------ streaming
+    def wants_network_depth(self) -> bool:
+        """Whether the run now reads the depth network's maps (its mode decided, depth in it)."""
+        if self.mode is None:  # the stages are built once the start-up check has decided
+            return False
+        return isinstance(getattr(self, "depth_fn", None), DepthCache) or isinstance(
+            getattr(self, "metric_depth", None), DepthCache
+        )
+
+    def accept(self, prepared: Prepared) -> None:
+        """What was computed ahead for the next frame (:class:`lvo.pipeline.prefetch.Prefetch`), into
+        the stages' caches; that frame is pushed next."""
+        image = prepared.frame.image
+        self.features.put(prepared.features)
+        if self.net_inputs is not None and prepared.net_input is not None:
+            self.net_inputs.put(image, prepared.net_input)
+        if prepared.window is not None:
+            self._windows_ahead[int(prepared.frame.index)] = prepared.window
+        if prepared.depth is not None:
+            for cache in {id(c): c for c in (self.depth_fn, self.metric_depth) if isinstance(c, DepthCache)}.values():
+                cache.put(image, prepared.depth)
+
     def push(self, frame: Frame) -> PoseEstimate:
         """Process the next frame; its pose (a guess while the start-up check holds the first frames)."""
         t = len(self.times)
@@ -615,11 +644,13 @@ def run_sequence(
     depth_source: str = "network",
     camera_height: float | None = None,
     adapter: Any = None,
+    prefetch: bool = True,
 ) -> RunResult:
     """Run the pipeline over a sequence (``len``, ``[i] -> Frame``, ``name``, ``times``,
     ``ground_truth``).  ``predictor`` None: the geometry-only pipeline (ORB initialization,
     PnP, reprojection factors; no network factors, no depth priors).  ``depth_source``,
-    ``camera_height`` and ``adapter``: see :class:`Pipeline`."""
+    ``camera_height`` and ``adapter``: see :class:`Pipeline`.  ``prefetch``: prepare the next frame on a
+    second core (:mod:`lvo.pipeline.prefetch`; the trajectories are the same either way)."""
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     if n < 2:
         raise InputError("a sequence needs at least 2 frames", seq.dir)
@@ -635,12 +666,18 @@ def run_sequence(
         from tqdm import tqdm
 
         bar = tqdm(total=n, desc=f"lvo-run {seq.name}", unit="frame", dynamic_ncols=True)
-    for t in range(n):
-        pipe.push(seq[t])
-        if bar is not None:
-            bar.update(1)
-            if t % 10 == 0 and pipe.mode is not None:
-                bar.set_postfix(kf=len(set(pipe.keyframes)), lost=len(pipe.tracking.lost))
+    # the next frame's reading, detection and network passes on a second core (not with online adaptation,
+    # whose weights change between frames)
+    frames: Generator[Any, None, None] = (
+        Prefetch(seq, n, pipe).frames() if prefetch and adapter is None else (seq[t] for t in range(n))
+    )
+    with contextlib.closing(frames):
+        for t, frame in enumerate(frames):
+            pipe.push(frame)
+            if bar is not None:
+                bar.update(1)
+                if t % 10 == 0 and pipe.mode is not None:
+                    bar.set_postfix(kf=len(set(pipe.keyframes)), lost=len(pipe.tracking.lost))
     if bar is not None:
         bar.close()
     return pipe.finish(*evaluation_reference(seq))
