@@ -55,7 +55,14 @@ def finite_pose(T: np.ndarray | None) -> bool:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return False
     R = T[:3, :3]
-    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0)
+    # np.allclose(R R^T, I, atol=1e-6) written out (it costs ~0.1 ms, called several times a frame)
+    if not bool((np.abs(R @ R.T - _EYE3) <= _ORTHO_TOL).all()):
+        return False
+    return bool(np.linalg.det(R) > 0)
+
+
+_EYE3 = np.eye(3)
+_ORTHO_TOL = 1e-6 + 1e-5 * _EYE3  # allclose's atol + rtol * |I|
 
 
 def ransac_order(n: int, rng: np.random.Generator | None) -> np.ndarray | None:

@@ -51,13 +51,17 @@ class RunningMedian:
 
     def __init__(self, n: int):
         self.values: deque = deque(maxlen=n)
+        self._median: float | None = None  # computed once per new value (read per factor)
 
     def add(self, v: float) -> None:
         if np.isfinite(v):
             self.values.append(float(v))
+            self._median = None
 
     def median(self) -> float | None:
-        return float(np.median(self.values)) if self.values else None
+        if self._median is None and self.values:
+            self._median = float(np.median(self.values))
+        return self._median
 
     def __len__(self) -> int:
         return len(self.values)
