@@ -44,10 +44,6 @@ class DepthCache:
         self.cache.append((image, depth))
         return depth
 
-    def put(self, image: np.ndarray, depth: np.ndarray) -> None:
-        """Remember ``depth`` as the network's map of ``image`` (computed ahead: :mod:`lvo.pipeline.prefetch`)."""
-        self.cache.append((image, depth))
-
 
 class SensorDepth:
     """The sensor's depth as the front end's ``depth_fn``: the depth of the recent frame with that image."""

@@ -1,8 +1,8 @@
 """The next frame prepared on a second core while the pipeline runs the current one.
 
 A run's per-frame work splits in two.  What depends only on the frames (reading the image, the
-ORB detection, the pose network's input and its prediction over the window the frame ends, the
-depth network's map) can run ahead; what depends on the run's state (tracking, the graph) cannot.
+ORB detection, the pose network's input and its prediction over the window the frame ends) can
+run ahead; what depends on the run's state (tracking, the graph) cannot.
 :class:`Prefetch` does the first part of frame ``t+1`` in one worker thread while the main thread
 runs frame ``t``.  OpenCV and torch release the GIL in their kernels, so on two cores the two
 parts overlap; iSAM2's update holds it (gtsam's bindings do not release it), so the worker waits
@@ -11,13 +11,12 @@ during updates, which the main thread's share of a frame leaves time for.
 The worker computes exactly what the stages would: the same functions on the same inputs, in
 frame order, with its own ORB detector (OpenCV objects are not shared between threads).  The
 results go into the stages' caches (:class:`~lvo.frontend.features.FrameFeatures`,
-:class:`~lvo.pipeline.networks.NetInputs`, :class:`~lvo.pipeline.networks.PoseWindows`,
-:class:`~lvo.pipeline.networks.DepthCache`) before the frame is pushed, so a run's trajectories
-are the same with and without it.  The depth network's map is not prepared ahead by default: only
-keyframes read it, and which frames they are is known only after tracking; preparing it for every
-frame cost more than it saved (TUM fr1/rpy, 300 frames: 20.6 s against 17.1 s without, the serial
-run 21.2 s).  Not with online adaptation: the weights change between frames, and a prediction made
-ahead would be made with the previous ones.
+:class:`~lvo.pipeline.networks.NetInputs`, :class:`~lvo.pipeline.networks.PoseWindows`) before
+the frame is pushed, so a run's trajectories are the same with and without it.  The depth
+network's map is not prepared ahead: only keyframes read it, and which frames they are is known
+only after tracking; preparing it for every frame cost more than it saved (TUM fr1/rpy, 300
+frames: 20.6 s against 17.1 s without, the serial run 21.2 s).  Not with online adaptation: the
+weights change between frames, and a prediction made ahead would be made with the previous ones.
 """
 
 from __future__ import annotations
@@ -51,19 +50,17 @@ class Prepared:
     features: FrontFrame
     net_input: Any = None
     window: np.ndarray | None = None  # the pose network's adjacent poses over the window ending here
-    depth: np.ndarray | None = None
 
 
 class Prefetch:
     """Frames ``0..n-1`` of ``seq`` for ``pipe``, each prepared in a worker thread ``ahead`` frames
     before it is pushed (:meth:`frames` yields them in order, their results already in the caches)."""
 
-    def __init__(self, seq: Sequence, n: int, pipe: Pipeline, ahead: int = 1, depth: bool = False):
+    def __init__(self, seq: Sequence, n: int, pipe: Pipeline, ahead: int = 1):
         if ahead < 1:
             raise ValueError(f"ahead must be at least 1, got {ahead}")
         self.seq, self.n, self.pipe, self.ahead = seq, int(n), pipe, int(ahead)
         self.predictor = pipe.predictor
-        self.depth_ahead = depth
         self.detector = OrbDetector(pipe.config.frontend)
         self._inputs: deque = deque(maxlen=self.predictor.n_frames if self.predictor is not None else 1)
 
@@ -78,8 +75,6 @@ class Prefetch:
             self._inputs.append(out.net_input)
             if len(self._inputs) == self._inputs.maxlen:
                 out.window = p.predict_poses_prepared(list(self._inputs))
-            if self.depth_ahead and self.pipe.wants_network_depth():
-                out.depth = p.predict_depth(np.asarray(frame.image, np.float32)[None])[0]
         return out
 
     def frames(self) -> Generator[Any, None, None]:

@@ -234,14 +234,6 @@ class Pipeline:
             self.net_inputs.trim(1)
 
     # ------------------------------------------------------------------ streaming
-    def wants_network_depth(self) -> bool:
-        """Whether the run now reads the depth network's maps (its mode decided, depth in it)."""
-        if self.mode is None:  # the stages are built once the start-up check has decided
-            return False
-        return isinstance(getattr(self, "depth_fn", None), DepthCache) or isinstance(
-            getattr(self, "metric_depth", None), DepthCache
-        )
-
     def accept(self, prepared: Prepared) -> None:
         """What was computed ahead for the next frame (:class:`lvo.pipeline.prefetch.Prefetch`), into
         the stages' caches; that frame is pushed next."""
@@ -251,9 +243,6 @@ class Pipeline:
             self.net_inputs.put(image, prepared.net_input)
         if prepared.window is not None:
             self._windows_ahead[int(prepared.frame.index)] = prepared.window
-        if prepared.depth is not None:
-            for cache in {id(c): c for c in (self.depth_fn, self.metric_depth) if isinstance(c, DepthCache)}.values():
-                cache.put(image, prepared.depth)
 
     def push(self, frame: Frame) -> PoseEstimate:
         """Process the next frame; its pose (a guess while the start-up check holds the first frames)."""
