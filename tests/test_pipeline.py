@@ -723,7 +723,7 @@ def test_pnp_translation_is_loosened_beside_the_network_only_while_its_rotations
 def test_frames_prepared_ahead_change_nothing(seq, full_run):
     """run_sequence prepares each next frame in a worker thread (its features, the pose network's
     input and the window it ends): the pipeline's own stages then compute none of them, every
-    prepared window is used, and the trajectories are those of the serial run."""
+    prepared window is used, and the trajectories are those of the serial run (``prefetch: false``)."""
     from lvo.pipeline.prefetch import Prefetch
 
     pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
@@ -740,7 +740,9 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run):
     # the windows ending at each frame were predicted in the worker; the start-up check's own in the main thread
     ahead = [name for name in predicted if name.startswith("lvo-prefetch")]
     assert len(ahead) == N - pred.n_frames + 1
-    serial = run_sequence(seq, pred, RunConfig(), max_frames=N, progress=False, prefetch=False)
+    predicted.clear()
+    serial = run_sequence(seq, pred, RunConfig(prefetch=False), max_frames=N, progress=False)
+    assert predicted and not any(name.startswith("lvo-prefetch") for name in predicted)  # one thread, as configured
     for r in (res, full_run):  # full_run: run_sequence's default, prepared ahead
         np.testing.assert_array_equal(r.optimized.poses, serial.optimized.poses)
         np.testing.assert_array_equal(r.raw.poses, serial.raw.poses)

@@ -166,6 +166,9 @@ class RunConfig:
         int | None, Check(ge=0, le=3, doc="KITTI camera: 2 (colour), 0 (gray); null: 2 if present, else 0")
     ] = None
     batch_lm: Annotated[bool, doc("a batch Levenberg-Marquardt pass over the last graph segment at the end")] = False
+    prefetch: Annotated[
+        bool, doc("prepare the next frame on a second core (lvo.pipeline.prefetch); false: the run keeps to one")
+    ] = True
     frontend: Annotated[FrontendConfig, doc("ORB detection and matching (lvo.frontend.FrontendConfig)")] = field(
         default_factory=FrontendConfig
     )

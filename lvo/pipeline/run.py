@@ -633,13 +633,14 @@ def run_sequence(
     depth_source: str = "network",
     camera_height: float | None = None,
     adapter: Any = None,
-    prefetch: bool = True,
+    prefetch: bool | None = None,
 ) -> RunResult:
     """Run the pipeline over a sequence (``len``, ``[i] -> Frame``, ``name``, ``times``,
     ``ground_truth``).  ``predictor`` None: the geometry-only pipeline (ORB initialization,
     PnP, reprojection factors; no network factors, no depth priors).  ``depth_source``,
     ``camera_height`` and ``adapter``: see :class:`Pipeline`.  ``prefetch``: prepare the next frame on a
-    second core (:mod:`lvo.pipeline.prefetch`; the trajectories are the same either way)."""
+    second core (:mod:`lvo.pipeline.prefetch`; the trajectories are the same either way); None: the
+    config's ``prefetch``."""
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     if n < 2:
         raise InputError("a sequence needs at least 2 frames", seq.dir)
@@ -657,8 +658,9 @@ def run_sequence(
         bar = tqdm(total=n, desc=f"lvo-run {seq.name}", unit="frame", dynamic_ncols=True)
     # the next frame's reading, detection and network passes on a second core (not with online adaptation,
     # whose weights change between frames)
+    ahead = pipe.config.prefetch if prefetch is None else prefetch
     frames: Generator[Any, None, None] = (
-        Prefetch(seq, n, pipe).frames() if prefetch and adapter is None else (seq[t] for t in range(n))
+        Prefetch(seq, n, pipe).frames() if ahead and adapter is None else (seq[t] for t in range(n))
     )
     with contextlib.closing(frames):
         for t, frame in enumerate(frames):
