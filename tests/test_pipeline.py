@@ -743,6 +743,7 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run):
     predicted.clear()
     serial = run_sequence(seq, pred, RunConfig(prefetch=False), max_frames=N, progress=False)
     assert predicted and not any(name.startswith("lvo-prefetch") for name in predicted)  # one thread, as configured
+    assert (res.stats["frames_prepared_ahead"], serial.stats["frames_prepared_ahead"]) == (N, 0)
     for r in (res, full_run):  # full_run: run_sequence's default, prepared ahead
         np.testing.assert_array_equal(r.optimized.poses, serial.optimized.poses)
         np.testing.assert_array_equal(r.raw.poses, serial.raw.poses)

@@ -144,6 +144,7 @@ class Pipeline:
         self._fill: dict[int, np.ndarray] = {}  # frames before the first localized one: extrapolated poses
         self._last_estimate: PoseEstimate | None = None
         self._windows_ahead: dict[int, np.ndarray] = {}  # pose-network windows predicted ahead, by last frame
+        self.prepared_ahead = 0  # frames prepared on a second core (lvo.pipeline.prefetch)
         if mode is not None:
             self._build(mode, pose_ok=mode is Mode.FULL)
 
@@ -238,6 +239,7 @@ class Pipeline:
         """What was computed ahead for the next frame (:class:`lvo.pipeline.prefetch.Prefetch`), into
         the stages' caches; that frame is pushed next."""
         image = prepared.frame.image
+        self.prepared_ahead += 1
         self.features.put(prepared.features)
         if self.net_inputs is not None and prepared.net_input is not None:
             self.net_inputs.put(image, prepared.net_input)
@@ -579,6 +581,7 @@ class Pipeline:
             "seconds": seconds,
             "fps": n / seconds if seconds > 0 else None,
             "fps_online": n / seconds_online if seconds_online > 0 else None,
+            "frames_prepared_ahead": self.prepared_ahead,
             "keyframes": len(set(self.keyframes)),
             "keyframes_list": sorted(set(self.keyframes)),
             "frames_lost": len(tr.lost),
