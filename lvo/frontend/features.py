@@ -173,11 +173,12 @@ class FrameFeatures:
             return ff
         self.misses += 1
         ff = prepare_frame(frame, self.config, self.detector)
-        self._frames.put(key, ff)
+        self.put(ff)
         return ff
 
     def put(self, ff: FrontFrame) -> None:
-        """Remember ``ff`` (prepared ahead, with its own detector: :mod:`lvo.pipeline.prefetch`)."""
+        """Remember ``ff`` under its frame's index (also a frame prepared ahead, with another detector:
+        :mod:`lvo.pipeline.prefetch`)."""
         self._frames.put(int(ff.index), ff)
 
     def trim(self, keep: int) -> None:

@@ -81,11 +81,11 @@ class NetInputs:
             return hit[1]
         self.calls += 1
         x = self.predictor.prepare_images(image[None])[0]
-        self._items.put(id(image), (image, x))
+        self.put(image, x)
         return x
 
     def put(self, image: np.ndarray, x: Any) -> None:
-        """Remember ``x`` as the input of ``image`` (computed ahead: :mod:`lvo.pipeline.prefetch`)."""
+        """Remember ``x`` as the input of ``image`` (also one computed ahead: :mod:`lvo.pipeline.prefetch`)."""
         self._items.put(id(image), (image, x))
 
     def trim(self, keep: int) -> None:
