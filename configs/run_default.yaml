@@ -73,7 +73,7 @@ graph:  # the keyframe graph (lvo.graph.GraphConfig)
   depth_kernel_param: null       # its parameter (null: default)
   relinearize_threshold: 0.1     # iSAM2 relinearization threshold
   relinearize_skip: 10           # iSAM2 relinearizes every N updates
-  factorization: QR              # iSAM2 factorization (Cholesky fails on long chains)
+  factorization: auto            # iSAM2 factorization; auto: Cholesky, QR from the first indeterminate system on
   batch_max_iterations: 100      # Levenberg-Marquardt iterations of --batch-lm
   batch_ordering: COLAMD         # Levenberg-Marquardt ordering
   orthonormal_tol: 1.0e-06       # |R^T R - I| above this: re-orthonormalized

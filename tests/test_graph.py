@@ -497,3 +497,38 @@ def test_add_window_translation_scale_scales_only_translations():
            if isinstance(factors.at(i), gtsam.BetweenFactorPose3) and list(factors.at(i).keys()) == [X(0), X(2)]]
     assert len(T02) == 1
     np.testing.assert_allclose(T02[0], scale_translation(adj[0] @ adj[1], 2.0), atol=1e-12)
+
+
+def _two_view_graph(factorization, baseline):
+    """Two cameras held by priors ``baseline`` apart, sideways, and points 10 m ahead seen by both: a
+    baseline of 1e-4 m leaves each point's depth with ~1e-5 of the information across it."""
+    g = KeyframeGraph(GraphConfig(factorization=factorization), calibration=K)
+    poses = [np.eye(4), se3.make(np.eye(3), [baseline, 0.0, 0.0])]
+    pts = np.array([[0.3, -0.2, 10.0], [-1.0, 0.5, 12.0], [2.0, 1.0, 9.0]])
+    for i, T in enumerate(poses):
+        g.add_node(i, T, prior=True)
+    for j, p in enumerate(pts):
+        g.add_landmark(j, p + [0.0, 0.0, 0.5])
+        for i, T in enumerate(poses):
+            q = se3.invert(T)[:3, :3] @ p + se3.invert(T)[:3, 3]
+            g.add_projection(i, j, (K @ q)[:2] / q[2])
+    g.update()
+    return g
+
+
+def test_auto_factorization_goes_on_with_qr_where_cholesky_is_indeterminate():
+    wide = {f: _two_view_graph(f, 1.0) for f in ("auto", "QR")}
+    assert wide["auto"].stats()["factorization"] == "CHOLESKY" and wide["auto"].stats()["qr_switches"] == 0
+    for f, g in wide.items():
+        assert g.stats()["failed_updates"] == 0 and g.is_committed(1)
+        np.testing.assert_allclose(g.landmarks()[1], wide["QR"].landmarks()[1], atol=1e-6)
+
+    narrow = {f: _two_view_graph(f, 1e-4) for f in ("auto", "QR", "CHOLESKY")}
+    assert narrow["CHOLESKY"].stats()["failed_updates"] == 1           # Cholesky alone drops the batch
+    assert narrow["CHOLESKY"].stats()["rejected"]["update_failed"] > 0
+    s = narrow["auto"].stats()
+    assert s["failed_updates"] == 0 and s["rejected_total"] == 0 and s["qr_switches"] == 1
+    assert s["factorization"] == "QR" and s["variables_pending"] == 0 and len(narrow["auto"].landmarks()[0]) == 3
+    # the same batch solved with QR from the start gives the same estimate
+    np.testing.assert_allclose(narrow["auto"].landmarks()[1], narrow["QR"].landmarks()[1], atol=1e-9)
+    np.testing.assert_allclose(narrow["auto"].poses(), narrow["QR"].poses(), atol=1e-9)

@@ -316,6 +316,7 @@ STAT_MEANINGS = {
     "rejected_factors": "graph factors refused before entering the graph (bad pose, sigmas, keys, landmark)",
     "graph_segments": "graph segments the run was optimized in (graph.segment_frames)",
     "failed_updates": "graph updates that failed: iSAM2 rebuilt without the batch, or a batch LM pass dropped",
+    "graph_qr_switches": "graph segments whose Cholesky steps met an indeterminate system and went on with QR",
     "network_poses": "pose-network between factors were in the graph",
     "depth_source": "where depth came from: the network, the sensor, or none",
     "camera_height_m": "camera height above the ground used to make the trajectory metric",

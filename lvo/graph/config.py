@@ -34,9 +34,10 @@ class GraphConfig:
     depth_kernel_param: Annotated[float | None, positive("its parameter (null: default)")] = None
     relinearize_threshold: Annotated[float, positive("iSAM2 relinearization threshold")] = 0.1
     relinearize_skip: Annotated[int, at_least(1, "iSAM2 relinearizes every N updates")] = 10
-    factorization: Annotated[Literal["QR", "CHOLESKY"], doc("iSAM2 factorization (Cholesky fails on long chains)")] = (
-        "QR"
-    )
+    factorization: Annotated[
+        Literal["auto", "QR", "CHOLESKY"],
+        doc("iSAM2 factorization; auto: Cholesky, QR from the first indeterminate system on"),
+    ] = "auto"
     batch_max_iterations: Annotated[int, at_least(1, "Levenberg-Marquardt iterations of --batch-lm")] = 100
     batch_ordering: Annotated[Literal["COLAMD", "METIS"], doc("Levenberg-Marquardt ordering")] = "COLAMD"
     orthonormal_tol: Annotated[float, positive("|R^T R - I| above this: re-orthonormalized")] = 1e-6

@@ -79,5 +79,6 @@ class SegmentedGraph:
             "landmarks": sum(st["landmarks"] for st in seg),
             "rejected_total": sum(st["rejected_total"] for st in seg),
             "failed_updates": sum(st["failed_updates"] for st in seg),
+            "qr_switches": sum(st["qr_switches"] for st in seg),
             "segments": len(seg),
         }

@@ -34,8 +34,12 @@ Faults
     dropped, counted and logged, and the graph stays usable.  No NaN ever reaches gtsam.
 
 Solvers
-    ``update()``: one iSAM2 step (QR factorization: Cholesky fails with an indeterminate system
-    around 3,000 poses), returning the newest node's pose cheaply (``calculateEstimatePose3``).
+    ``update()``: one iSAM2 step, returning the newest node's pose cheaply
+    (``calculateEstimatePose3``).  ``factorization: auto`` (the default) starts with Cholesky, about
+    twice as fast, and where Cholesky meets a system it finds indeterminate (a point seen with almost
+    no parallax, or a long weakly-held chain: the normal equations square the condition number) the
+    graph is rebuilt with QR from its committed factors, the same batch is solved again, and QR is
+    kept (``stats()["qr_switches"]``); nothing is dropped.
     ``optimize_batch()``: Levenberg-Marquardt with ``MULTIFRONTAL_QR`` over all committed factors,
     started from the iSAM2 estimate; returns all node poses ``(N, 4, 4)`` in id order.
 """
@@ -93,6 +97,7 @@ class _Counts:
     orthonormalized: int = 0
     failed_updates: int = 0
     rebuilds: int = 0
+    qr_switches: int = 0
 
 
 class KeyframeGraph:
@@ -107,6 +112,7 @@ class KeyframeGraph:
         validate(config, "graph config", "graph.")
         self.config = config
         self.calibration = None if calibration is None else to_calibration(calibration)
+        self._factorization = "CHOLESKY" if config.factorization == "auto" else config.factorization
         self._isam = self._new_isam()
         self._initial: dict[int, Pose3 | np.ndarray] = {}  # gtsam key -> Pose3 / (3,) point
         self._committed: set[int] = set()  # keys inside iSAM2
@@ -128,7 +134,7 @@ class KeyframeGraph:
 
     def _new_isam(self) -> gtsam.ISAM2:
         p = gtsam.ISAM2Params()
-        p.setFactorization(self.config.factorization)
+        p.setFactorization(self._factorization)
         p.setRelinearizeThreshold(float(self.config.relinearize_threshold))
         p.relinearizeSkip = int(self.config.relinearize_skip)
         return gtsam.ISAM2(p)
@@ -518,6 +524,8 @@ class KeyframeGraph:
                 raise RuntimeError("iSAM2 returned a non-finite estimate")
         except Exception as exc:  # gtsam raises RuntimeError; a Python factor may raise anything
             self._committed.difference_update(new_vars)
+            if self._switch_to_qr(exc):
+                return self.update()  # the same batch, now with QR
             self._recover(ready, exc)
             return self._newest_pose
         for rec, idx in zip(ready, indices):
@@ -526,6 +534,23 @@ class KeyframeGraph:
         self._newest_pose = pose
         self._batch = None
         return pose
+
+    def _switch_to_qr(self, exc: Exception) -> bool:
+        """Under ``factorization: auto``, a Cholesky step that met an indeterminate system: iSAM2 is
+        rebuilt with QR from the committed factors (the failed update's are not kept) and QR stays.
+        False where that does not apply (the failure is then handled by :meth:`_recover`)."""
+        if self.config.factorization != "auto" or self._factorization != "CHOLESKY":
+            return False
+        if re.search("indetermin", str(exc), re.IGNORECASE) is None:
+            return False
+        self._factorization = "QR"
+        self._counts.qr_switches += 1
+        logger.info(
+            "graph: Cholesky met an indeterminate system (%s); rebuilt with QR, which the graph keeps",
+            str(exc).strip().splitlines()[0],
+        )
+        self._rebuild()
+        return True
 
     def _recover(self, ready: list[_Record], exc: Exception) -> None:
         """Rebuild iSAM2 from the previously committed factors; drop the failed batch."""
@@ -536,13 +561,18 @@ class KeyframeGraph:
             len(ready),
             str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__,
         )
-        try:  # the linearization point: the last accepted state (the failed step's delta is not trusted)
-            est = self._isam.getLinearizationPoint()
-        except Exception:
-            est = None
         for rec in ready:
             self._drop(rec)
             self._reject("update_failed")
+        self._rebuild()
+
+    def _rebuild(self) -> None:
+        """A new iSAM2 from the committed factors, started from the last linearization point (the
+        failed step's delta is not trusted); kept factors that are ill-posed themselves are dropped."""
+        try:
+            est = self._isam.getLinearizationPoint()
+        except Exception:
+            est = None
         committed = set(self._committed)
         start = {}
         for k in committed:
@@ -736,7 +766,8 @@ class KeyframeGraph:
 
     def stats(self) -> dict:
         """Counts: nodes, landmarks, committed/pending factors and variables, rejected factors by reason,
-        re-orthonormalized inputs, failed updates, iSAM2 rebuilds."""
+        re-orthonormalized inputs, failed updates, iSAM2 rebuilds; the factorization in use and how
+        often ``auto`` switched to QR."""
         pend_vars = {k for r in self._pending.values() for k in r.keys if k not in self._committed}
         c = self._counts
         return {
@@ -751,4 +782,6 @@ class KeyframeGraph:
             "orthonormalized": c.orthonormalized,
             "failed_updates": c.failed_updates,
             "rebuilds": c.rebuilds,
+            "factorization": self._factorization,
+            "qr_switches": c.qr_switches,
         }

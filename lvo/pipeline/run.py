@@ -609,6 +609,7 @@ class Pipeline:
             "rejected_factors": gs["rejected_total"],
             "graph_segments": gs["segments"],
             "failed_updates": gs["failed_updates"],
+            "graph_qr_switches": gs["qr_switches"],
             "network_poses": self.use_net,
             "network_detail_frames": self.config.fusion.network_detail_frames if self.net_detail else 0,
             "network_detail_weights": self._detail_weights,
