@@ -338,6 +338,8 @@ def test_stream_kitti_mini_equals_lvo_run(server, kitti_mini, tmp_path):
     assert mine["estimates"] == theirs["estimates"]
     run_mine, run_theirs = mine["run"]["seq1"], theirs["run"]["seq1"]
     assert run_mine["frames_dropped"] == 0 and run_mine["mode"] == run_theirs["mode"]
+    # frames queued behind the running one were decoded and detected ahead, and changed nothing above
+    assert 0 < run_mine["frames_prepared_ahead"] < 51
     assert run_mine["stream_fps"] > 0 and run_mine["latency_p95_ms"] >= run_mine["latency_median_ms"]
     for name in ("seq1_top_view.png", "seq1_error_over_distance.png", "report.md"):
         assert (out / name).is_file()
@@ -615,6 +617,7 @@ def test_drop_oldest_reports_drops_and_runs_the_rest(geo_server, synth_09, tmp_p
     assert sorted(set(kept) | set(res.dropped)) == list(range(len(src)))
     assert not set(kept) & set(res.dropped)
     assert res.run.stats["frames_dropped"] == len(res.dropped)
+    assert res.run.stats["frames_prepared_ahead"] > 0   # prepared while waiting, some of them then dropped
     pipe = Pipeline(None, name="09")
     for i in kept:
         pipe.push(src[i])

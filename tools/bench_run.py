@@ -8,7 +8,8 @@ one's own.  Prints one JSON object::
      "fps_ratio": lvo_fps / baseline_fps, ...}
 
 ``--serial`` adds lvo without the next frame prepared ahead on a second core
-(:mod:`lvo.pipeline.prefetch`) and ``prefetch_speedup``, the ratio of the two frame rates.
+(:mod:`lvo.pipeline.prefetch`) and ``prefetch_speedup``, the ratio of the two frame rates;
+``--config RUN.yaml`` runs lvo with those settings (for example ``graph: {factorization: QR}``).
 
 ATE is Sim(3)-aligned (evo); for paths over 100 m the KITTI devkit's t_err/r_err (Sim(3)-aligned)
 of the optimized and the raw network trajectory are added.  Default data: a synthetic 128x416
@@ -25,12 +26,12 @@ import tempfile
 import time
 
 
-def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q, prefetch=True):
+def _lvo(root, sequence, checkpoint, max_frames, geometry_only, q, prefetch=True, config=None):
     from lvo import pipeline
     from lvo.eval import ate
     from lvo.eval.kitti_metric import kitti_metric
 
-    cfg = pipeline.load_run_config()
+    cfg = pipeline.load_run_config(config)
     seq = pipeline.open_sequence(root, sequence, cfg)
     predictor = None if geometry_only else pipeline.load_predictor(checkpoint)
     res = pipeline.run_sequence(seq, predictor, cfg, max_frames=max_frames, progress=False, prefetch=prefetch)
@@ -89,6 +90,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-frames", type=int)
     ap.add_argument("--checkpoint")
     ap.add_argument("--geometry-only", action="store_true")
+    ap.add_argument("--config", help="an lvo-run config file (default: the shipped defaults)")
     ap.add_argument("--serial", action="store_true",
                     help="also run lvo without preparing the next frame ahead (lvo.pipeline.prefetch): "
                          "'serial' and 'prefetch_speedup' in the output")
@@ -101,9 +103,10 @@ def main(argv=None) -> int:
             root = tmp
             write_synthetic_dataset(tmp, [int(args.sequence)], frames=args.frames, height=128, width=416,
                                     texture="normal", lighting="normal", seed=0, progress=False)
-        lvo = _in_child(_lvo, root, args.sequence, args.checkpoint, args.max_frames, args.geometry_only)
+        lvo = _in_child(_lvo, root, args.sequence, args.checkpoint, args.max_frames, args.geometry_only,
+                        config=args.config)
         serial = (_in_child(_lvo, root, args.sequence, args.checkpoint, args.max_frames, args.geometry_only,
-                            prefetch=False) if args.serial else None)
+                            prefetch=False, config=args.config) if args.serial else None)
         base = _in_child(_baseline, root, args.sequence, args.max_frames)
     result = {"lvo": lvo, "baseline": base, "fps_ratio": lvo["fps"] / base["fps"],
               "data": {"root": args.root or "synthetic", "sequence": args.sequence,

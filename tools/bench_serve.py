@@ -54,6 +54,8 @@ def _start_server(args) -> tuple[subprocess.Popen, int]:
         cmd += ["--checkpoint", args.checkpoint]
     if args.geometry_only:
         cmd += ["--geometry-only"]
+    if args.config:
+        cmd += ["--config", args.config]
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     assert proc.stdout is not None
@@ -91,6 +93,7 @@ def main() -> None:
     ap.add_argument("--paced", action="store_true", help="also stream at the sequence's own frame rate")
     ap.add_argument("--checkpoint")
     ap.add_argument("--geometry-only", action="store_true")
+    ap.add_argument("--config", help="the server's run config (lvo-serve --config), e.g. prefetch: false")
     ap.add_argument("--sequence", type=int, default=9)
     ap.add_argument("--repeat", type=int, default=2, help="offline and 1-client runs, alternated (median reported)")
     args = ap.parse_args()

@@ -267,7 +267,8 @@ STAT_MEANINGS = {
     "fps": "frames per second over the whole run",
     "fps_online": "frames per second while frames were streamed in (without the final graph pass)",
     "frames_prepared_ahead": "frames read, detected and through the pose network on a second core while the "
-    "frame before them ran (run config prefetch)",
+    "frame before them ran (run config prefetch; streamed: frames that waited in the queue, decoded and "
+    "detected, without the pose window)",
     "keyframes": "frames that became keyframes (reprojection factors and depth priors)",
     "keyframes_list": "the keyframes' frame indices",
     "frames_lost": "frames after the first initialization that the front end could not localize",

@@ -9,22 +9,33 @@ waiting frame and tells the client (``dropped``).
 
 The pipeline numbers frames by their position in its stream; the client's own frame numbers are
 kept beside it (:attr:`Session.indices`), and every message speaks the client's.
+
+While the pipeline runs one frame, the frame waiting at the head of the queue is decoded, its ORB
+features detected and its network input built on a second thread (the run config's ``prefetch``,
+as :mod:`lvo.pipeline.prefetch` does for ``lvo-run``); the results enter the pipeline's caches when
+that frame is pushed, so the poses are the same as without it.  A frame dropped meanwhile
+(``drop-oldest``) takes its prepared results with it.  The pose network's window is not predicted
+ahead here: which frames precede a queued one is known only once the drops are settled.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import statistics
 import time
 from collections import Counter, deque
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import protocol as P
+
+if TYPE_CHECKING:
+    from ..frontend.features import OrbDetector
 
 logger = logging.getLogger(__name__)
 
@@ -154,6 +165,14 @@ class Session:
         self._close = close  # async callable: end the connection (after a fatal error)
         self.pipe = Pipeline(predictor, config, name=name, report_updates=True)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"lvo-session-{sid}")
+        # the next waiting frame, decoded and detected on a thread of its own (see the module docstring)
+        self._prep = (
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"lvo-session-{sid}-ahead")
+            if self.pipe.config.prefetch
+            else None
+        )
+        self._detector: OrbDetector | None = None  # the prepare thread's own (OpenCV objects are not shared)
+        self._ahead: tuple[Any, Future] | None = None  # (message, its preparation)
         self.queue = FrameQueue(limits.queue)
         self.indices: list[int] = []  # pipeline index -> client index
         self.last_index = -1  # of the last frame accepted
@@ -244,13 +263,12 @@ class Session:
             await self.finish()
 
     # ------------------------------------------------------------------ the worker
-    def _decode_and_push(self, msg: P.FrameMessage):
-        """On the session's thread: decode, check and push one frame."""
+    def _decode(self, msg: P.FrameMessage, index: int):
+        """Check and decode one frame message into a pipeline frame at stream position ``index``."""
         import cv2
 
         from ..data.frames import decoded_to_rgb, make_frame
 
-        t0 = time.perf_counter()
         w, h = self.intrinsics.width, self.intrinsics.height
         size = P.image_header_size(msg.data)
         if size is None:
@@ -262,16 +280,61 @@ class Session:
         img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None or img.shape[:2] != (h, w):
             raise P.ProtocolError(P.E_BAD_FRAME, "the image could not be decoded", index=msg.index)
+        return make_frame(index, msg.timestamp, decoded_to_rgb(img), self.intrinsics, None, f"{self.name}#{msg.index}")
+
+    def _prepare(self, msg: P.FrameMessage):
+        """On the prepare thread: the frame decoded (or the refusal it meets), its features and its
+        network input, as the pipeline's stages would compute them (its index is set when pushed)."""
+        from ..frontend.features import OrbDetector, prepare_frame
+        from ..pipeline.prefetch import Prepared
+
+        t0 = time.perf_counter()
+        try:
+            frame = self._decode(msg, -1)
+        except P.ProtocolError as exc:
+            return exc, time.perf_counter() - t0
+        pipe = self.pipe
+        if pipe is None:
+            return None, 0.0
+        detector = self._detector = self._detector or OrbDetector(pipe.config.frontend)
+        prepared = Prepared(frame, prepare_frame(frame, pipe.config.frontend, detector))
+        if pipe.predictor is not None:
+            prepared.net_input = pipe.predictor.prepare_images(frame.image[None])[0]
+        return prepared, time.perf_counter() - t0
+
+    def _prepare_next(self) -> None:
+        """Start preparing the frame at the head of the queue, unless it already is."""
+        head = next((it for it in self.queue.items if it is not _FINISH), None)
+        if self._prep is None or head is None or self.pipe is None:
+            return
+        msg = head[0]
+        if self._ahead is None or self._ahead[0] is not msg:
+            self._ahead = (msg, self._prep.submit(self._prepare, msg))
+
+    def _decode_and_push(self, msg: P.FrameMessage, ahead: Future | None = None):
+        """On the session's thread: decode, check and push one frame (its decoding, features and
+        network input taken from ``ahead`` where they were prepared on the other thread)."""
+        t0 = time.perf_counter()
         pipe = self.pipe
         if pipe is None:
             raise P.ProtocolError(P.E_FINISHED, "the session is closed", index=msg.index)
-        raw = decoded_to_rgb(img)
-        frame = make_frame(len(self.indices), msg.timestamp, raw, self.intrinsics, None, f"{self.name}#{msg.index}")
+        t = len(self.indices)
+        prepared, prep_s = ahead.result() if ahead is not None else (None, 0.0)
+        if isinstance(prepared, P.ProtocolError):
+            raise prepared
+        if prepared is not None:
+            # the stream position is known now: the frame keeps its image object (the caches' key)
+            prepared.frame = dataclasses.replace(prepared.frame, index=t)
+            prepared.features.index = t
+            frame = prepared.frame
+            pipe.accept(prepared)
+        else:
+            frame = self._decode(msg, t)
         self.indices.append(msg.index)
         t1 = time.perf_counter()
         est = pipe.push(frame)
         t2 = time.perf_counter()
-        self.decode_s += t1 - t0
+        self.decode_s += t1 - t0 + prep_s
         self.push_s += t2 - t1
         return est, frame.gray
 
@@ -291,8 +354,11 @@ class Session:
                 await self._send_result(loop)
                 return
             msg, t_in = item
+            ahead = self._ahead[1] if self._ahead is not None and self._ahead[0] is msg else None
+            self._ahead = None  # this frame's, or one dropped since it was started
+            self._prepare_next()
             try:
-                est, gray = await loop.run_in_executor(self.executor, self._decode_and_push, msg)
+                est, gray = await loop.run_in_executor(self.executor, self._decode_and_push, msg, ahead)
             except P.ProtocolError as exc:
                 self.refused += 1
                 await self.send(exc.to_message())
@@ -375,6 +441,9 @@ class Session:
             self.worker.cancel()
         self.queue.clear()
         self.executor.shutdown(wait=False, cancel_futures=True)
+        if self._prep is not None:
+            self._prep.shutdown(wait=False, cancel_futures=True)
+        self._ahead = None
         self.pipe = None  # type: ignore[assignment]   # the graph and map go with it
 
     # ------------------------------------------------------------------ the live view
