@@ -19,7 +19,8 @@ into a temporary folder).  For each, with the shipped demo model and then (unles
 each as ``{"ate": Sim(3) ATE RMSE (m), "snippet": 5-frame snippet ATE (mean)}``.  Also
 ``frames_unestimated`` (frames whose pose neither the front end nor a network factor gave),
 ``mode`` and ``verdict``, ``fps`` (the pipeline end to end, networks included, frames read
-before the clock starts) and ``baseline_fps`` measured beside it in the same process, and
+before the clock starts) and ``baseline_fps`` measured beside it in the same process (with
+``--repeat N`` the medians of N runs of each, alternated: ``fps_runs``, ``baseline_fps_runs``), and
 ``checks``: the issue's done-when comparisons.  With ``--seeds N`` the pipeline also runs with
 ``frontend.ransac_seed`` 1..N-1 (``optimized_seeds``: every run's ATE and snippet ATE, their
 medians): a single run's figure moves by tens of per cent with the seed.  ``--adapted-dir`` keeps the adapted models
@@ -117,17 +118,24 @@ def seeded(seq, spec, predictor, config, seeds: int) -> dict | None:
     return {"seeds": seeds, "ate_runs": [r["ate"] for r in rows], "snippet_runs": [r["snippet"] for r in rows]}
 
 
-def bench_one(seq, spec, predictor, config, geometry_only: dict | None, seeds: int = 1) -> dict:
+def bench_one(seq, spec, predictor, config, geometry_only: dict | None, seeds: int = 1, repeat: int = 1) -> dict:
     import numpy as np
 
     from lvo.baselines import opencv_mono_vo
     from lvo.pipeline import run_sequence
 
-    r = run_sequence(seq, predictor, config, progress=False)
-    fps = r.stats["fps"]
-    t0 = time.perf_counter()
-    base, _ = opencv_mono_vo(seq.frames)
-    baseline_fps = len(seq) / (time.perf_counter() - t0)
+    fps_runs, baseline_fps_runs = [], []
+    for k in range(max(1, repeat)):  # lvo and the baseline alternated; the same trajectories every time
+        run = run_sequence(seq, predictor, config, progress=False)
+        if k == 0:
+            r = run
+        elif not np.array_equal(run.optimized.poses, r.optimized.poses):
+            raise SystemExit(f"{spec.get('name', 'sequence')}: a repeated run gave another trajectory")
+        fps_runs.append(run.stats["fps"])
+        t0 = time.perf_counter()
+        base, _ = opencv_mono_vo(seq.frames)
+        baseline_fps_runs.append(len(seq) / (time.perf_counter() - t0))
+    fps, baseline_fps = float(np.median(fps_runs)), float(np.median(baseline_fps_runs))
     if geometry_only is None:
         geometry_only = figures(spec, run_sequence(seq, None, config, progress=False).optimized)
     st = r.stats
@@ -150,6 +158,8 @@ def bench_one(seq, spec, predictor, config, geometry_only: dict | None, seeds: i
         "keyframes": st["keyframes"],
         "fps": fps,
         "baseline_fps": baseline_fps,
+        "fps_runs": fps_runs,
+        "baseline_fps_runs": baseline_fps_runs,
         "peak_mb": st["peak_mb"],
     }
 
@@ -194,6 +204,9 @@ def main(argv=None) -> int:
     p.add_argument("--adapted-dir", type=Path, default=None, help="keep and reuse the adapted models here")
     p.add_argument("--config", type=Path, default=None, help="an lvo-run config file")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="time lvo and the baseline N times, alternated: fps and baseline_fps are the medians "
+                        "(the first run of a process also pays torch's first calls)")
     p.add_argument("--seeds", type=int, default=1,
                    help="also run the pipeline with RANSAC seeds 1..N-1: optimized_seeds holds every run's figures")
     args = p.parse_args(argv)
@@ -208,14 +221,14 @@ def main(argv=None) -> int:
         for name, (seq, spec) in seqs.items():
             geo = None
             if not args.adapt_only:
-                row = bench_one(seq, spec, load_predictor(None), config, None, args.seeds)
+                row = bench_one(seq, spec, load_predictor(None), config, None, args.seeds, args.repeat)
                 row["checks"] = checks(row)
                 out["without_adapt"][name] = row
                 geo = row["geometry_only"]
                 print(f"{name}: {json.dumps(row)}", file=sys.stderr)
             if not args.no_adapt:
                 pred, adapt_s = adapted_predictor(seq, name, args)
-                row = bench_one(seq, spec, pred, config, geo, args.seeds)
+                row = bench_one(seq, spec, pred, config, geo, args.seeds, args.repeat)
                 row["adapt_s"] = adapt_s
                 row["checks"] = checks(row)
                 out["with_adapt"][name] = row

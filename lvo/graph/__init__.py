@@ -6,7 +6,7 @@ This room knows poses and factors (numpy, gtsam), never torch.
   ``T_a->b`` for every pair, the window pose graph, the direct-vs-composed consistency metric.
 * :mod:`lvo.graph.smoother`: :class:`KeyframeGraph` (X(id) nodes, L(id) landmarks),
   prior/between/window/projection/depth-prior/point-prior factors, robust kernels, validation
-  before gtsam, iSAM2 (QR) and a batch LM pass.
+  before gtsam, iSAM2 (Cholesky, QR once Cholesky meets an indeterminate system) and a batch LM pass.
 * :mod:`lvo.graph.config`: :class:`GraphConfig`; :mod:`lvo.graph.records`: pose validation and one
   record type per factor kind.
 * :mod:`lvo.graph.segments`: :class:`SegmentedGraph`, a run's graph closed every
