@@ -169,6 +169,10 @@ class RunConfig:
     prefetch: Annotated[
         bool, doc("prepare the next frame on a second core (lvo.pipeline.prefetch); false: the run keeps to one")
     ] = True
+    prefetch_frames: Annotated[
+        int,
+        at_least(1, "frames prepared ahead at most (the start-up check's burst leaves the worker time for several)"),
+    ] = 8
     frontend: Annotated[FrontendConfig, doc("ORB detection and matching (lvo.frontend.FrontendConfig)")] = field(
         default_factory=FrontendConfig
     )

@@ -664,7 +664,9 @@ def run_sequence(
     # whose weights change between frames)
     ahead = pipe.config.prefetch if prefetch is None else prefetch
     frames: Generator[Any, None, None] = (
-        Prefetch(seq, n, pipe).frames() if ahead and adapter is None else (seq[t] for t in range(n))
+        Prefetch(seq, n, pipe, ahead=pipe.config.prefetch_frames).frames()
+        if ahead and adapter is None
+        else (seq[t] for t in range(n))
     )
     with contextlib.closing(frames):
         for t, frame in enumerate(frames):
