@@ -184,7 +184,7 @@ class Session:
         self.kinds: Counter = Counter()
         self.positions: dict[int, np.ndarray] = {}  # client index -> camera position (world)
         self.latencies_ms: deque = deque(maxlen=200)
-        self.decode_s = 0.0  # seconds spent decoding frames, and in the pipeline
+        self.decode_s = 0.0  # seconds spent decoding frames (and waiting for one prepared ahead), and in the pipeline
         self.push_s = 0.0
         self.waited_for_frames = 0  # times the pipeline found no frame waiting
         self.started = time.time()
@@ -293,6 +293,7 @@ class Session:
             frame = self._decode(msg, -1)
         except P.ProtocolError as exc:
             return exc, time.perf_counter() - t0
+        decode_s = time.perf_counter() - t0  # the session's decode time (the rest is the pipeline's work)
         pipe = self.pipe
         if pipe is None:
             return None, 0.0
@@ -300,7 +301,7 @@ class Session:
         prepared = Prepared(frame, prepare_frame(frame, pipe.config.frontend, detector))
         if pipe.predictor is not None:
             prepared.net_input = pipe.predictor.prepare_images(frame.image[None])[0]
-        return prepared, time.perf_counter() - t0
+        return prepared, decode_s
 
     def _prepare_next(self) -> None:
         """Start preparing the frame at the head of the queue, unless it already is."""
@@ -319,7 +320,7 @@ class Session:
         if pipe is None:
             raise P.ProtocolError(P.E_FINISHED, "the session is closed", index=msg.index)
         t = len(self.indices)
-        prepared, prep_s = ahead.result() if ahead is not None else (None, 0.0)
+        prepared, decoded_s = ahead.result() if ahead is not None else (None, 0.0)
         if isinstance(prepared, P.ProtocolError):
             raise prepared
         if prepared is not None:
@@ -334,7 +335,7 @@ class Session:
         t1 = time.perf_counter()
         est = pipe.push(frame)
         t2 = time.perf_counter()
-        self.decode_s += t1 - t0 + prep_s
+        self.decode_s += t1 - t0 + decoded_s
         self.push_s += t2 - t1
         return est, frame.gray
 
