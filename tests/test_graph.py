@@ -532,3 +532,27 @@ def test_auto_factorization_goes_on_with_qr_where_cholesky_is_indeterminate():
     # the same batch solved with QR from the start gives the same estimate
     np.testing.assert_allclose(narrow["auto"].landmarks()[1], narrow["QR"].landmarks()[1], atol=1e-9)
     np.testing.assert_allclose(narrow["auto"].poses(), narrow["QR"].poses(), atol=1e-9)
+
+
+def test_auto_factorization_switch_keeps_what_was_committed():
+    """The indeterminate batch comes after a committed one: QR is rebuilt from the committed factors
+    and solves the new batch too; nothing is dropped, and the estimate is QR's from the start."""
+    graphs = {}
+    for f in ("auto", "QR", "CHOLESKY"):
+        g = _two_view_graph(f, 1.0)
+        assert g.stats()["factorization"] == ("QR" if f == "QR" else "CHOLESKY")
+        T2 = se3.make(np.eye(3), [1.0 + 1e-4, 0.0, 0.0])   # a third camera 0.1 mm from the second
+        g.add_node(2, T2, prior=True)
+        for j, p in enumerate(np.array([[0.4, -0.1, 11.0], [-0.9, 0.6, 13.0], [2.1, 1.1, 10.0]])):
+            g.add_landmark(10 + j, p + [0.0, 0.0, 0.5])
+            for i, T in ((1, se3.make(np.eye(3), [1.0, 0.0, 0.0])), (2, T2)):
+                q = se3.invert(T)[:3, :3] @ p + se3.invert(T)[:3, 3]
+                g.add_projection(i, 10 + j, (K @ q)[:2] / q[2])
+        g.update()
+        graphs[f] = g
+    assert graphs["CHOLESKY"].stats()["rejected"].get("update_failed", 0) > 0
+    s = graphs["auto"].stats()
+    assert (s["qr_switches"], s["failed_updates"], s["rejected_total"], s["factorization"]) == (1, 0, 0, "QR")
+    assert s["variables_pending"] == 0 and s["factors_committed"] == graphs["QR"].stats()["factors_committed"]
+    np.testing.assert_allclose(graphs["auto"].poses(), graphs["QR"].poses(), atol=1e-8)
+    np.testing.assert_allclose(graphs["auto"].landmarks()[1], graphs["QR"].landmarks()[1], atol=1e-6)

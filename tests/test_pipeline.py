@@ -720,7 +720,8 @@ def test_pnp_translation_is_loosened_beside_the_network_only_while_its_rotations
     assert weighting(50 * gc.rot_sigma).fused_geometry_trans_sigma(alone, fused) == alone
 
 
-def test_frames_prepared_ahead_change_nothing(seq, full_run):
+@pytest.mark.parametrize("ahead", [1, 8])
+def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
     """run_sequence prepares each next frame in a worker thread (its features, the pose network's
     input and the window it ends): the pipeline's own stages then compute none of them, every
     prepared window is used, and the trajectories are those of the serial run (``prefetch: false``)."""
@@ -731,7 +732,7 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run):
     predicted = []
     window = pred.predict_poses_prepared
     pred.predict_poses_prepared = lambda w: predicted.append(threading.current_thread().name) or window(w)
-    for frame in Prefetch(seq, N, pipe).frames():
+    for frame in Prefetch(seq, N, pipe, ahead=ahead).frames():
         pipe.push(frame)
     res = pipe.finish(seq.ground_truth)
     assert pipe.features.misses == 0 and pipe.features.hits >= N

@@ -247,6 +247,40 @@ def test_shared_and_batched_predictor_match_direct_calls(predictor, synth_09):
         shared.close()
 
 
+def test_session_prepared_frames_are_the_pipelines_own(predictor, synth_09):
+    """A frame prepared on the session's second thread enters the pipeline's caches under its stream
+    position: the pipeline detects nothing and builds no network input itself, a bad frame is refused
+    in its turn, and the poses are those of frames decoded and pushed on the session thread alone."""
+    from lvo.serve.session import Limits, Session
+
+    src = open_input(synth_09)
+    msgs = [P.FrameMessage(i, src[i].timestamp, P.encode_image(P.frame_pixels(src[i]))) for i in range(20)]
+
+    async def send(msg):
+        return None
+
+    ahead, alone = (Session(name, "09", src[0].intrinsics, predictor, None, Limits(), "block", send)
+                    for name in ("ahead", "alone"))
+    try:
+        for k, m in enumerate(msgs):
+            if k == 10:  # a frame that does not decode, prepared like any other: refused when its turn comes
+                bad = P.FrameMessage(99, m.timestamp - 0.001, b"not an image")
+                with pytest.raises(P.ProtocolError, match="PNG or JPEG"):
+                    ahead._decode_and_push(bad, ahead._prep.submit(ahead._prepare, bad))
+            ahead._decode_and_push(m, ahead._prep.submit(ahead._prepare, m))
+            alone._decode_and_push(m)
+        assert ahead.pipe.prepared_ahead == len(msgs) and alone.pipe.prepared_ahead == 0
+        assert ahead.pipe.features.misses == 0 and ahead.pipe.net_inputs.calls == 0
+        assert alone.pipe.features.misses > 0 and alone.pipe.net_inputs.calls > 0
+        assert ahead.indices == alone.indices == list(range(len(msgs)))
+        got, ref = ahead.pipe.finish(None), alone.pipe.finish(None)
+        np.testing.assert_array_equal(got.optimized.poses, ref.optimized.poses)
+        np.testing.assert_array_equal(got.raw.poses, ref.raw.poses)
+    finally:
+        ahead.close()
+        alone.close()
+
+
 def test_drop_oldest_queue_keeps_the_newest():
     from lvo.serve.session import FrameQueue
 
@@ -338,8 +372,9 @@ def test_stream_kitti_mini_equals_lvo_run(server, kitti_mini, tmp_path):
     assert mine["estimates"] == theirs["estimates"]
     run_mine, run_theirs = mine["run"]["seq1"], theirs["run"]["seq1"]
     assert run_mine["frames_dropped"] == 0 and run_mine["mode"] == run_theirs["mode"]
-    # frames queued behind the running one were decoded and detected ahead, and changed nothing above
-    assert 0 < run_mine["frames_prepared_ahead"] < 51
+    # every frame was decoded and detected on the session's second thread (on arrival, or while the
+    # frame before it ran), and that changed nothing above
+    assert run_mine["frames_prepared_ahead"] == 51
     assert run_mine["stream_fps"] > 0 and run_mine["latency_p95_ms"] >= run_mine["latency_median_ms"]
     for name in ("seq1_top_view.png", "seq1_error_over_distance.png", "report.md"):
         assert (out / name).is_file()

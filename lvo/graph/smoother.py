@@ -504,9 +504,10 @@ class KeyframeGraph:
         """Push every determined pending factor into iSAM2 (one iSAM2 step) and return the newest
         committed node's pose T_w (4x4), or None while nothing is determined yet.
 
-        Never raises for a gtsam failure: the graph is rebuilt from the committed factors, the
-        failed batch is dropped (``stats()["rejected"]["update_failed"]``), the message kept in
-        ``errors`` and logged.
+        Never raises for a gtsam failure.  Under ``factorization: auto`` an indeterminate system met
+        by Cholesky rebuilds the graph with QR and solves the same batch again (nothing dropped);
+        any other failure rebuilds the graph from the committed factors and drops the failed batch
+        (``stats()["rejected"]["update_failed"]``), the message kept in ``errors`` and logged.
         """
         ready, new_vars = self._ready()
         if not ready:
@@ -535,13 +536,19 @@ class KeyframeGraph:
         self._batch = None
         return pose
 
+    def _cholesky_indeterminate(self, exc: Exception) -> bool:
+        """``exc`` is an indeterminate system met by Cholesky under ``factorization: auto``."""
+        return (
+            self.config.factorization == "auto"
+            and self._factorization == "CHOLESKY"
+            and re.search("indetermin", str(exc), re.IGNORECASE) is not None
+        )
+
     def _switch_to_qr(self, exc: Exception) -> bool:
         """Under ``factorization: auto``, a Cholesky step that met an indeterminate system: iSAM2 is
         rebuilt with QR from the committed factors (the failed update's are not kept) and QR stays.
         False where that does not apply (the failure is then handled by :meth:`_recover`)."""
-        if self.config.factorization != "auto" or self._factorization != "CHOLESKY":
-            return False
-        if re.search("indetermin", str(exc), re.IGNORECASE) is None:
+        if not self._cholesky_indeterminate(exc):
             return False
         self._factorization = "QR"
         self._counts.qr_switches += 1
@@ -597,6 +604,10 @@ class KeyframeGraph:
                 self._newest_pose = None if newest is None else self._isam.calculateEstimatePose3(newest).matrix()
                 break
             except Exception as again:  # the kept factors are ill-posed themselves: drop the variable named
+                if self._cholesky_indeterminate(again):  # under auto: QR first, nothing dropped
+                    self._factorization = "QR"
+                    self._counts.qr_switches += 1
+                    continue
                 self.errors.append(f"{type(again).__name__} while rebuilding: {again}")
                 logger.debug("graph: rebuild failed (%s: %s)", type(again).__name__, str(again).strip()[:200])
                 key = _named_key(str(again))

@@ -171,7 +171,7 @@ class RunConfig:
     ] = True
     prefetch_frames: Annotated[
         int,
-        at_least(1, "frames prepared ahead at most (the start-up check's burst leaves the worker time for several)"),
+        at_least(1, "frames lvo-run prepares ahead at most (the start-up check's burst leaves time for several)"),
     ] = 8
     frontend: Annotated[FrontendConfig, doc("ORB detection and matching (lvo.frontend.FrontendConfig)")] = field(
         default_factory=FrontendConfig

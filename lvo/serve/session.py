@@ -10,12 +10,13 @@ waiting frame and tells the client (``dropped``).
 The pipeline numbers frames by their position in its stream; the client's own frame numbers are
 kept beside it (:attr:`Session.indices`), and every message speaks the client's.
 
-While the pipeline runs one frame, the frame waiting at the head of the queue is decoded, its ORB
-features detected and its network input built on a second thread (the run config's ``prefetch``,
-as :mod:`lvo.pipeline.prefetch` does for ``lvo-run``); the results enter the pipeline's caches when
-that frame is pushed, so the poses are the same as without it.  A frame dropped meanwhile
-(``drop-oldest``) takes its prepared results with it.  The pose network's window is not predicted
-ahead here: which frames precede a queued one is known only once the drops are settled.
+The frame waiting at the head of the queue (while the pipeline runs the one before it, or as soon
+as it arrives) is decoded, its ORB features detected and its network input built on a second thread
+(the run config's ``prefetch``, as :mod:`lvo.pipeline.prefetch` does for ``lvo-run``); the results
+enter the pipeline's caches when that frame is pushed, so the poses are the same as without it.  A
+frame dropped meanwhile (``drop-oldest``) takes its prepared results with it, and the new head is
+prepared instead.  The pose network's window is not predicted ahead here: which frames precede a
+queued one is known only once the drops are settled.
 """
 
 from __future__ import annotations
@@ -184,7 +185,7 @@ class Session:
         self.kinds: Counter = Counter()
         self.positions: dict[int, np.ndarray] = {}  # client index -> camera position (world)
         self.latencies_ms: deque = deque(maxlen=200)
-        self.decode_s = 0.0  # seconds spent decoding frames (and waiting for one prepared ahead), and in the pipeline
+        self.decode_s = 0.0  # seconds spent decoding frames, and in the pipeline
         self.push_s = 0.0
         self.waited_for_frames = 0  # times the pipeline found no frame waiting
         self.started = time.time()
@@ -244,6 +245,7 @@ class Session:
         if not queued:
             raise P.ProtocolError(P.E_SHUTDOWN, "the session takes no more frames", index=msg.index)
         self.last_index, self.last_timestamp = msg.index, msg.timestamp
+        self._prepare_next()  # the new head, after a drop or into an empty queue
 
     async def finish(self) -> None:
         """The client has no more frames: the result follows once the queue is done."""
@@ -304,23 +306,26 @@ class Session:
         return prepared, decode_s
 
     def _prepare_next(self) -> None:
-        """Start preparing the frame at the head of the queue, unless it already is."""
+        """Start preparing the frame at the head of the queue, unless it already is (called when a
+        frame is taken, and when one arrives or the oldest was dropped to make room for it)."""
         head = next((it for it in self.queue.items if it is not _FINISH), None)
         if self._prep is None or head is None or self.pipe is None:
             return
         msg = head[0]
         if self._ahead is None or self._ahead[0] is not msg:
+            if self._ahead is not None:
+                self._ahead[1].cancel()  # its frame was dropped (a no-op if it is being prepared)
             self._ahead = (msg, self._prep.submit(self._prepare, msg))
 
     def _decode_and_push(self, msg: P.FrameMessage, ahead: Future | None = None):
         """On the session's thread: decode, check and push one frame (its decoding, features and
         network input taken from ``ahead`` where they were prepared on the other thread)."""
-        t0 = time.perf_counter()
         pipe = self.pipe
         if pipe is None:
             raise P.ProtocolError(P.E_FINISHED, "the session is closed", index=msg.index)
         t = len(self.indices)
         prepared, decoded_s = ahead.result() if ahead is not None else (None, 0.0)
+        t0 = time.perf_counter()  # a wait for the prepared frame is neither decoding nor the pipeline's
         if isinstance(prepared, P.ProtocolError):
             raise prepared
         if prepared is not None:
@@ -356,7 +361,9 @@ class Session:
                 return
             msg, t_in = item
             ahead = self._ahead[1] if self._ahead is not None and self._ahead[0] is msg else None
-            self._ahead = None  # this frame's, or one dropped since it was started
+            if self._ahead is not None and ahead is None:
+                self._ahead[1].cancel()  # a frame dropped since (a no-op if it is being prepared)
+            self._ahead = None
             self._prepare_next()
             try:
                 est, gray = await loop.run_in_executor(self.executor, self._decode_and_push, msg, ahead)
