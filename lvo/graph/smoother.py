@@ -525,8 +525,9 @@ class KeyframeGraph:
                 raise RuntimeError("iSAM2 returned a non-finite estimate")
         except Exception as exc:  # gtsam raises RuntimeError; a Python factor may raise anything
             self._committed.difference_update(new_vars)
-            if self._switch_to_qr(exc):
-                return self.update()  # the same batch, now with QR
+            if self._to_qr(exc):  # iSAM2 rebuilt with QR from the committed factors, the same batch again
+                self._rebuild()
+                return self.update()
             self._recover(ready, exc)
             return self._newest_pose
         for rec, idx in zip(ready, indices):
@@ -536,19 +537,14 @@ class KeyframeGraph:
         self._batch = None
         return pose
 
-    def _cholesky_indeterminate(self, exc: Exception) -> bool:
-        """``exc`` is an indeterminate system met by Cholesky under ``factorization: auto``."""
-        return (
+    def _to_qr(self, exc: Exception) -> bool:
+        """Under ``factorization: auto``, ``exc`` an indeterminate system met by Cholesky: the graph
+        goes on with QR from here (the caller rebuilds iSAM2).  False where that does not apply."""
+        if not (
             self.config.factorization == "auto"
             and self._factorization == "CHOLESKY"
             and re.search("indetermin", str(exc), re.IGNORECASE) is not None
-        )
-
-    def _switch_to_qr(self, exc: Exception) -> bool:
-        """Under ``factorization: auto``, a Cholesky step that met an indeterminate system: iSAM2 is
-        rebuilt with QR from the committed factors (the failed update's are not kept) and QR stays.
-        False where that does not apply (the failure is then handled by :meth:`_recover`)."""
-        if not self._cholesky_indeterminate(exc):
+        ):
             return False
         self._factorization = "QR"
         self._counts.qr_switches += 1
@@ -556,7 +552,6 @@ class KeyframeGraph:
             "graph: Cholesky met an indeterminate system (%s); rebuilt with QR, which the graph keeps",
             str(exc).strip().splitlines()[0],
         )
-        self._rebuild()
         return True
 
     def _recover(self, ready: list[_Record], exc: Exception) -> None:
@@ -604,9 +599,7 @@ class KeyframeGraph:
                 self._newest_pose = None if newest is None else self._isam.calculateEstimatePose3(newest).matrix()
                 break
             except Exception as again:  # the kept factors are ill-posed themselves: drop the variable named
-                if self._cholesky_indeterminate(again):  # under auto: QR first, nothing dropped
-                    self._factorization = "QR"
-                    self._counts.qr_switches += 1
+                if self._to_qr(again):  # under auto: QR first, nothing dropped
                     continue
                 self.errors.append(f"{type(again).__name__} while rebuilding: {again}")
                 logger.debug("graph: rebuild failed (%s: %s)", type(again).__name__, str(again).strip()[:200])

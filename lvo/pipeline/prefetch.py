@@ -1,12 +1,13 @@
-"""The next frame prepared on a second core while the pipeline runs the current one.
+"""The next frames prepared on a second core while the pipeline runs the current one.
 
 A run's per-frame work splits in two.  What depends only on the frames (reading the image, the
 ORB detection, the pose network's input and its prediction over the window the frame ends) can
 run ahead; what depends on the run's state (tracking, the graph) cannot.
-:class:`Prefetch` does the first part of frame ``t+1`` in one worker thread while the main thread
-runs frame ``t``.  OpenCV and torch release the GIL in their kernels, so on two cores the two
-parts overlap; iSAM2's update holds it (gtsam's bindings do not release it), so the worker waits
-during updates, which the main thread's share of a frame leaves time for.
+:class:`Prefetch` does the first part of frames ``t+1 .. t+k`` (``k``: the run config's
+``prefetch_frames``) in one worker thread while the main thread runs frame ``t``.  OpenCV and
+torch release the GIL in their kernels, so on two cores the two parts overlap; iSAM2's update
+holds it (gtsam's bindings do not release it), so the worker waits during updates, which the
+main thread's share of a frame leaves time for.
 
 The worker computes exactly what the stages would: the same functions on the same inputs, in
 frame order, with its own ORB detector (OpenCV objects are not shared between threads).  The
@@ -39,7 +40,7 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Prefetch", "Prepared"]
+__all__ = ["Prefetch", "Prepared", "prepare"]
 
 
 @dataclass
@@ -50,6 +51,16 @@ class Prepared:
     features: FrontFrame
     net_input: Any = None
     window: np.ndarray | None = None  # the pose network's adjacent poses over the window ending here
+
+
+def prepare(frame: Any, pipe: Pipeline, detector: OrbDetector) -> Prepared:
+    """What the pipeline's stages would compute from ``frame`` alone: its front-end features (with
+    ``detector``, the calling thread's own) and the pose network's input (also ``lvo-serve``'s
+    sessions, :mod:`lvo.serve.session`)."""
+    out = Prepared(frame, prepare_frame(frame, pipe.config.frontend, detector))
+    if pipe.predictor is not None:
+        out.net_input = pipe.predictor.prepare_images(frame.image[None])[0]
+    return out
 
 
 class Prefetch:
@@ -68,10 +79,9 @@ class Prefetch:
         frame = self.seq[i]
         if frame.index != i:  # the stages index frames by their position in the stream
             frame = dataclasses.replace(frame, index=i)
-        out = Prepared(frame, prepare_frame(frame, self.pipe.config.frontend, self.detector))
+        out = prepare(frame, self.pipe, self.detector)
         p = self.predictor
         if p is not None:
-            out.net_input = p.prepare_images(frame.image[None])[0]
             self._inputs.append(out.net_input)
             if len(self._inputs) == self._inputs.maxlen:
                 out.window = p.predict_poses_prepared(list(self._inputs))

@@ -287,8 +287,8 @@ class Session:
     def _prepare(self, msg: P.FrameMessage):
         """On the prepare thread: the frame decoded (or the refusal it meets), its features and its
         network input, as the pipeline's stages would compute them (its index is set when pushed)."""
-        from ..frontend.features import OrbDetector, prepare_frame
-        from ..pipeline.prefetch import Prepared
+        from ..frontend.features import OrbDetector
+        from ..pipeline.prefetch import prepare
 
         t0 = time.perf_counter()
         try:
@@ -299,11 +299,8 @@ class Session:
         pipe = self.pipe
         if pipe is None:
             return None, 0.0
-        detector = self._detector = self._detector or OrbDetector(pipe.config.frontend)
-        prepared = Prepared(frame, prepare_frame(frame, pipe.config.frontend, detector))
-        if pipe.predictor is not None:
-            prepared.net_input = pipe.predictor.prepare_images(frame.image[None])[0]
-        return prepared, decode_s
+        self._detector = self._detector or OrbDetector(pipe.config.frontend)
+        return prepare(frame, pipe, self._detector), decode_s
 
     def _prepare_next(self) -> None:
         """Start preparing the frame at the head of the queue, unless it already is (called when a
