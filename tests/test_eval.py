@@ -435,3 +435,24 @@ def test_collinear_estimate_aligns_with_fallback():
     est[:, :3, 3] = 0.5 * est[:, :3, 3] + np.array([1.0, 2.0, 3.0])
     a = ate(Trajectory(gt, name="gt"), Trajectory(est, name="line"), fmt="kitti", align="sim3")
     assert a["rmse"] == pytest.approx(0.0, abs=1e-9) and a["scale"] == pytest.approx(2.0, rel=1e-9)
+
+
+def test_rotation_gain_tool_finds_an_under_rotation_and_undoes_it(kitti00):
+    """tools/rotation_gain.py: a trajectory built from KITTI 00's ground truth with every relative
+    rotation shrunk by 3 % has a heading slope of 0.97, and rescaling it by 1 / 0.97 gives the
+    ground truth back (devkit t_err 0), while the shrunk one drifts."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "rotation_gain.py"
+    spec = importlib.util.spec_from_file_location("rotation_gain", path)
+    assert spec is not None and spec.loader is not None
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    gt = kitti00[0].poses[:600]
+    est = tool.rescaled(gt, 0.97)
+    res = tool.figures(gt, est, [1, 10], [1 / 0.97])
+    assert res["yaw_slope"]["1"] == pytest.approx(0.97, abs=2e-3)
+    assert res["yaw_ratio"]["10"] == pytest.approx(0.97, abs=2e-3)
+    assert res["rescaled"]["1.0"]["t_err_percent"] > 1.0
+    assert res["rescaled"][str(1 / 0.97)]["t_err_percent"] < 1e-3
+    assert np.allclose(tool.rescaled(est, 1 / 0.97), gt, atol=1e-6)

@@ -1,0 +1,84 @@
+"""How much an estimated trajectory turns against its ground truth, and what that gain costs in t_err.
+
+    python tools/rotation_gain.py GT.txt EST.txt [EST2.txt ...] [--frames 1 10] [--gains 1.01 1.02]
+
+Both files in KITTI format with one pose per frame (``lvo-run``'s ``<seq>_optimized.txt`` and
+``<seq>_raw.txt``; the ground truth cut to the estimate's length).  Prints JSON per estimate:
+
+- ``yaw_slope``: per window of k frames, the least-squares slope of the estimate's relative
+  heading change (rotation about the camera's y axis) against the truth's;
+- ``yaw_ratio``: the median ratio of the two over windows that turn more than 0.5 deg per frame;
+- ``rescaled``: the KITTI t_err / r_err (Sim(3) aligned) after every relative rotation of the
+  estimate was multiplied by each ``--gains`` factor (its translations kept), beside ``1.0``.
+
+A slope under 1 that a rescaled gain above 1 turns into a lower t_err says the heading drift is a
+systematic under-rotation rather than noise (docs/experiments.md, 2026-12-22).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from lvo.data.trajectory import Trajectory, read_kitti  # noqa: E402
+from lvo.eval.kitti_metric import kitti_metric  # noqa: E402
+from lvo.geometry import se3  # noqa: E402
+
+
+def yaw_changes(poses: np.ndarray, k: int) -> np.ndarray:
+    """Heading change (deg, about the camera's y axis) over each window of ``k`` frames."""
+    rel = np.einsum("nji,njk->nik", poses[:-k, :3, :3], poses[k:, :3, :3])  # R_a^T R_b
+    return np.degrees(np.array([se3.so3_log(R)[1] for R in rel]))
+
+
+def rescaled(poses: np.ndarray, gain: float) -> np.ndarray:
+    """The trajectory rebuilt from its relative poses with every rotation multiplied by ``gain``."""
+    out = [np.eye(4)]
+    for a, b in zip(poses[:-1], poses[1:]):
+        T = se3.relative(a, b)
+        out.append(out[-1] @ se3.make(se3.so3_exp(se3.so3_log(T[:3, :3]) * gain), T[:3, 3]))
+    return np.array(out)
+
+
+def figures(gt: np.ndarray, est: np.ndarray, frames: list[int], gains: list[float]) -> dict:
+    res: dict = {"yaw_slope": {}, "yaw_ratio": {}, "rescaled": {}}
+    for k in frames:
+        g, e = yaw_changes(gt, k), yaw_changes(est, k)
+        big = np.abs(g) > 0.5 * k
+        res["yaw_slope"][str(k)] = round(float(np.sum(e * g) / np.sum(g * g)), 4)
+        res["yaw_ratio"][str(k)] = round(float(np.median(e[big] / g[big])), 4) if big.any() else None
+    times = np.arange(len(gt), dtype=np.float64)
+    ref = Trajectory(gt, times, name="ground_truth")
+    for gain in [1.0, *gains]:
+        m = kitti_metric(ref, Trajectory(rescaled(est, gain), times, name="estimate"), align="sim3")
+        res["rescaled"][str(gain)] = {
+            "t_err_percent": round(float(m["t_err_percent"]), 3),
+            "r_err_deg_per_100m": round(float(m["r_err_deg_per_100m"]), 3),
+        }
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("ground_truth")
+    ap.add_argument("estimates", nargs="+")
+    ap.add_argument("--frames", type=int, nargs="+", default=[1, 10])
+    ap.add_argument("--gains", type=float, nargs="*", default=[1.01, 1.02, 1.03])
+    a = ap.parse_args()
+    gt = read_kitti(a.ground_truth).poses
+    out = {}
+    for path in a.estimates:
+        est = read_kitti(path).poses
+        n = min(len(gt), len(est))
+        out[path] = figures(gt[:n], est[:n], a.frames, a.gains)
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
