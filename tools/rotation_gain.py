@@ -12,7 +12,7 @@ Both files in KITTI format with one pose per frame (``lvo-run``'s ``<seq>_optimi
   estimate was multiplied by each ``--gains`` factor (its translations kept), beside ``1.0``.
 
 A slope under 1 that a rescaled gain above 1 turns into a lower t_err says the heading drift is a
-systematic under-rotation rather than noise (docs/experiments.md, 2026-12-22).
+systematic under-rotation rather than noise (docs/experiments.md, 2026-12-21).
 """
 
 from __future__ import annotations
