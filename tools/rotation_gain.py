@@ -27,6 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lvo.data.trajectory import Trajectory, read_kitti  # noqa: E402
+from lvo.errors import InputError, cli_entry  # noqa: E402
 from lvo.eval.kitti_metric import kitti_metric  # noqa: E402
 from lvo.geometry import se3  # noqa: E402
 
@@ -64,6 +65,7 @@ def figures(gt: np.ndarray, est: np.ndarray, frames: list[int], gains: list[floa
     return res
 
 
+@cli_entry
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("ground_truth")
@@ -71,11 +73,15 @@ def main() -> None:
     ap.add_argument("--frames", type=int, nargs="+", default=[1, 10])
     ap.add_argument("--gains", type=float, nargs="*", default=[1.01, 1.02, 1.03])
     a = ap.parse_args()
+    if min(a.frames) < 1 or any(g <= 0 for g in a.gains):
+        raise InputError("--frames must be at least 1 and --gains positive", "arguments")
     gt = read_kitti(a.ground_truth).poses
     out = {}
     for path in a.estimates:
         est = read_kitti(path).poses
         n = min(len(gt), len(est))
+        if n < 2 + max(a.frames):
+            raise InputError(f"{n} poses: too few for windows of {max(a.frames)} frames", path)
         out[path] = figures(gt[:n], est[:n], a.frames, a.gains)
     print(json.dumps(out, indent=1))
 
