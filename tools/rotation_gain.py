@@ -34,17 +34,14 @@ from lvo.geometry import se3  # noqa: E402
 
 def yaw_changes(poses: np.ndarray, k: int) -> np.ndarray:
     """Heading change (deg, about the camera's y axis) over each window of ``k`` frames."""
-    rel = np.einsum("nji,njk->nik", poses[:-k, :3, :3], poses[k:, :3, :3])  # R_a^T R_b
-    return np.degrees(np.array([se3.so3_log(R)[1] for R in rel]))
+    return np.degrees(se3.so3_log(se3.relative(poses[:-k], poses[k:])[:, :3, :3])[:, 1])
 
 
 def rescaled(poses: np.ndarray, gain: float) -> np.ndarray:
     """The trajectory rebuilt from its relative poses with every rotation multiplied by ``gain``."""
-    out = [np.eye(4)]
-    for a, b in zip(poses[:-1], poses[1:]):
-        T = se3.relative(a, b)
-        out.append(out[-1] @ se3.make(se3.so3_exp(se3.so3_log(T[:3, :3]) * gain), T[:3, 3]))
-    return np.array(out)
+    rel = se3.relative(poses[:-1], poses[1:])
+    rel[:, :3, :3] = se3.so3_exp(se3.so3_log(rel[:, :3, :3]) * gain)
+    return se3.chain(rel)
 
 
 def figures(gt: np.ndarray, est: np.ndarray, frames: list[int], gains: list[float]) -> dict:
