@@ -456,3 +456,50 @@ def test_rotation_gain_tool_finds_an_under_rotation_and_undoes_it(kitti00):
     assert res["rescaled"]["1.0"]["t_err_percent"] > 1.0
     assert res["rescaled"][str(1 / 0.97)]["t_err_percent"] < 1e-3
     assert np.allclose(tool.rescaled(est, 1 / 0.97), gt, atol=1e-6)
+
+
+def test_ground_truth_consistency_finds_a_frame_whose_pose_is_off(synth_root):
+    """lvo.eval.gt_check: on the synthetic world its exact ground truth explains the images' matches
+    as well as their own two-view fit (Sampson ratio about 1, rotation errors within 0.2 deg, none
+    flagged); with one frame's pose turned by 0.5 deg about the camera's y axis, exactly the two
+    pairs that hold that frame are flagged, each reading a 0.5 deg heading error."""
+    import dataclasses
+
+    from lvo.data.source import open_input
+    from lvo.eval.gt_check import ground_truth_consistency
+
+    seq = open_input(synth_root / "sequences" / "09")
+    exact = ground_truth_consistency(seq, gap=2, max_frames=30)
+    assert len(exact["pairs"]) == 28 and exact["flagged"] == []
+    assert 0.7 < exact["median_ratio"] < 1.3
+    assert max(p["rot_deg"]["angle"] for p in exact["pairs"]) < 0.2
+
+    poses = seq.ground_truth.poses.copy()
+    turn = np.eye(4)
+    turn[:3, :3] = se3.so3_exp(np.array([0.0, np.radians(0.5), 0.0]))
+    poses[15] = poses[15] @ turn
+    off = ground_truth_consistency(seq, dataclasses.replace(seq.ground_truth, poses=poses), gap=2, max_frames=30)
+    assert off["flagged"] == [[13, 15], [15, 17]]
+    by_pair = {tuple(p["frames"]): p for p in off["pairs"]}
+    for pair in ((13, 15), (15, 17)):
+        assert abs(by_pair[pair]["rot_deg"]["y"]) == pytest.approx(0.5, abs=0.1)
+        assert by_pair[pair]["rot_z"] > 2 * exact["median_rot_z"]
+
+
+def test_gt_consistency_tool_refuses_a_sequence_without_ground_truth(tmp_path):
+    """tools/gt_consistency.py: a folder of images without poses -> one message, exit 2."""
+    import subprocess
+    import sys
+
+    import cv2
+
+    img = tmp_path / "frames"
+    img.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(img / f"{i:06d}.png"), np.full((48, 64, 3), 40 * i, np.uint8))
+    cam = tmp_path / "frames" / "camera.yaml"
+    cam.write_text("fx: 50\nfy: 50\ncx: 32\ncy: 24\nwidth: 64\nheight: 48\n")
+    tool = Path(__file__).resolve().parents[1] / "tools" / "gt_consistency.py"
+    r = subprocess.run([sys.executable, str(tool), str(img)], capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and "ground truth" in r.stderr
