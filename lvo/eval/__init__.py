@@ -1,6 +1,8 @@
 """Evaluation: trajectories against ground truth (evo ATE/RPE, Zhou et al.'s snippet ATE, the KITTI
 devkit metric and the kitti-odom-eval toolbox's protocols, TUM's RPE), depth on the Eigen protocol,
-reports, plots and tables over several runs.  Knows trajectories, not networks."""
+reports, plots and tables over several runs.  Knows trajectories, not networks; the one module
+that reads images, :mod:`lvo.eval.gt_check` (does a ground truth agree with its images), is
+imported on its own."""
 
 import logging
 

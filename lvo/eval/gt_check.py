@@ -55,16 +55,17 @@ def _frame_poses(gt) -> dict[int, np.ndarray]:
     return {int(i): gt.poses[k] for k, i in enumerate(idx) if np.all(np.isfinite(gt.poses[k]))}
 
 
-def _rotation_error(T_gt: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, sampson):
+def _rotation_error(T_gt: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, float]:
     """The rotation vector r (rad) for which ``R_gt exp(r)`` with the ground truth's translation
     best explains the matches (Huber on the Sampson distances, 1 px), and its Mahalanobis length
     under the fit's own covariance (``sigma^2 (J^T J)^-1``, sigma the residuals' robust spread):
     about 1.5 (a chi with 3 degrees of freedom) where the ground truth's rotation is right."""
+    from ..frontend.geometry import sampson_errors
 
     def fun(r):
         T = T_gt.copy()
         T[:3, :3] = T_gt[:3, :3] @ se3.so3_exp(r)
-        return sampson(T, uv_a, uv_b, K)
+        return sampson_errors(T, uv_a, uv_b, K)
 
     sol = least_squares(fun, np.zeros(3), loss="huber", f_scale=1.0, max_nfev=50)
     sigma = 1.4826 * float(np.median(np.abs(sol.fun)))
@@ -105,6 +106,15 @@ def ground_truth_consistency(
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     rows: list[dict] = []
     skipped = {"no_ground_truth": 0, "no_motion": 0, "too_few_inliers": 0}
+    cache: dict = {}
+
+    def _frame(k: int):  # each image read once: a frame is in up to two pairs
+        if k not in cache:
+            for old in [key for key in cache if key < k - gap]:
+                del cache[old]
+            cache[k] = seq[k]
+        return cache[k]
+
     for i in range(n - gap):
         j = i + gap
         if i not in poses or j not in poses:
@@ -117,7 +127,7 @@ def ground_truth_consistency(
             continue
         T_gt = T_gt.copy()
         T_gt[:3, 3] /= baseline
-        fa, fb = features(seq[i]), features(seq[j])
+        fa, fb = features(_frame(i)), features(_frame(j))
         K = fa.intrinsics.K
         m = match_descriptors(
             fa.features.descriptors, fb.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check
@@ -135,7 +145,7 @@ def ground_truth_consistency(
         T_img = refine_relative_pose(T_img, ua, ub, K)
         image_px = float(np.median(np.abs(sampson_errors(T_img, ua, ub, K))))
         gt_px = float(np.median(np.abs(sampson_errors(T_gt, ua, ub, K))))
-        r_vec, rot_z = _rotation_error(T_gt, ua, ub, K, sampson_errors)
+        r_vec, rot_z = _rotation_error(T_gt, ua, ub, K)
         rot = np.degrees(r_vec)
         rows.append(
             {
@@ -171,14 +181,14 @@ def ground_truth_consistency(
         )
         return out
     ratio = np.array([r["ratio"] for r in rows])
-    rot_z = np.array([r["rot_z"] for r in rows])
-    flag_ratio, flag_rot = _outlier_level(ratio, outlier_mads), _outlier_level(rot_z, outlier_mads)
+    rot_zs = np.array([r["rot_z"] for r in rows])
+    flag_ratio, flag_rot = _outlier_level(ratio, outlier_mads), _outlier_level(rot_zs, outlier_mads)
     out.update(
         median_image_px=round(float(np.median([r["image_px"] for r in rows])), 4),
         median_gt_px=round(float(np.median([r["gt_px"] for r in rows])), 4),
         median_ratio=round(float(np.median(ratio)), 3),
         median_rot_deg=round(float(np.median([r["rot_deg"]["angle"] for r in rows])), 4),
-        median_rot_z=round(float(np.median(rot_z)), 3),
+        median_rot_z=round(float(np.median(rot_zs)), 3),
         flag_ratio=round(flag_ratio, 3),
         flag_rot_z=round(flag_rot, 3),
         flagged=[r["frames"] for r in rows if r["ratio"] > flag_ratio or r["rot_z"] > flag_rot],
