@@ -458,7 +458,7 @@ def test_rotation_gain_tool_finds_an_under_rotation_and_undoes_it(kitti00):
     assert np.allclose(tool.rescaled(est, 1 / 0.97), gt, atol=1e-6)
 
 
-def test_ground_truth_consistency_finds_a_frame_whose_pose_is_off(synth_root):
+def test_ground_truth_consistency_finds_a_frame_whose_pose_is_off(synth_root, tmp_path):
     """lvo.eval.gt_check: on the synthetic world its exact ground truth explains the images' matches
     as well as their own two-view fit (Sampson ratio about 1, rotation errors within 0.2 deg, none
     flagged); with one frame's pose turned by 0.5 deg about the camera's y axis, exactly the two
@@ -484,6 +484,11 @@ def test_ground_truth_consistency_finds_a_frame_whose_pose_is_off(synth_root):
     for pair in ((13, 15), (15, 17)):
         assert abs(by_pair[pair]["rot_deg"]["y"]) == pytest.approx(0.5, abs=0.1)
         assert by_pair[pair]["rot_z"] > 2 * exact["median_rot_z"]
+
+    from lvo.eval.plots import ground_truth_consistency_figure, save_figure
+
+    png = save_figure(tmp_path / "gt.png", ground_truth_consistency_figure(off))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_gt_consistency_tool_refuses_a_sequence_without_ground_truth(tmp_path):

@@ -1,6 +1,6 @@
 """Does a sequence's ground truth agree with its images?  Prints JSON.
 
-    python tools/gt_consistency.py SEQUENCE [--gap 2] [--max-frames N] [--pairs]
+    python tools/gt_consistency.py SEQUENCE [--gap 2] [--max-frames N] [--pairs] [--plot FILE.png]
 
 SEQUENCE: anything ``lvo-run`` reads that carries a ground truth (a KITTI-layout sequence folder
 with ``poses/<seq>.txt`` beside ``sequences/``, a TUM RGB-D folder, lvo's synthetic world).  For
@@ -9,7 +9,7 @@ own ORB matches (:func:`lvo.eval.gt_check.ground_truth_consistency`): the median
 of the essential-matrix inliers under the images' refined pose (``image_px``) and under the ground
 truth's (``gt_px``), their ratio, and the rotation between the two.  The summary gives the medians
 and the ``flagged`` pairs, whose ratio stands out from the sequence's own; ``--pairs`` adds every
-pair's row.  A ground truth that fails here limits every ATE measured against it.
+pair's row, ``--plot`` draws both figures per pair with the flagged ones marked.  A ground truth that fails here limits every ATE measured against it.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ def main() -> None:
     ap.add_argument("--gap", type=int, default=2, help="frames between the two views of a pair")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--pairs", action="store_true", help="print every pair's row too")
+    ap.add_argument("--plot", type=Path, default=None, help="a PNG of both figures per pair")
     a = ap.parse_args()
     if a.gap < 1 or (a.max_frames is not None and a.max_frames < 2):
         raise InputError("--gap must be at least 1 and --max-frames at least 2", "arguments")
@@ -40,6 +41,10 @@ def main() -> None:
     if getattr(seq, "ground_truth", None) is None:
         raise InputError("no ground truth found for this sequence", a.sequence)
     res = ground_truth_consistency(seq, gap=a.gap, max_frames=a.max_frames)
+    if a.plot is not None:
+        from lvo.eval.plots import ground_truth_consistency_figure, save_figure
+
+        save_figure(a.plot, ground_truth_consistency_figure(res, f"{Path(a.sequence).name}: ground truth against the images"))
     if not a.pairs:
         res.pop("pairs")
     print(json.dumps(res, indent=1))

@@ -248,3 +248,32 @@ def plot_error_over_distance(
 ) -> Path:
     """Render :func:`error_over_distance_figure` to a PNG at ``path`` (atomic)."""
     return save_figure(path, error_over_distance_figure(ref, estimates, fmt, align, max_diff, title))
+
+
+def ground_truth_consistency_figure(res: dict, title: str | None = None):
+    """A matplotlib Figure of :func:`lvo.eval.gt_check.ground_truth_consistency`'s result: per frame
+    pair (at its first frame) the Sampson ratio and the rotation error's Mahalanobis length, each with
+    its flag level dashed and the flagged pairs in red."""
+    _, Figure = _plot_modules()
+    fig = Figure(figsize=(8, 5))
+    axes = fig.subplots(2, 1, sharex=True)
+    pairs = res.get("pairs") or []
+    first = np.array([p["frames"][0] for p in pairs], dtype=np.float64)
+    flagged = {tuple(f) for f in res.get("flagged", [])}
+    bad = np.array([tuple(p["frames"]) in flagged for p in pairs], dtype=bool)
+    for ax, key, level, label in (
+        (axes[0], "ratio", res.get("flag_ratio"), "Sampson ratio, ground truth / images"),
+        (axes[1], "rot_z", res.get("flag_rot_z"), "rotation error / its std. error"),
+    ):
+        y = np.array([p[key] for p in pairs], dtype=np.float64)
+        ax.plot(first, y, ".-", color=_COLORS[0], lw=0.8, ms=3)
+        if bad.any():
+            ax.plot(first[bad], y[bad], "o", color="red", ms=5, label="flagged")
+            ax.legend(loc="best", fontsize="small")
+        if level is not None:
+            ax.axhline(level, color="grey", ls="--", lw=0.8)
+        ax.set_ylabel(label, fontsize="small")
+        ax.grid(True, alpha=0.3)
+    axes[1].set_xlabel(f"first frame of the pair (gap {res.get('gap')})")
+    axes[0].set_title(title or "ground truth against the images")
+    return fig
