@@ -7,9 +7,11 @@ with ``poses/<seq>.txt`` beside ``sequences/``, a TUM RGB-D folder, lvo's synthe
 every frame pair ``(i, i + gap)``, the ground truth's relative pose is held against the images'
 own ORB matches (:func:`lvo.eval.gt_check.ground_truth_consistency`): the median Sampson distance
 of the essential-matrix inliers under the images' refined pose (``image_px``) and under the ground
-truth's (``gt_px``), their ratio, and the rotation between the two.  The summary gives the medians
-and the ``flagged`` pairs, whose ratio stands out from the sequence's own; ``--pairs`` adds every
-pair's row, ``--plot`` draws both figures per pair with the flagged ones marked.  A ground truth that fails here limits every ATE measured against it.
+truth's (``gt_px``), their ratio, the ground truth's rotation error fitted with its translation
+direction held (``rot_deg``) and that error over its standard error (``rot_z``).  The summary gives
+the medians and the ``flagged`` pairs, whose ratio or ``rot_z`` stands out from the sequence's own;
+``--pairs`` adds every pair's row, ``--plot`` draws both figures per pair with the flagged ones
+marked.  A ground truth that fails here limits every ATE measured against it.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ def main() -> None:
     if a.plot is not None:
         from lvo.eval.plots import ground_truth_consistency_figure, save_figure
 
-        save_figure(a.plot, ground_truth_consistency_figure(res, f"{Path(a.sequence).name}: ground truth against the images"))
+        title = f"{Path(a.sequence).name}: ground truth against the images"
+        save_figure(a.plot, ground_truth_consistency_figure(res, title))
     if not a.pairs:
         res.pop("pairs")
     print(json.dumps(res, indent=1))
