@@ -58,30 +58,31 @@ tracker:  # tracking and keyframes (lvo.frontend.TrackerConfig)
   cull_min_found_ratio: 0.25         # found/visible ratio a landmark keeps at least
   refresh_descriptors: true          # a tracked landmark takes the descriptor of its latest inlier match
 graph:  # the keyframe graph (lvo.graph.GraphConfig)
-  rot_sigma: 0.01                # rad, one adjacent network prediction (x sqrt(k) over k steps)
-  trans_sigma: 0.05              # m, one adjacent network prediction
-  sigma_growth: sqrt             # sigma of a pose composed over k steps: x sqrt(k), x k, or constant
-  kernel: cauchy                 # robust kernel of the network between factors
-  kernel_param: null             # its parameter (null: lvo.graph.noise's default)
-  prior_rot_sigma: 0.0001        # rad, prior on the first node
-  prior_trans_sigma: 0.0001      # m, prior on the first node
-  pixel_sigma: 1.0               # px, reprojection factors
-  projection_kernel: huber       # robust kernel of the reprojection factors
-  projection_kernel_param: null  # its parameter (null: default)
-  depth_sigma_a: 0.05            # m, depth prior sigma = a + b d^2
-  depth_sigma_b: 0.003           # 1/m, depth prior sigma = a + b d^2
-  depth_kernel: huber            # robust kernel of the depth priors
-  depth_kernel_param: null       # its parameter (null: default)
-  relinearize_threshold: 0.1     # iSAM2 relinearization threshold
-  relinearize_skip: 10           # iSAM2 relinearizes every N updates
-  factorization: auto            # iSAM2 factorization; auto: Cholesky, QR from the first indeterminate system on
-  batch_max_iterations: 100      # Levenberg-Marquardt iterations of --batch-lm
-  batch_ordering: COLAMD         # Levenberg-Marquardt ordering
-  orthonormal_tol: 1.0e-06       # |R^T R - I| above this: re-orthonormalized
-  orthonormal_reject: 0.01       # |R^T R - I| above this: rejected
-  min_pose_projections: 3        # projections to known landmarks that determine a pose
-  min_landmark_projections: 2    # projections that determine a landmark
-  segment_frames: 100            # close the graph every N frames and continue from its last poses (0: one graph)
+  rot_sigma: 0.01                  # rad, one adjacent network prediction (x sqrt(k) over k steps)
+  trans_sigma: 0.05                # m, one adjacent network prediction
+  sigma_growth: sqrt               # sigma of a pose composed over k steps: x sqrt(k), x k, or constant
+  kernel: cauchy                   # robust kernel of the network between factors
+  kernel_param: null               # its parameter (null: lvo.graph.noise's default)
+  prior_rot_sigma: 0.0001          # rad, prior on the first node
+  prior_trans_sigma: 0.0001        # m, prior on the first node
+  pixel_sigma: 1.0                 # px, reprojection factors
+  projection_kernel: huber         # robust kernel of the reprojection factors
+  projection_kernel_param: null    # its parameter (null: default)
+  depth_sigma_a: 0.05              # m, depth prior sigma = a + b d^2
+  depth_sigma_b: 0.003             # 1/m, depth prior sigma = a + b d^2
+  depth_kernel: huber              # robust kernel of the depth priors
+  depth_kernel_param: null         # its parameter (null: default)
+  relinearize_threshold: 0.1       # iSAM2 relinearization threshold (landmarks, pose translations; map units)
+  relinearize_rot_threshold: null  # rad: a pose whose rotation moved more than this is relinearized (null: rot_sigma, so the robust weights of the between factors are taken within a sigma of the estimate)
+  relinearize_skip: 10             # iSAM2 relinearizes every N updates
+  factorization: auto              # iSAM2 factorization; auto: Cholesky, QR from the first indeterminate system on
+  batch_max_iterations: 100        # Levenberg-Marquardt iterations of --batch-lm
+  batch_ordering: COLAMD           # Levenberg-Marquardt ordering
+  orthonormal_tol: 1.0e-06         # |R^T R - I| above this: re-orthonormalized
+  orthonormal_reject: 0.01         # |R^T R - I| above this: rejected
+  min_pose_projections: 3          # projections to known landmarks that determine a pose
+  min_landmark_projections: 2      # projections that determine a landmark
+  segment_frames: 100              # close the graph every N frames and continue from its last poses (0: one graph)
 tracking:  # the pipeline's use of the front end
   reinit_after_failures: 3         # tracking failures in a row before Algorithm 1 re-initializes
   nominal_depth: 15.0              # m: median landmark depth of a street scene; translation sigmas are scaled by median initial depth / this (the map unit)

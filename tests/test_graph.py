@@ -203,6 +203,37 @@ def test_cauchy_keeps_a_bad_window_from_bending_the_chain():
     assert errs["cauchy"][1] < err_clean + 0.05, (errs, err_clean)
 
 
+def _rz(a):
+    return se3.make(se3.so3_exp([0.0, 0.0, a]), [0.0, 0.0, 0.0])
+
+
+def test_isam2_relinearizes_a_rotation_many_sigmas_from_its_linearization_point():
+    """A pose starts 0.08 rad (8 rotation sigmas, but inside the 0.1 general threshold) from its solution;
+    a Cauchy between factor and a prior disagree about it.  iSAM2 must reach what Levenberg-Marquardt
+    finds (the reference), not stop where the kernel's weight at the starting point puts it."""
+    results = {}
+    for rot_threshold in (None, 0.1):  # the default (rot_sigma) and the general threshold for rotations too
+        cfg = GraphConfig(relinearize_skip=1, relinearize_rot_threshold=rot_threshold)
+        g = KeyframeGraph(cfg)
+        g.add_node(0, np.eye(4))
+        g.add_node(1, _rz(0.08))
+        g.add_between(0, 1, np.eye(4))  # Cauchy, rot_sigma 0.01
+        g.add_prior(1, _rz(0.05), sigmas=[0.02] * 3 + [0.05] * 3)
+        g.update()
+        for k in range(2, 25):  # a frame's update at a time, as in a run
+            g.add_node(k, g.pose(k - 1))
+            g.add_between(k - 1, k, np.eye(4))
+            g.update()
+        isam = se3.rotation_angle(g.pose(1))
+        batch = se3.rotation_angle(g.optimize_batch()[1])
+        results[rot_threshold] = (isam, batch)
+    isam, batch = results[None]
+    assert 0.009 < batch < 0.013, results  # the MAP: nearer the between factor's 0 than the prior's 0.05
+    assert abs(isam - batch) < 0.3 * 0.01, results
+    stale, _ = results[0.1]
+    assert abs(stale - batch) > 1.5 * 0.01, results  # with 0.1 rad the weight stays the starting point's
+
+
 @pytest.mark.slow
 def test_kitti00_length_chain_runs_through_isam2():
     n = 4541

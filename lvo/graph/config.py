@@ -32,7 +32,16 @@ class GraphConfig:
     depth_sigma_b: Annotated[float, at_least(0, "1/m, depth prior sigma = a + b d^2")] = 0.003
     depth_kernel: Annotated[Kernel, doc("robust kernel of the depth priors")] = "huber"
     depth_kernel_param: Annotated[float | None, positive("its parameter (null: default)")] = None
-    relinearize_threshold: Annotated[float, positive("iSAM2 relinearization threshold")] = 0.1
+    relinearize_threshold: Annotated[
+        float, positive("iSAM2 relinearization threshold (landmarks, pose translations; map units)")
+    ] = 0.1
+    relinearize_rot_threshold: Annotated[
+        float | None,
+        positive(
+            "rad: a pose whose rotation moved more than this is relinearized (null: rot_sigma, so the robust"
+            " weights of the between factors are taken within a sigma of the estimate)"
+        ),
+    ] = None
     relinearize_skip: Annotated[int, at_least(1, "iSAM2 relinearizes every N updates")] = 10
     factorization: Annotated[
         Literal["auto", "QR", "CHOLESKY"],

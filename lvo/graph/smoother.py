@@ -87,6 +87,27 @@ def _named_key(message: str) -> int | None:
     return None if m is None else gtsam.symbol(m.group(1), int(m.group(2)))
 
 
+def relinearize_thresholds(config: GraphConfig) -> float | gtsam.ISAM2ThresholdMap:
+    """iSAM2's relinearization thresholds: per variable kind, pose rotations apart.
+
+    A robust kernel's weight is computed where a factor is linearized, and iSAM2 relinearizes a
+    variable only once its estimate has moved past the threshold.  A pose rotation left up to
+    ``relinearize_threshold`` (0.1 rad, about 10 rotation sigmas) from its linearization point
+    keeps the Cauchy weights of its between factors from that point: the measurements that agree
+    with the estimate count a tenth of their weight, and a chain can bend where they say it is
+    straight.  So rotations relinearize past ``relinearize_rot_threshold`` (default: one
+    ``rot_sigma``); landmarks and translations past ``relinearize_threshold``.
+    """
+    th = float(config.relinearize_threshold)
+    rot = float(config.rot_sigma if config.relinearize_rot_threshold is None else config.relinearize_rot_threshold)
+    if rot == th:
+        return th
+    m = gtsam.ISAM2ThresholdMap()  # the graph holds only X (Pose3: [rot]*3 + [trans]*3) and L (Point3) keys
+    m.insert(("x", np.array([rot] * 3 + [th] * 3, dtype=np.float64)))
+    m.insert(("l", np.full(3, th, dtype=np.float64)))
+    return m
+
+
 def _is_pose(key: int) -> bool:
     return gtsam.Symbol(key).chr() == ord("x")
 
@@ -135,7 +156,7 @@ class KeyframeGraph:
     def _new_isam(self) -> gtsam.ISAM2:
         p = gtsam.ISAM2Params()
         p.setFactorization(self._factorization)
-        p.setRelinearizeThreshold(float(self.config.relinearize_threshold))
+        p.setRelinearizeThreshold(relinearize_thresholds(self.config))
         p.relinearizeSkip = int(self.config.relinearize_skip)
         return gtsam.ISAM2(p)
 
