@@ -39,7 +39,9 @@ Solvers
     twice as fast, and where Cholesky meets a system it finds indeterminate (a point seen with almost
     no parallax, or a long weakly-held chain: the normal equations square the condition number) the
     graph is rebuilt with QR from its committed factors, the same batch is solved again, and QR is
-    kept (``stats()["qr_switches"]``); nothing is dropped.
+    kept (``stats()["qr_switches"]``); nothing is dropped.  A pose is relinearized once its rotation
+    has moved one ``rot_sigma`` (:func:`relinearize_thresholds`: the robust kernels' weights are
+    taken near the estimate), landmarks and translations past ``relinearize_threshold``.
     ``optimize_batch()``: Levenberg-Marquardt with ``MULTIFRONTAL_QR`` over all committed factors,
     started from the iSAM2 estimate; returns all node poses ``(N, 4, 4)`` in id order.
 """
@@ -93,10 +95,12 @@ def relinearize_thresholds(config: GraphConfig) -> float | gtsam.ISAM2ThresholdM
     A robust kernel's weight is computed where a factor is linearized, and iSAM2 relinearizes a
     variable only once its estimate has moved past the threshold.  A pose rotation left up to
     ``relinearize_threshold`` (0.1 rad, about 10 rotation sigmas) from its linearization point
-    keeps the Cauchy weights of its between factors from that point: the measurements that agree
-    with the estimate count a tenth of their weight, and a chain can bend where they say it is
-    straight.  So rotations relinearize past ``relinearize_rot_threshold`` (default: one
-    ``rot_sigma``); landmarks and translations past ``relinearize_threshold``.
+    keeps the Cauchy weights of its between factors from that point (at 10 sigmas, 1/12 of the
+    weight at the estimate): measurements that agree with the estimate barely count, and a chain
+    can bend where they say it is straight, the bend then growing at each relinearization (the
+    4,541-frame run's RANSAC seed 2, ``docs/experiments.md``).  So rotations relinearize past
+    ``relinearize_rot_threshold`` (default: one ``rot_sigma``, a weight within 10 % of the
+    estimate's); landmarks and translations past ``relinearize_threshold``.
     """
     th = float(config.relinearize_threshold)
     rot = float(config.rot_sigma if config.relinearize_rot_threshold is None else config.relinearize_rot_threshold)
