@@ -127,6 +127,23 @@ def test_the_start_up_check_shares_features_and_network_inputs(seq, monkeypatch)
     assert np.array_equal(shared.raw.poses, alone.raw.poses)
 
 
+@pytest.mark.parametrize("ransac_seed", [0, 1, 2])
+def test_the_start_up_check_measures_the_network_against_the_refined_two_view_pose(seq, ransac_seed):
+    """With a pose network that predicts the exact relative poses, the check's rotation disagreement
+    is the two-view estimate's own error.  The essential-matrix pose refined on its inliers is within
+    0.25 deg of the truth on synthetic 09's first pairs (0.137-0.158 over these seeds); OpenCV's
+    RANSAC hypothesis alone, which the check compared with before, reads 0.30-0.52 deg."""
+    from lvo.pipeline.domain import network_in_domain
+
+    cfg = RunConfig()
+    frontend = dataclasses.replace(cfg.frontend, ransac_seed=ransac_seed)
+    exact = OraclePredictor(seq, rot_noise=0.0, trans_noise=0.0)
+    dom = network_in_domain(seq, exact, frontend, cfg.domain)
+    assert dom["pairs"] == cfg.domain.pairs
+    assert dom["rot_deg"] < 0.25, dom
+    assert dom["pose_in_domain"] and dom["depth_in_domain"]
+
+
 @pytest.mark.slow
 def test_geometry_only_tracks_real_kitti(kitti_mini):
     """The real KITTI sample at full resolution, ORB features alone: low-parallax triangulation

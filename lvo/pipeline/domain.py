@@ -3,7 +3,8 @@
 Before any map exists, the networks are compared with two-view geometry on the first frames:
 
 * Poses: the pose network's rotation and translation direction (both scale-free) against the
-  essential-matrix pose of each of the first ``pairs`` frame pairs.
+  essential-matrix pose of each of the first ``pairs`` frame pairs, refined on its inliers
+  (:func:`lvo.frontend.geometry.refine_relative_pose`).
 * Depth: the features of a frame, back-projected with the predicted depth, localize the frame
   ``depth_gap`` later by PnP RANSAC (:func:`lvo.frontend.geometry.pnp_ransac`); the median
   fraction of consistent matches measures how distorted the predicted depth is, whatever its
@@ -23,7 +24,7 @@ import numpy as np
 from ..data.frames import Frame
 from ..frontend.depth import sample_depth, sanitize_depth
 from ..frontend.features import FrameFeatures, FrontendConfig, FrontFrame, match_descriptors
-from ..frontend.geometry import essential_ransac, pnp_ransac, recover_pose
+from ..frontend.geometry import essential_ransac, pnp_ransac, recover_pose, refine_relative_pose
 from ..geometry import se3
 from ..geometry.camera import backproject_points
 from .config import DomainConfig
@@ -113,9 +114,13 @@ def network_in_domain(
         if res is None:
             continue
         E, mask, uva, uvb = res
-        T_geo = recover_pose(E, uva, uvb, ffs[i].intrinsics.K, mask)
+        K = ffs[i].intrinsics.K
+        T_geo = recover_pose(E, uva, uvb, K, mask)
         if T_geo is None or not np.all(np.isfinite(T_geo)):
             continue
+        # the RANSAC hypothesis refined on its inliers (OpenCV's RANSAC does no local optimization): the
+        # check then reads the network's error, not the hypothesis's (docs/experiments.md, 2026-12-24)
+        T_geo = refine_relative_pose(T_geo, uva[mask], uvb[mask], K)
         T_net = preds[i][0]
         rot.append(float(np.degrees(se3.rotation_angle(se3.invert(T_net) @ T_geo))))
         dirs.append(_angle_between(T_net[:3, 3], T_geo[:3, 3]))
