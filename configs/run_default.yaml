@@ -93,6 +93,8 @@ fusion:  # the factors beside the networks
   use_depth_priors: true           # learned depth priors on landmarks
   network_scale_frames: 0          # >0: rescale network translations by |t_PnP|/|t_net| measured over N frames (0: trust the joint training)
   feedback_landmarks: true         # optimized landmarks go back into the tracker's map
+  rotation_gain: true              # the final trajectory's rotation gain measured against the two-view rotations of frame pairs rotation_gain_gap apart and taken out where significant (lvo.pipeline.rotation_gain)
+  rotation_gain_gap: 2             # frames between the two views of the rotation-gain pairs
   network_detail_frames: 32        # where the pose network passed its check: the optimized translations keep their moving average over 2N+1 frames, their detail fused with the network's band by band (lvo.pipeline.detail); 0: the graph's as they are
   keyframe_pose_from_graph: false  # the next PnP relative pose starts from the optimized keyframe
   geometry_rot_sigma: 0.01         # rad: PnP relative pose between consecutive tracked frames

@@ -286,6 +286,11 @@ STAT_MEANINGS = {
     "network_detail_weights.graph": "per band and camera axis (x, y, z), the weight of the graph's part in "
     "the least-squares estimate of the motion's part (from both sources' measured power and noise)",
     "network_detail_weights.network": "per band and camera axis, the weight of the network's part",
+    "rotation_gain": "the final trajectory's rotation gain against two-view rotations of frame pairs "
+    "(lvo.pipeline.rotation_gain): pairs, their gap, whether a correction was applied, and per principal axis "
+    "of the trajectory's rotations its direction, gain, standard error, the rotation's spread (signal) and the "
+    "two-view residuals' (noise, rad), applied where the signal is over 3x the noise and the gain 2 standard "
+    "errors off 1",
     "noise_measured": "the noise of the network and PnP relative motions was measured (full mode)",
     "noise_sets_sigmas": "the measured noise set the factors' sigmas (weighting.noise: measured)",
     "noise_network_rot_deg": "measured noise of one network relative rotation, per axis, deg",

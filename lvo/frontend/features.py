@@ -176,6 +176,10 @@ class FrameFeatures:
         self.put(ff)
         return ff
 
+    def cached(self, index: int) -> FrontFrame | None:
+        """The remembered frame of that index, if any (not counted as a hit; nothing is detected)."""
+        return self._frames.get(int(index))
+
     def put(self, ff: FrontFrame) -> None:
         """Remember ``ff`` under its frame's index (also a frame prepared ahead, with another detector:
         :mod:`lvo.pipeline.prefetch`)."""

@@ -81,6 +81,14 @@ class FusionConfig:
         ),
     ] = 0
     feedback_landmarks: Annotated[bool, doc("optimized landmarks go back into the tracker's map")] = True
+    rotation_gain: Annotated[
+        bool,
+        doc(
+            "the final trajectory's rotation gain measured against the two-view rotations of frame pairs "
+            "rotation_gain_gap apart and taken out where significant (lvo.pipeline.rotation_gain)"
+        ),
+    ] = True
+    rotation_gain_gap: Annotated[int, at_least(1, "frames between the two views of the rotation-gain pairs")] = 2
     network_detail_frames: Annotated[
         int,
         at_least(

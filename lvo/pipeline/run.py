@@ -59,6 +59,7 @@ from .landmarks import LandmarkAdmission
 from .metric import MetricScale
 from .networks import DepthCache, NetInputs, PoseWindows, SensorDepth
 from .prefetch import Prefetch, Prepared
+from .rotation_gain import PairRotations, apply_rotation_gain, rotation_gain
 from .threads import one_blas_thread
 from .types import FrameKind, FrontendResult, Mode, PoseEstimate, Predictor, RunResult, Sequence
 from .weighting import Weighting
@@ -141,6 +142,10 @@ class Pipeline:
         ] = []  # graph steps waiting for the first map (frame, window, motion)
         self._net_frames: set[int] = set()  # frames a network between factor reached
         self._detail_weights: dict | None = None  # the graph's and the network's weights per detail band
+        fu = self.config.fusion
+        # two-view rotations of frame pairs: the reference of the final trajectory's rotation gain
+        self.pair_rotations = PairRotations(self.config.frontend, fu.rotation_gain_gap) if fu.rotation_gain else None
+        self._rotation_gain: dict | None = None
         self._fill: dict[int, np.ndarray] = {}  # frames before the first localized one: extrapolated poses
         self._last_estimate: PoseEstimate | None = None
         self._windows_ahead: dict[int, np.ndarray] = {}  # pose-network windows predicted ahead, by last frame
@@ -277,6 +282,8 @@ class Pipeline:
         adj = self.windows.push(t, frame.image) if self.windows is not None else None
         motion = self.weighting.scaled(adj[-1]) if adj is not None and self.weighting.scale_ready() else None
         front = self.tracking.step(t, frame, motion, self.pose_of)
+        if self.pair_rotations is not None and (ff := self.features.cached(t)) is not None:
+            self.pair_rotations.observe(t, ff)  # the frame as the front end detected it
         if front is not None and front.init_depths is not None and self.metric_unit:
             self.weighting.set_unit(front.init_depths, self.config.tracking.nominal_depth)
         if front is None and not self.tracking.initialized and self.config.tracking.recover_frames > 0:
@@ -497,6 +504,9 @@ class Pipeline:
                 "graph": np.round(w["graph"], 4).tolist(),
                 "network": np.round(w["network"], 4).tolist(),
             }
+        if self.pair_rotations is not None:
+            M, self._rotation_gain = rotation_gain(est, self.pair_rotations.rotations, self.pair_rotations.gap)
+            est = apply_rotation_gain(est, M)
         est = se3.invert(est[0]) @ est  # first pose is the identity (KITTI convention)
         verdict, why = self._verdict(n)
         if verdict == "static":  # the images say the camera stood still, whatever the network chained
@@ -613,6 +623,7 @@ class Pipeline:
             "network_poses": self.use_net,
             "network_detail_frames": self.config.fusion.network_detail_frames if self.net_detail else 0,
             "network_detail_weights": self._detail_weights,
+            "rotation_gain": self._rotation_gain,
             "depth_source": "sensor" if self.sensor_depth else ("network" if self.predictor is not None else None),
             **(self.metric.stats() if self.metric is not None else {}),
             **(
