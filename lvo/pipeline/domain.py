@@ -50,7 +50,7 @@ def _usable(depth: np.ndarray | None) -> bool:
     return bool(valid.size) and float(valid.max() - valid.min()) > 1e-6 * float(valid.max())
 
 
-def _essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_matches: int, rng=None):
+def essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_matches: int, rng=None):
     """Matched pixels of a and b with the essential-matrix RANSAC's E and inlier mask, or None."""
     pairs = match_descriptors(a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check)
     if len(pairs) < min_matches:
@@ -110,7 +110,7 @@ def network_in_domain(
 
     rot, dirs = [], []
     for i in range(k):
-        res = _essential_inliers(ffs[i], ffs[i + 1], frontend, cfg.min_matches, rng)
+        res = essential_inliers(ffs[i], ffs[i + 1], frontend, cfg.min_matches, rng)
         if res is None:
             continue
         E, mask, uva, uvb = res
@@ -134,7 +134,7 @@ def network_in_domain(
     fractions, unusable = [], 0
     for i in range(0, len(ffs) - gap, max(1, gap)):
         fa = ffs[i]
-        res = _essential_inliers(fa, ffs[i + gap], frontend, cfg.min_matches, rng)
+        res = essential_inliers(fa, ffs[i + gap], frontend, cfg.min_matches, rng)
         if res is None or res[1].sum() < cfg.min_matches:
             continue
         _, mask, uva, uvb = res

@@ -32,11 +32,11 @@ own gain against the truth is then 1.006 (bootstrap spread 0.006) on that drive.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from ..frontend.features import FrontendConfig, FrontFrame, match_descriptors
-from ..frontend.geometry import essential_ransac, recover_pose
+from ..frontend.features import FrontendConfig, FrontFrame
+from ..frontend.geometry import recover_pose
 from ..geometry import se3
+from .domain import essential_inliers
 
 #: the Huber threshold of the slope fit, in robust standard deviations (95 % efficiency)
 HUBER_K = 1.345
@@ -70,21 +70,12 @@ class PairRotations:
             self.rotations[t - self.gap] = R
 
     def _rotation(self, a: FrontFrame, b: FrontFrame) -> np.ndarray | None:
-        fc = self.frontend
-        pairs = match_descriptors(
-            a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check
-        )
-        if len(pairs) < self.min_matches:
+        res = essential_inliers(a, b, self.frontend, self.min_matches, self._rng)
+        if res is None or res[1].sum() < self.min_matches:
             return None
-        uva, uvb = a.features.uv[pairs[:, 0]], b.features.uv[pairs[:, 1]]
-        K = a.intrinsics.K
-        E, mask = essential_ransac(uva, uvb, K, rng=self._rng)
-        if E is None or mask.sum() < self.min_matches:
-            return None
-        T = recover_pose(E, uva, uvb, K, mask)
-        if T is None:
-            return None
-        return Rotation.from_matrix(T[:3, :3]).as_rotvec()
+        E, mask, uva, uvb = res
+        T = recover_pose(E, uva, uvb, a.intrinsics.K, mask)
+        return None if T is None else se3.so3_log(T[:3, :3])
 
 
 def _huber_slope(x: np.ndarray, y: np.ndarray, iterations: int = 30) -> tuple[float, float, float]:
@@ -132,7 +123,8 @@ def rotation_gain(poses: np.ndarray, rotations: dict[int, np.ndarray], gap: int,
     if len(ks) < min_pairs:
         return np.eye(3), info
     r_ref = np.array([rotations[k] for k in ks])
-    r_est = np.array([Rotation.from_matrix(se3.relative(poses[k], poses[k + gap])[:3, :3]).as_rotvec() for k in ks])
+    idx = np.asarray(ks)
+    r_est = se3.so3_log(se3.relative(poses[idx], poses[idx + gap])[:, :3, :3])
     _, V = np.linalg.eigh(r_est.T @ r_est)
     gains = np.ones(3)
     for a in range(3):
@@ -165,10 +157,6 @@ def apply_rotation_gain(poses: np.ndarray, M: np.ndarray) -> np.ndarray:
     """``poses`` re-chained from the first with every step's rotation vector multiplied by M."""
     if np.array_equal(M, np.eye(3)):
         return poses
-    out = np.empty_like(poses)
-    out[0] = poses[0]
-    for i in range(len(poses) - 1):
-        D = se3.relative(poses[i], poses[i + 1])
-        D[:3, :3] = Rotation.from_rotvec(M @ Rotation.from_matrix(D[:3, :3]).as_rotvec()).as_matrix()
-        out[i + 1] = out[i] @ D
-    return out
+    steps = se3.relative(poses[:-1], poses[1:])
+    steps[:, :3, :3] = se3.so3_exp(se3.so3_log(steps[:, :3, :3]) @ M.T)
+    return se3.chain(steps, start=poses[0])
