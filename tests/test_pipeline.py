@@ -741,14 +741,19 @@ def test_pnp_translation_is_loosened_beside_the_network_only_while_its_rotations
 def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
     """run_sequence prepares each next frame in a worker thread (its features, the pose network's
     input and the window it ends): the pipeline's own stages then compute none of them, every
-    prepared window is used, and the trajectories are those of the serial run (``prefetch: false``)."""
+    prepared window is used, the rotation gain's two-view pairs are measured there too, and the
+    trajectories are those of the serial run (``prefetch: false``)."""
     from lvo.pipeline.prefetch import Prefetch
 
     pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
     pipe = Pipeline(pred, RunConfig(), name="09")
-    predicted = []
+    predicted, paired = [], []
     window = pred.predict_poses_prepared
     pred.predict_poses_prepared = lambda w: predicted.append(threading.current_thread().name) or window(w)
+    pairs = pipe.pair_rotations
+    assert pairs is not None
+    two_view = pairs._rotation
+    pairs._rotation = lambda a, b: paired.append(threading.current_thread().name) or two_view(a, b)
     for frame in Prefetch(seq, N, pipe, ahead=ahead).frames():
         pipe.push(frame)
     res = pipe.finish(seq.ground_truth)
@@ -758,6 +763,7 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
     # the windows ending at each frame were predicted in the worker; the start-up check's own in the main thread
     ahead = [name for name in predicted if name.startswith("lvo-prefetch")]
     assert len(ahead) == N - pred.n_frames + 1
+    assert len(paired) == N - pairs.gap and all(name.startswith("lvo-prefetch") for name in paired)
     predicted.clear()
     serial = run_sequence(seq, pred, RunConfig(prefetch=False), max_frames=N, progress=False)
     assert predicted and not any(name.startswith("lvo-prefetch") for name in predicted)  # one thread, as configured
@@ -766,3 +772,4 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
         np.testing.assert_array_equal(r.optimized.poses, serial.optimized.poses)
         np.testing.assert_array_equal(r.raw.poses, serial.raw.poses)
         assert r.stats["keyframes_list"] == serial.stats["keyframes_list"]
+        assert r.stats["rotation_gain"] == serial.stats["rotation_gain"]

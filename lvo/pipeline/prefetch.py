@@ -1,8 +1,10 @@
 """The next frames prepared on a second core while the pipeline runs the current one.
 
 A run's per-frame work splits in two.  What depends only on the frames (reading the image, the
-ORB detection, the pose network's input and its prediction over the window the frame ends) can
-run ahead; what depends on the run's state (tracking, the graph) cannot.
+ORB detection, the pose network's input and its prediction over the window the frame ends, the
+two-view rotation of the frame pair that ends there, the rotation gain's reference in
+:class:`~lvo.pipeline.rotation_gain.PairRotations`) can run ahead; what depends on the run's state
+(tracking, the graph) cannot.
 :class:`Prefetch` does the first part of frames ``t+1 .. t+k`` (``k``: the run config's
 ``prefetch_frames``) in one worker thread while the main thread runs frame ``t``.  OpenCV and
 torch release the GIL in their kernels, so on two cores the two parts overlap; iSAM2's update
@@ -72,6 +74,7 @@ class Prefetch:
             raise ValueError(f"ahead must be at least 1, got {ahead}")
         self.seq, self.n, self.pipe, self.ahead = seq, int(n), pipe, int(ahead)
         self.predictor = pipe.predictor
+        self.pair_rotations = pipe.pair_rotations
         self.detector = OrbDetector(pipe.config.frontend)
         self._inputs: deque = deque(maxlen=self.predictor.n_frames if self.predictor is not None else 1)
 
@@ -80,6 +83,8 @@ class Prefetch:
         if frame.index != i:  # the stages index frames by their position in the stream
             frame = dataclasses.replace(frame, index=i)
         out = prepare(frame, self.pipe, self.detector)
+        if self.pair_rotations is not None:  # the rotation gain's two-view pairs, on this core too
+            self.pair_rotations.observe(i, out.features)
         p = self.predictor
         if p is not None:
             self._inputs.append(out.net_input)

@@ -54,11 +54,16 @@ class PairRotations:
         self.min_matches = int(min_matches)
         self.rotations: dict[int, np.ndarray] = {}
         self._recent: dict[int, FrontFrame] = {}
+        self.last = -1  # the last frame observed (frames come in order, each once)
         seed = frontend.ransac_seed
         self._rng = np.random.default_rng(seed) if seed else None
 
     def observe(self, t: int, ff: FrontFrame) -> None:
-        """Frame ``t``'s features; with frame ``t - gap``'s kept, that pair's rotation."""
+        """Frame ``t``'s features; with frame ``t - gap``'s kept, that pair's rotation.  A frame observed
+        already is passed over (the prefetch worker observes frames before the pipeline pushes them)."""
+        if t <= self.last:
+            return
+        self.last = t
         self._recent[t] = ff
         for k in [k for k in self._recent if k < t - self.gap]:
             del self._recent[k]
