@@ -123,23 +123,3 @@ def test_one_turn_taken_wrong_is_not_a_gain():
     assert abs(yaw["gain"] - 1.0) > 2 * yaw["se"], yaw  # the fit alone would apply it
     assert yaw["se_jackknife"] > yaw["se"] and not yaw["applied"], yaw
     assert np.array_equal(M, np.eye(3))
-
-
-def test_a_gain_in_one_turn_direction_only_is_not_applied():
-    """Two-view rotations reading 6 % high in the turns one way only (their error set by those turns'
-    scenes, not by the trajectory): over the whole run that is a gain of about 3 %, significant by the
-    fit and the jackknife, but the pairs turning the other way show none, so nothing is applied; the
-    same trajectory turning 3 % short both ways is still corrected."""
-    gt = _drive(n=3000, seed=7)
-    ref = _two_view(gt, noise=0.004, seed=8)
-    one_way = {k: r * (1.06 if r[1] > 0 else 1.0) for k, r in ref.items()}
-    M, info = rotation_gain(gt, one_way, GAP)
-    yaw = max(info["axes"], key=lambda a: abs(a["axis"][1]))
-    assert abs(yaw["gain"] - 1.0) > 2 * max(yaw["se"], yaw["se_jackknife"]), yaw  # the whole run would apply it
-    (g_pos, se_pos), (g_neg, se_neg) = sorted(yaw["turns"], key=lambda t: -t[0])
-    assert g_pos - 1.0 > 2 * se_pos and abs(g_neg - 1.0) < 2 * se_neg, yaw["turns"]
-    assert not yaw["applied"] and np.array_equal(M, np.eye(3))
-    short = apply_rotation_gain(gt, np.diag([1.0, 0.97, 1.0]))
-    M, info = rotation_gain(short, ref, GAP)
-    yaw = max(info["axes"], key=lambda a: abs(a["axis"][1]))
-    assert yaw["applied"] and all(g > 1.0 for g, _ in yaw["turns"])

@@ -290,13 +290,12 @@ STAT_MEANINGS = {
     "(lvo.pipeline.rotation_gain): pairs, their gap, whether a correction was applied, and per principal axis "
     "of the trajectory's rotations its direction, gain, standard error, the rotation's spread (signal) and the "
     "two-view residuals' (noise, rad), applied where the signal is over 3x the noise and the gain 2 standard "
-    "errors off 1 (the larger of the fit's and an 8-block jackknife's), in the pairs turning each way as well",
+    "errors off 1 (the larger of the fit's and an 8-block jackknife's)",
     "rotation_gain.pairs": "frame pairs whose two-view (essential-matrix) rotation was measured",
     "rotation_gain.gap": "frames between the two views of each pair",
     "rotation_gain.applied": "whether the final trajectory's rotations were corrected by the measured gain",
     "rotation_gain.axes": "per principal axis of the trajectory's pair rotations: its direction, the gain, its "
-    "standard errors (the fit's, se; the 8-block jackknife's, se_jackknife), signal and noise (rad), the gain "
-    "and standard error of the pairs turning each way (turns: positive, negative), applied",
+    "standard errors (the fit's, se; the 8-block jackknife's, se_jackknife), signal and noise (rad), applied",
     "noise_measured": "the noise of the network and PnP relative motions was measured (full mode)",
     "noise_sets_sigmas": "the measured noise set the factors' sigmas (weighting.noise: measured)",
     "noise_network_rot_deg": "measured noise of one network relative rotation, per axis, deg",

@@ -18,13 +18,7 @@ corrected only where both say it is measured:
 - the gain differs from 1 by more than twice its standard error, the larger of the fit's and the
   block jackknife's over 8 consecutive stretches of the run: a global correction needs global
   evidence, and one sharp turn the trajectory took wrong reads as a gain only in the stretch that
-  holds it;
-- the pairs turning each way (the sign of the trajectory's rotation along the axis) show it on their
-  own: a gain of the same sign, more than twice its standard error (fit and jackknife) off 1.  The
-  trajectory's own gain against the truth is the same both ways (1.013-1.020 left and right on the
-  4,541-frame drive and its first 1,600 frames), while the two-view rotations' error is set by each
-  turn's scene (their gain against the truth 0.96-1.08 per 500 frames and direction), so over a few
-  turns it can read as a gain one way only (``docs/experiments.md``, 2026-12-24).
+  holds it.
 
 :func:`apply_rotation_gain` then multiplies every frame step's rotation vector by that gain (the
 step's translation kept in its own frame).  On the 4,541-frame synthetic drive (RANSAC seeds 0-3)
@@ -121,15 +115,6 @@ def _jackknife_se(x: np.ndarray, y: np.ndarray, blocks: int) -> float:
     return float(np.sqrt((blocks - 1) / blocks * np.sum((g_arr - g_arr.mean()) ** 2)))
 
 
-def _direction_gain(x: np.ndarray, y: np.ndarray, sel: np.ndarray, min_pairs: int) -> tuple:
-    """The slope over the pairs ``sel`` (one turn direction) and its standard error, the larger of the
-    fit's and the block jackknife's; (None, inf) with fewer than ``min_pairs``."""
-    if int(sel.sum()) < min_pairs:
-        return None, float("inf")
-    g, se, _ = _huber_slope(x[sel], y[sel])
-    return g, max(se, _jackknife_se(x[sel], y[sel], JACKKNIFE_BLOCKS))
-
-
 def rotation_gain(poses: np.ndarray, rotations: dict[int, np.ndarray], gap: int, min_pairs: int = 30) -> tuple:
     """The correction of ``poses`` (N, 4, 4) that the two-view ``rotations`` measure.
 
@@ -156,11 +141,6 @@ def rotation_gain(poses: np.ndarray, rotations: dict[int, np.ndarray], gap: int,
         # wrong, which reads as a gain only in the stretch that holds it, for what it is
         se_jack = _jackknife_se(x, y, JACKKNIFE_BLOCKS)
         applied = bool(signal > 3.0 * noise and abs(g - 1.0) > 2.0 * max(se, se_jack))
-        # the gain of the trajectory turning short shows in both turn directions; a two-view bias set by
-        # the scenes of a few turns need not, so each direction must show it too, on its own
-        turns = [_direction_gain(x, y, x > 0, min_pairs), _direction_gain(x, y, x < 0, min_pairs)]
-        both = all(gd is not None and (gd - 1.0) * (g - 1.0) > 0 and abs(gd - 1.0) > 2.0 * sd for gd, sd in turns)
-        applied = applied and both
         if applied:
             gains[a] = g
         info["axes"].append(
@@ -171,7 +151,6 @@ def rotation_gain(poses: np.ndarray, rotations: dict[int, np.ndarray], gap: int,
                 "se_jackknife": round(se_jack, 5),
                 "signal": round(signal, 6),
                 "noise": round(noise, 6),
-                "turns": [None if gd is None else [round(gd, 5), round(sd, 5)] for gd, sd in turns],
                 "applied": applied,
             }
         )
