@@ -42,6 +42,14 @@ def _state(module: torch.nn.Module) -> dict:
     return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
 
 
+def _copy_state(module: torch.nn.Module, into: dict) -> None:
+    """``module``'s weights and buffers copied into the tensors of ``into`` (same keys and shapes): the
+    kept copy is overwritten in place rather than allocated again at every step."""
+    with torch.no_grad():
+        for k, v in module.state_dict().items():
+            into[k].copy_(v)
+
+
 class Adaptation:
     """Trainable copies of ``predictor``'s networks (the predictor itself is not touched)."""
 
@@ -53,7 +61,8 @@ class Adaptation:
         self.pose = copy.deepcopy(predictor.pose_net).to(self.device).train()
         params = list(self.depth.parameters()) + list(self.pose.parameters())
         self.params = params
-        self.optimizer = torch.optim.Adam(params, lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
+        # foreach: the same arithmetic per element as the loop over tensors (bitwise the same weights), fewer calls
+        self.optimizer = torch.optim.Adam(params, lr=cfg.lr, betas=(cfg.beta1, cfg.beta2), foreach=True)
         self.opts = loss_options(cfg)
         self.steps = 0
         self.good = (_state(self.depth), _state(self.pose))  # the last weights with a sane loss
@@ -115,7 +124,8 @@ class Adaptation:
             return None
         self.last_photo = photo
         # the weights that gave this sane loss are the last good ones
-        self.good = (_state(self.depth), _state(self.pose))
+        _copy_state(self.depth, self.good[0])
+        _copy_state(self.pose, self.good[1])
         self.good_step = self.steps
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
