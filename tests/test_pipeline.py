@@ -741,7 +741,8 @@ def test_pnp_translation_is_loosened_beside_the_network_only_while_its_rotations
 def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
     """run_sequence prepares each next frame in a worker thread (its features, the pose network's
     input and the window it ends): the pipeline's own stages then compute none of them, every
-    prepared window is used, the rotation gain's two-view pairs are measured there too, and the
+    prepared window is used (the start-up check's too), each of the rotation gain's two-view pairs is
+    measured once in either thread, and the
     trajectories are those of the serial run (``prefetch: false``)."""
     from lvo.pipeline.prefetch import Prefetch
 
@@ -753,17 +754,17 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
     pairs = pipe.pair_rotations
     assert pairs is not None
     two_view = pairs._rotation
-    pairs._rotation = lambda a, b: paired.append(threading.current_thread().name) or two_view(a, b)
+    pairs._rotation = lambda a, b, t: paired.append((t, threading.current_thread().name)) or two_view(a, b, t)
     for frame in Prefetch(seq, N, pipe, ahead=ahead).frames():
         pipe.push(frame)
     res = pipe.finish(seq.ground_truth)
     assert pipe.features.misses == 0 and pipe.features.hits >= N
     assert pipe.net_inputs.calls == 0
     assert not pipe._windows_ahead  # each window predicted ahead was taken by its frame
-    # the windows ending at each frame were predicted in the worker; the start-up check's own in the main thread
-    ahead = [name for name in predicted if name.startswith("lvo-prefetch")]
-    assert len(ahead) == N - pred.n_frames + 1
-    assert len(paired) == N - pairs.gap and all(name.startswith("lvo-prefetch") for name in paired)
+    # every window was predicted once, in the worker: the start-up check takes its windows from there too
+    assert len(predicted) == N - pred.n_frames + 1 and all(name.startswith("lvo-prefetch") for name in predicted)
+    # each two-view pair measured once, by whichever thread was free (the worker while it kept ahead)
+    assert sorted(t for t, _ in paired) == list(range(pairs.gap, N))
     predicted.clear()
     serial = run_sequence(seq, pred, RunConfig(prefetch=False), max_frames=N, progress=False)
     assert predicted and not any(name.startswith("lvo-prefetch") for name in predicted)  # one thread, as configured

@@ -1,5 +1,7 @@
 """The final trajectory's rotation gain against two-view rotations (lvo.pipeline.rotation_gain)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -102,6 +104,32 @@ def test_pair_rotations_follow_the_synthetic_world(synth_root):
         for k in pairs.rotations
     ]
     assert np.median(err) < 0.5, np.median(err)
+
+
+def test_pair_rotations_do_not_depend_on_who_measures_them(synth_root):
+    """Pairs measured out of order, some at once as frames come and the rest later (as the prefetch
+    worker and the pipeline share them), give the rotations of the frames observed in order, with a
+    seeded RANSAC too: each pair draws from its own generator."""
+    seq = KittiOdometrySequence(synth_root, "09", load_depth=False)
+    cfg = RunConfig()
+    frontend = dataclasses.replace(cfg.frontend, ransac_seed=3)
+    feats = FrameFeatures(frontend, keep=16)
+    ffs = [feats(seq[t]) for t in range(12)]
+    in_order = PairRotations(frontend, GAP)
+    for t, ff in enumerate(ffs):
+        in_order.observe(t, ff)
+    shared = PairRotations(frontend, GAP)
+    for t, ff in enumerate(ffs):
+        shared.add(t, ff)
+        if t % 3 == 0:
+            shared.measure(t)  # "the worker" keeps ahead on some frames only
+    for t, ff in reversed(list(enumerate(ffs))):
+        shared.measure(t)  # "the pipeline" measures the rest, last first
+    shared.forget(len(ffs) - 1)
+    assert sorted(shared.rotations) == sorted(in_order.rotations) == list(range(len(ffs) - GAP))
+    for k in in_order.rotations:
+        np.testing.assert_array_equal(shared.rotations[k], in_order.rotations[k])
+    assert len(shared._recent) == GAP and not shared._measured  # what no later pair needs is gone
 
 
 def test_one_turn_taken_wrong_is_not_a_gain():

@@ -32,7 +32,7 @@ from .types import Predictor
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["network_in_domain"]
+__all__ = ["DomainCheck", "network_in_domain"]
 
 
 def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
@@ -72,104 +72,166 @@ def network_in_domain(
     features: FrameFeatures | None = None,
     net_inputs: Callable[[np.ndarray], Any] | None = None,
 ) -> dict:
-    """Compare the networks with two-view geometry on the first frames of ``seq``.
+    """Compare the networks with two-view geometry on the first frames of ``seq`` (from ``start``):
+    :class:`DomainCheck` over the frames it reads.  Returns :meth:`DomainCheck.result`."""
+    check = DomainCheck(predictor, frontend, cfg, depth_of=depth_of, features=features, net_inputs=net_inputs)
+    for i in range(min(len(seq) - start, check.frames_needed)):
+        check.add(seq[start + i])
+    return check.result()
+
+
+class DomainCheck:
+    """The start-up check a frame at a time: each pair is compared as soon as its frames are in (a
+    pose pair once the network's window starting there is complete, a depth pair with its later
+    frame), so a pipeline holding the first frames does the check while it waits for them rather
+    than in one burst after the last.  The figures are those of the whole check at once.
 
     ``depth_of``: where the depth comes from (default: the depth network; the sensor's in RGB-D mode).
     ``features`` (a :class:`~lvo.frontend.features.FrameFeatures` of ``frontend``) and ``net_inputs``
     (image -> the pose network's input, :class:`lvo.pipeline.networks.NetInputs`): shared with the
-    run, so the frames checked here are not detected and resized again (default: computed here).
-    Returns ``{"in_domain", "pose_in_domain", "depth_in_domain", "rot_deg", "dir_deg",
-    "depth_inlier_fraction", "pairs"}``.
+    run, so the frames checked here are not detected and resized again (default: computed here);
+    ``windows`` (last frame -> the adjacent poses of the pose network's window ending there, as
+    :mod:`lvo.pipeline.prefetch` predicts them ahead): windows not predicted again.
+    The pose and the depth pairs draw their RANSAC orders from two generators of the run's seed.
     """
-    n = predictor.n_frames
-    gap = cfg.depth_gap
-    k = min(cfg.pairs, len(seq) - n + 1 - start)
-    out: dict[str, Any] = {
-        "in_domain": True,
-        "pose_in_domain": True,
-        "depth_in_domain": True,
-        "rot_deg": None,
-        "dir_deg": None,
-        "depth_inlier_fraction": None,
-        "pairs": 0,
-    }
-    if cfg.pairs <= 0 or k <= 0:
-        return out
-    count = min(len(seq) - start, max(k + n - 1, cfg.depth_pairs * gap + 1))
-    if features is None:
-        features = FrameFeatures(frontend, keep=count)
-    elif features.config != frontend:
-        raise ValueError("features must detect with the same FrontendConfig as frontend")
-    frames = [seq[start + i] for i in range(count)]
-    ffs = [features(f) for f in frames]
-    # each frame resized for the pose network once (not once per window holding it)
-    prepare = net_inputs if net_inputs is not None else (lambda image: predictor.prepare_images(image[None])[0])
-    inputs = [prepare(frames[i].image) for i in range(k + n - 1)]
-    preds = [predictor.predict_poses_prepared(inputs[i : i + n]) for i in range(k)]
-    rng = frontend.ransac_rng()
 
-    rot, dirs = [], []
-    for i in range(k):
-        res = essential_inliers(ffs[i], ffs[i + 1], frontend, cfg.min_matches, rng)
+    def __init__(
+        self,
+        predictor: Predictor,
+        frontend: FrontendConfig,
+        cfg: DomainConfig,
+        depth_of: Callable[[Frame], np.ndarray] | None = None,
+        features: FrameFeatures | None = None,
+        net_inputs: Callable[[np.ndarray], Any] | None = None,
+        windows: dict[int, np.ndarray] | None = None,
+    ):
+        self.windows = windows if windows is not None else {}
+        self.predictor, self.frontend, self.cfg, self.depth_of = predictor, frontend, cfg, depth_of
+        self.n = predictor.n_frames
+        self.gap = cfg.depth_gap
+        #: the frames the check reads at most (none when it is off)
+        self.frames_needed = 0 if cfg.pairs <= 0 else max(cfg.pairs + self.n - 1, cfg.depth_pairs * self.gap + 1)
+        if features is None:
+            features = FrameFeatures(frontend, keep=max(1, self.frames_needed))
+        elif features.config != frontend:
+            raise ValueError("features must detect with the same FrontendConfig as frontend")
+        self.features = features
+        # each frame resized for the pose network once (not once per window holding it)
+        self.prepare = (
+            net_inputs if net_inputs is not None else (lambda image: predictor.prepare_images(image[None])[0])
+        )
+        self.frames: list[Frame] = []
+        self.ffs: list[FrontFrame] = []
+        self.inputs: list[Any] = []
+        seed = frontend.ransac_seed
+        self.rng_pose = frontend.ransac_rng()
+        self.rng_depth = np.random.default_rng((seed, 1)) if seed else None
+        self.rot: list[float] = []
+        self.dirs: list[float] = []
+        self.fractions: list[float] = []
+        self.unusable = 0
+
+    def add(self, frame: Frame) -> None:
+        """The next frame (past :attr:`frames_needed`, nothing is read)."""
+        i = len(self.frames)
+        if i >= self.frames_needed:
+            return
+        self.frames.append(frame)
+        self.ffs.append(self.features(frame))
+        if i < self.cfg.pairs + self.n - 1:
+            self.inputs.append(self.prepare(frame.image))
+        j = i - self.n + 1  # the pose pair whose window ends here
+        if 0 <= j < self.cfg.pairs:
+            self._pose_pair(j)
+        if i >= self.gap and (i - self.gap) % self.gap == 0:
+            self._depth_pair(i - self.gap)
+
+    def _pose_pair(self, i: int) -> None:
+        """The network's pose of frames i, i+1 against their essential-matrix pose."""
+        ahead = self.windows.get(i + self.n - 1)
+        T_net = (ahead if ahead is not None else self.predictor.predict_poses_prepared(self.inputs[i : i + self.n]))[0]
+        res = essential_inliers(self.ffs[i], self.ffs[i + 1], self.frontend, self.cfg.min_matches, self.rng_pose)
         if res is None:
-            continue
+            return
         E, mask, uva, uvb = res
-        K = ffs[i].intrinsics.K
+        K = self.ffs[i].intrinsics.K
         T_geo = recover_pose(E, uva, uvb, K, mask)
         if T_geo is None or not np.all(np.isfinite(T_geo)):
-            continue
+            return
         # the RANSAC hypothesis refined on its inliers (OpenCV's RANSAC does no local optimization): the
         # check then reads the network's error, not the hypothesis's (docs/experiments.md, 2026-12-24)
         T_geo = refine_relative_pose(T_geo, uva[mask], uvb[mask], K)
-        T_net = preds[i][0]
-        rot.append(float(np.degrees(se3.rotation_angle(se3.invert(T_net) @ T_geo))))
-        dirs.append(_angle_between(T_net[:3, 3], T_geo[:3, 3]))
-    if rot:
-        out["rot_deg"] = float(np.median(rot))
-        d = np.asarray(dirs, float)
-        out["dir_deg"] = float(np.nanmedian(d)) if np.any(np.isfinite(d)) else None
-        out["pairs"] = len(rot)
-    # depth: back-project frame i's features with the predicted depth and localize frame i+gap
-    # against them; distorted depth leaves few consistent matches, whatever its scale
-    fractions, unusable = [], 0
-    for i in range(0, len(ffs) - gap, max(1, gap)):
-        fa = ffs[i]
-        res = essential_inliers(fa, ffs[i + gap], frontend, cfg.min_matches, rng)
+        self.rot.append(float(np.degrees(se3.rotation_angle(se3.invert(T_net) @ T_geo))))
+        self.dirs.append(_angle_between(T_net[:3, 3], T_geo[:3, 3]))
+
+    def _depth_pair(self, i: int) -> None:
+        """Frame i's features back-projected with the predicted depth localize frame i+gap; distorted
+        depth leaves few consistent matches, whatever its scale."""
+        cfg, fa = self.cfg, self.ffs[i]
+        res = essential_inliers(fa, self.ffs[i + self.gap], self.frontend, cfg.min_matches, self.rng_depth)
         if res is None or res[1].sum() < cfg.min_matches:
-            continue
+            return
         _, mask, uva, uvb = res
         uva, uvb = uva[mask], uvb[mask]
+        frame = self.frames[i]
         depth = sanitize_depth(
-            predictor.predict_depth(frames[i].image[None])[0] if depth_of is None else depth_of(frames[i])
+            self.predictor.predict_depth(frame.image[None])[0] if self.depth_of is None else self.depth_of(frame)
         )
         if not _usable(depth):  # NaN, non-positive or constant: no depth at all, which explains nothing
-            unusable += 1
-            fractions.append(0.0)
-            continue
+            self.unusable += 1
+            self.fractions.append(0.0)
+            return
         z, ok = sample_depth(depth, uva, fa.intrinsics.width, fa.intrinsics.height)
         if ok.sum() < cfg.min_depth_points:
-            continue
+            return
         pts = backproject_points(uva[ok], z[ok], fa.intrinsics.K)
         T, inliers = pnp_ransac(
-            pts, uvb[ok], fa.intrinsics.K, threshold_px=cfg.pnp_threshold_px, iterations=cfg.pnp_iterations, rng=rng
+            pts,
+            uvb[ok],
+            fa.intrinsics.K,
+            threshold_px=cfg.pnp_threshold_px,
+            iterations=cfg.pnp_iterations,
+            rng=self.rng_depth,
         )
-        fractions.append(0.0 if T is None else float(inliers.sum()) / float(ok.sum()))
-    if fractions:
-        out["depth_inlier_fraction"] = float(np.median(fractions))
-    out["depth_unusable"] = unusable
-    bad_rot = out["rot_deg"] is not None and out["rot_deg"] > cfg.rot_deg
-    bad_dir = out["dir_deg"] is not None and out["dir_deg"] > cfg.dir_deg
-    frac = out["depth_inlier_fraction"]
-    bad_depth = frac is not None and frac < cfg.depth_inlier_fraction
-    out["pose_in_domain"] = not (bad_rot or bad_dir)
-    out["depth_in_domain"] = not bad_depth
-    out["in_domain"] = not (bad_rot or bad_dir or bad_depth)
-    logger.info(
-        "domain check: rotation %s deg, direction %s deg, depth inliers %s over %d pairs: %s",
-        out["rot_deg"],
-        out["dir_deg"],
-        frac,
-        out["pairs"],
-        "in domain" if out["in_domain"] else "out of domain",
-    )
-    return out
+        self.fractions.append(0.0 if T is None else float(inliers.sum()) / float(ok.sum()))
+
+    def result(self) -> dict:
+        """The figures and the decision over the frames added: ``{"in_domain", "pose_in_domain",
+        "depth_in_domain", "rot_deg", "dir_deg", "depth_inlier_fraction", "pairs", "depth_unusable"}``
+        (with fewer frames than one pose window, no check: in domain)."""
+        cfg = self.cfg
+        out: dict[str, Any] = {
+            "in_domain": True,
+            "pose_in_domain": True,
+            "depth_in_domain": True,
+            "rot_deg": None,
+            "dir_deg": None,
+            "depth_inlier_fraction": None,
+            "pairs": 0,
+        }
+        if cfg.pairs <= 0 or len(self.frames) < self.n:
+            return out
+        if self.rot:
+            out["rot_deg"] = float(np.median(self.rot))
+            d = np.asarray(self.dirs, float)
+            out["dir_deg"] = float(np.nanmedian(d)) if np.any(np.isfinite(d)) else None
+            out["pairs"] = len(self.rot)
+        if self.fractions:
+            out["depth_inlier_fraction"] = float(np.median(self.fractions))
+        out["depth_unusable"] = self.unusable
+        bad_rot = out["rot_deg"] is not None and out["rot_deg"] > cfg.rot_deg
+        bad_dir = out["dir_deg"] is not None and out["dir_deg"] > cfg.dir_deg
+        frac = out["depth_inlier_fraction"]
+        bad_depth = frac is not None and frac < cfg.depth_inlier_fraction
+        out["pose_in_domain"] = not (bad_rot or bad_dir)
+        out["depth_in_domain"] = not bad_depth
+        out["in_domain"] = not (bad_rot or bad_dir or bad_depth)
+        logger.info(
+            "domain check: rotation %s deg, direction %s deg, depth inliers %s over %d pairs: %s",
+            out["rot_deg"],
+            out["dir_deg"],
+            frac,
+            out["pairs"],
+            "in domain" if out["in_domain"] else "out of domain",
+        )
+        return out

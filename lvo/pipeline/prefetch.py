@@ -77,14 +77,21 @@ class Prefetch:
         self.pair_rotations = pipe.pair_rotations
         self.detector = OrbDetector(pipe.config.frontend)
         self._inputs: deque = deque(maxlen=self.predictor.n_frames if self.predictor is not None else 1)
+        # whether the pipeline last had to wait for this worker: the worker then leaves the rotation
+        # pairs to the pipeline's thread (which measures any pair not measured ahead), so the two
+        # threads share the work whichever of them is the slower on this input
+        self.behind = False
 
     def _prepare(self, i: int) -> Prepared:
         frame = self.seq[i]
         if frame.index != i:  # the stages index frames by their position in the stream
             frame = dataclasses.replace(frame, index=i)
         out = prepare(frame, self.pipe, self.detector)
-        if self.pair_rotations is not None:  # the rotation gain's two-view pairs, on this core too
-            self.pair_rotations.observe(i, out.features)
+        pairs = self.pair_rotations
+        if pairs is not None:  # the rotation gain's two-view pair ending here, on this core while it keeps ahead
+            pairs.add(i, out.features)
+            if not self.behind:
+                pairs.measure(i)
         p = self.predictor
         if p is not None:
             self._inputs.append(out.net_input)
@@ -102,7 +109,9 @@ class Prefetch:
                     while nxt < self.n and len(pending) <= self.ahead:
                         pending.append(pool.submit(self._prepare, nxt))
                         nxt += 1
-                    prepared = pending.popleft().result()
+                    head = pending.popleft()
+                    self.behind = not head.done()
+                    prepared = head.result()
                     self.pipe.accept(prepared)
                     yield prepared.frame
             finally:

@@ -46,7 +46,14 @@ JACKKNIFE_BLOCKS = 8
 
 class PairRotations:
     """Two-view rotations of the frame pairs ``(t - gap, t)``, by ``t - gap`` (rotation vectors of
-    ``T_(t-gap)->t``, the trajectory's convention)."""
+    ``T_(t-gap)->t``, the trajectory's convention).
+
+    A pair can be measured by either of a run's threads (:class:`~lvo.pipeline.prefetch.Prefetch`
+    measures it ahead while the pipeline keeps up, the pipeline itself otherwise): :meth:`add` a
+    frame's features, :meth:`measure` the pair ending there, :meth:`forget` what no later pair needs.
+    Each pair draws its RANSAC order from its own generator (seeded by the run's ``ransac_seed`` and
+    the pair), so the rotations are the same whichever thread measured them, in whatever order.
+    """
 
     def __init__(self, frontend: FrontendConfig, gap: int = 2, min_matches: int = 30):
         self.frontend = frontend
@@ -54,28 +61,47 @@ class PairRotations:
         self.min_matches = int(min_matches)
         self.rotations: dict[int, np.ndarray] = {}
         self._recent: dict[int, FrontFrame] = {}
-        self.last = -1  # the last frame observed (frames come in order, each once)
-        seed = frontend.ransac_seed
-        self._rng = np.random.default_rng(seed) if seed else None
+        self._measured: set[int] = set()  # the last frames of the pairs measured (or found unmeasurable)
+        self.seed = int(frontend.ransac_seed)
 
-    def observe(self, t: int, ff: FrontFrame) -> None:
-        """Frame ``t``'s features; with frame ``t - gap``'s kept, that pair's rotation.  A frame observed
-        already is passed over (the prefetch worker observes frames before the pipeline pushes them)."""
-        if t <= self.last:
+    def add(self, t: int, ff: FrontFrame) -> None:
+        """Frame ``t``'s features, kept until :meth:`forget` (a frame added twice keeps the first)."""
+        self._recent.setdefault(t, ff)
+
+    def measure(self, t: int) -> None:
+        """The rotation of the pair ending at frame ``t``, if both its frames were added and it was not
+        measured yet (one thread measures a given pair: the prefetch worker before the frame is
+        pushed, or the pipeline once it is)."""
+        if t < self.gap or t in self._measured:
             return
-        self.last = t
-        self._recent[t] = ff
-        for k in [k for k in self._recent if k < t - self.gap]:
-            del self._recent[k]
-        a = self._recent.get(t - self.gap)
-        if a is None:
+        a, b = self._recent.get(t - self.gap), self._recent.get(t)
+        if a is None or b is None:
             return
-        R = self._rotation(a, ff)
+        self._measured.add(t)
+        R = self._rotation(a, b, t)
         if R is not None:
             self.rotations[t - self.gap] = R
 
-    def _rotation(self, a: FrontFrame, b: FrontFrame) -> np.ndarray | None:
-        res = essential_inliers(a, b, self.frontend, self.min_matches, self._rng)
+    def forget(self, t: int) -> None:
+        """Frames up to ``t`` are through: drop the features no pair after ``t`` needs."""
+        # the worker thread may add while this runs: iterate over copies (list() takes them at once)
+        for k in list(self._recent):
+            if k <= t - self.gap:
+                del self._recent[k]
+        for k in list(self._measured):
+            if k <= t:
+                self._measured.discard(k)
+
+    def observe(self, t: int, ff: FrontFrame) -> None:
+        """Frame ``t``, as the pipeline pushes it: its features added, the pair ending there measured
+        (unless it was already) and what no later pair needs forgotten."""
+        self.add(t, ff)
+        self.measure(t)
+        self.forget(t)
+
+    def _rotation(self, a: FrontFrame, b: FrontFrame, t: int) -> np.ndarray | None:
+        rng = np.random.default_rng((self.seed, t)) if self.seed else None
+        res = essential_inliers(a, b, self.frontend, self.min_matches, rng)
         if res is None or res[1].sum() < self.min_matches:
             return None
         E, mask, uva, uvb = res

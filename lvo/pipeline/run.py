@@ -53,7 +53,7 @@ from ..geometry import se3
 from ..graph.segments import SegmentedGraph
 from .config import RunConfig, load_run_config
 from .detail import network_detail
-from .domain import network_in_domain
+from .domain import DomainCheck
 from .frontend import NO_GRAY, NO_IMAGE, Tracking
 from .landmarks import LandmarkAdmission
 from .metric import MetricScale
@@ -130,6 +130,7 @@ class Pipeline:
         # frames the start-up check reads (none when it is off)
         self._check_frames = 1 if dc.pairs <= 0 else max(dc.pairs + n - 1, dc.depth_pairs * dc.depth_gap + 1)
         self._held: list[Frame] = []
+        self._check: DomainCheck | None = None  # the start-up check, while it reads the held frames
         # each frame's features and pose-network input, computed once for the check and the run
         keep = max(self._check_frames, 1)
         self.features = FrameFeatures(self.config.frontend, keep=keep)
@@ -209,19 +210,12 @@ class Pipeline:
         logger.info("%s: mode %s%s", self.name, mode.value, ", network poses" if self.use_net else "")
 
     def _decide_mode(self) -> None:
-        """The start-up domain check on the held frames, then the held frames in order."""
-        assert self.predictor is not None
+        """The start-up domain check's decision (its pairs compared as the held frames came in), then
+        the held frames in order."""
+        assert self._check is not None
         held, self._held = self._held, []
-        sensor = (lambda f: f.depth) if self.sensor_depth else None
-        self.domain = network_in_domain(
-            held,
-            self.predictor,
-            self.config.frontend,
-            self.config.domain,
-            depth_of=sensor,
-            features=self.features,
-            net_inputs=self.net_inputs,
-        )
+        self.domain = self._check.result()
+        self._check = None
         # the depth network decides the map (depth-aided or ORB-only), the pose network its factors beside
         # a depth-aided or metric map; beside an ORB-only map they made kitti_mini worse even where they
         # passed (docs/experiments.md), but its steps still fuse into the final trajectory's detail
@@ -261,6 +255,19 @@ class Pipeline:
         self.times.append(float(frame.timestamp))
         if self.mode is None:
             self._held.append(frame)
+            if self._check is None:
+                assert self.predictor is not None
+                sensor = (lambda f: f.depth) if self.sensor_depth else None
+                self._check = DomainCheck(
+                    self.predictor,
+                    self.config.frontend,
+                    self.config.domain,
+                    depth_of=sensor,
+                    features=self.features,
+                    net_inputs=self.net_inputs,
+                    windows=self._windows_ahead,
+                )
+            self._check.add(frame)  # the check goes on while the frames are held, not in a burst after
             if len(self._held) < self._check_frames:
                 return PoseEstimate(t, frame.timestamp, np.eye(4), False, "held")
             self._decide_mode()
