@@ -741,8 +741,8 @@ def test_pnp_translation_is_loosened_beside_the_network_only_while_its_rotations
 def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
     """run_sequence prepares each next frame in a worker thread (its features, the pose network's
     input and the window it ends): the pipeline's own stages then compute none of them, every
-    prepared window is used (the start-up check's too), each of the rotation gain's two-view pairs is
-    measured once in either thread, and the
+    prepared window is used (the start-up check's too), each window and each of the rotation gain's
+    two-view pairs is computed once in either thread, and the
     trajectories are those of the serial run (``prefetch: false``)."""
     from lvo.pipeline.prefetch import Prefetch
 
@@ -761,9 +761,9 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
     assert pipe.features.misses == 0 and pipe.features.hits >= N
     assert pipe.net_inputs.calls == 0
     assert not pipe._windows_ahead  # each window predicted ahead was taken by its frame
-    # every window was predicted once, in the worker: the start-up check takes its windows from there too
-    assert len(predicted) == N - pred.n_frames + 1 and all(name.startswith("lvo-prefetch") for name in predicted)
-    # each two-view pair measured once, by whichever thread was free (the worker while it kept ahead)
+    # every window predicted once (the start-up check's are the run's), and each two-view pair measured
+    # once, by whichever thread was free: the worker while it keeps ahead, the pipeline's otherwise
+    assert len(predicted) == N - pred.n_frames + 1
     assert sorted(t for t, _ in paired) == list(range(pairs.gap, N))
     predicted.clear()
     serial = run_sequence(seq, pred, RunConfig(prefetch=False), max_frames=N, progress=False)

@@ -91,7 +91,8 @@ class DomainCheck:
     (image -> the pose network's input, :class:`lvo.pipeline.networks.NetInputs`): shared with the
     run, so the frames checked here are not detected and resized again (default: computed here);
     ``windows`` (last frame -> the adjacent poses of the pose network's window ending there, as
-    :mod:`lvo.pipeline.prefetch` predicts them ahead): windows not predicted again.
+    :mod:`lvo.pipeline.prefetch` predicts them ahead): windows not predicted again, and those
+    predicted here go in for the run.
     The pose and the depth pairs draw their RANSAC orders from two generators of the run's seed.
     """
 
@@ -148,8 +149,11 @@ class DomainCheck:
 
     def _pose_pair(self, i: int) -> None:
         """The network's pose of frames i, i+1 against their essential-matrix pose."""
-        ahead = self.windows.get(i + self.n - 1)
-        T_net = (ahead if ahead is not None else self.predictor.predict_poses_prepared(self.inputs[i : i + self.n]))[0]
+        last = i + self.n - 1
+        window = self.windows.get(last)
+        if window is None:  # predicted here, and kept for the run's own window ending there
+            window = self.windows[last] = self.predictor.predict_poses_prepared(self.inputs[i : i + self.n])
+        T_net = window[0]
         res = essential_inliers(self.ffs[i], self.ffs[i + 1], self.frontend, self.cfg.min_matches, self.rng_pose)
         if res is None:
             return

@@ -77,9 +77,9 @@ class Prefetch:
         self.pair_rotations = pipe.pair_rotations
         self.detector = OrbDetector(pipe.config.frontend)
         self._inputs: deque = deque(maxlen=self.predictor.n_frames if self.predictor is not None else 1)
-        # whether the pipeline last had to wait for this worker: the worker then leaves the rotation
-        # pairs to the pipeline's thread (which measures any pair not measured ahead), so the two
-        # threads share the work whichever of them is the slower on this input
+        # whether the pipeline last had to wait for this worker: the worker then leaves the pose
+        # network's window and the rotation pair of the frame to the pipeline's thread (which computes
+        # what was not computed ahead), so the two threads share the work whichever is the slower
         self.behind = False
 
     def _prepare(self, i: int) -> Prepared:
@@ -95,7 +95,7 @@ class Prefetch:
         p = self.predictor
         if p is not None:
             self._inputs.append(out.net_input)
-            if len(self._inputs) == self._inputs.maxlen:
+            if len(self._inputs) == self._inputs.maxlen and not self.behind:
                 out.window = p.predict_poses_prepared(list(self._inputs))
         return out
 

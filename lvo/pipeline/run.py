@@ -265,7 +265,8 @@ class Pipeline:
                     depth_of=sensor,
                     features=self.features,
                     net_inputs=self.net_inputs,
-                    windows=self._windows_ahead,
+                    # its windows are the run's, but not where online adaptation changes the weights first
+                    windows=self._windows_ahead if self.adapter is None else None,
                 )
             self._check.add(frame)  # the check goes on while the frames are held, not in a burst after
             if len(self._held) < self._check_frames:
