@@ -3,7 +3,7 @@
 camera: null        # KITTI camera: 2 (colour), 0 (gray); null: 2 if present, else 0
 batch_lm: false     # a batch Levenberg-Marquardt pass over the last graph segment at the end
 prefetch: true      # prepare the next frame on a second core (lvo.pipeline.prefetch); false: the run keeps to one
-prefetch_frames: 8  # frames lvo-run prepares ahead at most (the start-up check's burst leaves time for several)
+prefetch_frames: 8  # frames lvo-run prepares ahead at most (it keeps on while the run replays the held frames)
 frontend:  # ORB detection and matching (lvo.frontend.FrontendConfig)
   size: null                 # (height, width) of the front end; null: each frame's own
   n_features: 1000           # target keypoints per frame, spread over the grid

@@ -179,7 +179,7 @@ class RunConfig:
     ] = True
     prefetch_frames: Annotated[
         int,
-        at_least(1, "frames lvo-run prepares ahead at most (the start-up check's burst leaves time for several)"),
+        at_least(1, "frames lvo-run prepares ahead at most (it keeps on while the run replays the held frames)"),
     ] = 8
     frontend: Annotated[FrontendConfig, doc("ORB detection and matching (lvo.frontend.FrontendConfig)")] = field(
         default_factory=FrontendConfig

@@ -9,17 +9,20 @@ two-view rotation of the frame pair that ends there, the rotation gain's referen
 ``prefetch_frames``) in one worker thread while the main thread runs frame ``t``.  OpenCV and
 torch release the GIL in their kernels, so on two cores the two parts overlap; iSAM2's update
 holds it (gtsam's bindings do not release it), so the worker waits during updates, which the
-main thread's share of a frame leaves time for.
+main thread's share of a frame leaves time for.  The two threads share the pose network's window
+and the rotation pair of each frame: the worker computes them while it keeps ahead, and leaves them
+to the main thread when the main thread last had to wait for it (which computes whatever was not
+computed ahead), so neither idles while the other is the slower on a given input.
 
-The worker computes exactly what the stages would: the same functions on the same inputs, in
-frame order, with its own ORB detector (OpenCV objects are not shared between threads).  The
-results go into the stages' caches (:class:`~lvo.frontend.features.FrameFeatures`,
-:class:`~lvo.pipeline.networks.NetInputs`, :class:`~lvo.pipeline.networks.PoseWindows`) before
-the frame is pushed, so a run's trajectories are the same with and without it.  The depth
-network's map is not prepared ahead: only keyframes read it, and which frames they are is known
-only after tracking; preparing it for every frame cost more than it saved (TUM fr1/rpy, 300
-frames: 20.6 s against 17.1 s without, the serial run 21.2 s).  Not with online adaptation: the
-weights change between frames, and a prediction made ahead would be made with the previous ones.
+The worker computes exactly what the stages would: the same functions on the same inputs, with its
+own ORB detector (OpenCV objects are not shared between threads).  The results go into the stages'
+caches (:class:`~lvo.frontend.features.FrameFeatures`, :class:`~lvo.pipeline.networks.NetInputs`,
+:class:`~lvo.pipeline.networks.PoseWindows`) before the frame is pushed, so a run's trajectories
+are the same with and without it.  The depth network's map is not prepared ahead: only keyframes
+read it, and which frames they are is known only after tracking; preparing it for every frame cost
+more than it saved (TUM fr1/rpy, 300 frames: 20.6 s against 17.1 s without, the serial run 21.2 s).
+Not with online adaptation: the weights change between frames, and a prediction made ahead would be
+made with the previous ones.
 """
 
 from __future__ import annotations
