@@ -127,6 +127,26 @@ def test_the_start_up_check_shares_features_and_network_inputs(seq, monkeypatch)
     assert np.array_equal(shared.raw.poses, alone.raw.poses)
 
 
+@pytest.mark.parametrize("n", [10, 24])
+def test_the_start_up_check_reads_the_held_frames_as_they_come(seq, n):
+    """The pipeline compares each pair of the start-up check as its frames arrive; its figures are
+    those of the check over the same frames at once, also when the sequence ends before the check has
+    all the frames it reads (the decision is then taken at the end, over the frames there)."""
+    from lvo.pipeline.domain import check_frames, network_in_domain
+
+    cfg = RunConfig()
+    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.0, rot_noise=0.0)
+    pipe = Pipeline(pred, cfg, name="09")
+    assert pipe._check_frames == check_frames(cfg.domain, pred.n_frames) > 10
+    for t in range(n):
+        pipe.push(seq[t])
+    res = pipe.finish()
+    at_once = network_in_domain([seq[t] for t in range(n)], pred, cfg.frontend, cfg.domain)
+    assert res.stats["domain_check"] == at_once
+    assert at_once["pairs"] == min(cfg.domain.pairs, n - pred.n_frames + 1)
+    assert at_once["depth_inlier_fraction"] is not None
+
+
 @pytest.mark.parametrize("ransac_seed", [0, 1, 2])
 def test_the_start_up_check_measures_the_network_against_the_refined_two_view_pose(seq, ransac_seed):
     """With a pose network that predicts the exact relative poses, the check's rotation disagreement
@@ -735,6 +755,41 @@ def test_pnp_translation_is_loosened_beside_the_network_only_while_its_rotations
     assert w.net_rotation_multiplier() == pytest.approx(4.0)
     assert w.fused_geometry_trans_sigma(alone, fused) == pytest.approx(fused / 4)
     assert weighting(50 * gc.rot_sigma).fused_geometry_trans_sigma(alone, fused) == alone
+
+
+@pytest.mark.parametrize("behind", [False, True])
+def test_the_threads_share_the_windows_and_the_pairs(seq, behind):
+    """With the main thread never waiting for the worker, the worker predicts every window and
+    measures every rotation pair; with it always waiting, the worker leaves both to the main thread.
+    Either way each is computed once and the trajectories are the serial run's."""
+    from lvo.pipeline.prefetch import Prefetch
+
+    class Forced(Prefetch):
+        behind = property(lambda self: self._forced, lambda self, value: None)
+
+        _forced = False
+
+    Forced._forced = behind
+    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
+    pipe = Pipeline(pred, RunConfig(), name="09")
+    predicted, paired = [], []
+    window = pred.predict_poses_prepared
+    pred.predict_poses_prepared = lambda w: predicted.append(threading.current_thread().name) or window(w)
+    pairs = pipe.pair_rotations
+    assert pairs is not None
+    two_view = pairs._rotation
+    pairs._rotation = lambda a, b, t: paired.append((t, threading.current_thread().name)) or two_view(a, b, t)
+    for frame in Forced(seq, N, pipe, ahead=4).frames():
+        pipe.push(frame)
+    res = pipe.finish(seq.ground_truth)
+    assert len(predicted) == N - pred.n_frames + 1
+    assert sorted(t for t, _ in paired) == list(range(pairs.gap, N))
+    names = set(predicted) | {name for _, name in paired}
+    assert all(name.startswith("lvo-prefetch") != behind for name in names), names
+    pred.predict_poses_prepared = window
+    serial = run_sequence(seq, pred, RunConfig(prefetch=False), max_frames=N, progress=False)
+    np.testing.assert_array_equal(res.optimized.poses, serial.optimized.poses)
+    np.testing.assert_array_equal(res.raw.poses, serial.raw.poses)
 
 
 @pytest.mark.parametrize("ahead", [1, 8])

@@ -32,7 +32,7 @@ from .types import Predictor
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DomainCheck", "network_in_domain"]
+__all__ = ["DomainCheck", "check_frames", "network_in_domain"]
 
 
 def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
@@ -80,6 +80,11 @@ def network_in_domain(
     return check.result()
 
 
+def check_frames(cfg: DomainConfig, n_frames: int) -> int:
+    """The frames the start-up check reads at most with pose windows of ``n_frames`` (0: it is off)."""
+    return 0 if cfg.pairs <= 0 else max(cfg.pairs + n_frames - 1, cfg.depth_pairs * cfg.depth_gap + 1)
+
+
 class DomainCheck:
     """The start-up check a frame at a time: each pair is compared as soon as its frames are in (a
     pose pair once the network's window starting there is complete, a depth pair with its later
@@ -111,7 +116,7 @@ class DomainCheck:
         self.n = predictor.n_frames
         self.gap = cfg.depth_gap
         #: the frames the check reads at most (none when it is off)
-        self.frames_needed = 0 if cfg.pairs <= 0 else max(cfg.pairs + self.n - 1, cfg.depth_pairs * self.gap + 1)
+        self.frames_needed = check_frames(cfg, self.n)
         if features is None:
             features = FrameFeatures(frontend, keep=max(1, self.frames_needed))
         elif features.config != frontend:
@@ -144,7 +149,7 @@ class DomainCheck:
         j = i - self.n + 1  # the pose pair whose window ends here
         if 0 <= j < self.cfg.pairs:
             self._pose_pair(j)
-        if i >= self.gap and (i - self.gap) % self.gap == 0:
+        if i >= self.gap and (i - self.gap) % max(1, self.gap) == 0:
             self._depth_pair(i - self.gap)
 
     def _pose_pair(self, i: int) -> None:

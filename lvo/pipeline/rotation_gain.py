@@ -26,10 +26,15 @@ the yaw gain reads 1.019-1.035 (standard error 0.006) and t_err falls from 3.8-4
 on runs whose map was triangulated (no depth seeding) the gain is not significant, and on
 sequences of a few hundred frames it is not measured precisely enough to be applied
 (``docs/experiments.md``, 2026-12-24).  Every pair is used (not every other one): the reference's
-own gain against the truth is then 1.006 (bootstrap spread 0.006) on that drive.
+own gain against the truth is then 1.006 (bootstrap spread 0.006) on that drive.  (Seeds 1-3 were
+measured when the pairs drew from one generator in frame order; each pair now has its own, so
+seeded runs' pairs, and their figures, differ from those; seed 0 uses OpenCV's fixed order as
+before.)
 """
 
 from __future__ import annotations
+
+import threading
 
 import numpy as np
 
@@ -63,34 +68,34 @@ class PairRotations:
         self._recent: dict[int, FrontFrame] = {}
         self._measured: set[int] = set()  # the last frames of the pairs measured (or found unmeasurable)
         self.seed = int(frontend.ransac_seed)
+        self._lock = threading.Lock()  # the prefetch worker adds and measures while the pipeline forgets
 
     def add(self, t: int, ff: FrontFrame) -> None:
         """Frame ``t``'s features, kept until :meth:`forget` (a frame added twice keeps the first)."""
-        self._recent.setdefault(t, ff)
+        with self._lock:
+            self._recent.setdefault(t, ff)
 
     def measure(self, t: int) -> None:
         """The rotation of the pair ending at frame ``t``, if both its frames were added and it was not
         measured yet (one thread measures a given pair: the prefetch worker before the frame is
         pushed, or the pipeline once it is)."""
-        if t < self.gap or t in self._measured:
-            return
-        a, b = self._recent.get(t - self.gap), self._recent.get(t)
-        if a is None or b is None:
-            return
-        self._measured.add(t)
+        with self._lock:  # the bookkeeping only: the two-view geometry runs outside it
+            if t < self.gap or t in self._measured:
+                return
+            a, b = self._recent.get(t - self.gap), self._recent.get(t)
+            if a is None or b is None:
+                return
+            self._measured.add(t)
         R = self._rotation(a, b, t)
         if R is not None:
             self.rotations[t - self.gap] = R
 
     def forget(self, t: int) -> None:
         """Frames up to ``t`` are through: drop the features no pair after ``t`` needs."""
-        # the worker thread may add while this runs: iterate over copies (list() takes them at once)
-        for k in list(self._recent):
-            if k <= t - self.gap:
+        with self._lock:
+            for k in [k for k in self._recent if k <= t - self.gap]:
                 del self._recent[k]
-        for k in list(self._measured):
-            if k <= t:
-                self._measured.discard(k)
+            self._measured = {k for k in self._measured if k > t}
 
     def observe(self, t: int, ff: FrontFrame) -> None:
         """Frame ``t``, as the pipeline pushes it: its features added, the pair ending there measured

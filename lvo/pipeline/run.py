@@ -53,7 +53,7 @@ from ..geometry import se3
 from ..graph.segments import SegmentedGraph
 from .config import RunConfig, load_run_config
 from .detail import network_detail
-from .domain import DomainCheck
+from .domain import DomainCheck, check_frames
 from .frontend import NO_GRAY, NO_IMAGE, Tracking
 from .landmarks import LandmarkAdmission
 from .metric import MetricScale
@@ -128,7 +128,7 @@ class Pipeline:
         dc = self.config.domain
         n = predictor.n_frames if predictor is not None else 0
         # frames the start-up check reads (none when it is off)
-        self._check_frames = 1 if dc.pairs <= 0 else max(dc.pairs + n - 1, dc.depth_pairs * dc.depth_gap + 1)
+        self._check_frames = max(1, check_frames(dc, n))
         self._held: list[Frame] = []
         self._check: DomainCheck | None = None  # the start-up check, while it reads the held frames
         # each frame's features and pose-network input, computed once for the check and the run
