@@ -786,6 +786,8 @@ def test_the_threads_share_the_windows_and_the_pairs(seq, behind):
     assert sorted(t for t, _ in paired) == list(range(pairs.gap, N))
     names = set(predicted) | {name for _, name in paired}
     assert all(name.startswith("lvo-prefetch") != behind for name in names), names
+    balance = res.stats["prefetch_balance"]
+    assert balance["left_to_pipeline"] == (N if behind else 0) and balance["worker_s"] > 0
     pred.predict_poses_prepared = window
     serial = run_sequence(seq, pred, RunConfig(prefetch=False), max_frames=N, progress=False)
     np.testing.assert_array_equal(res.optimized.poses, serial.optimized.poses)
@@ -824,6 +826,7 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
     serial = run_sequence(seq, pred, RunConfig(prefetch=False), max_frames=N, progress=False)
     assert predicted and not any(name.startswith("lvo-prefetch") for name in predicted)  # one thread, as configured
     assert (res.stats["frames_prepared_ahead"], serial.stats["frames_prepared_ahead"]) == (N, 0)
+    assert serial.stats["prefetch_balance"] is None and res.stats["prefetch_balance"]["waited_s"] >= 0
     for r in (res, full_run):  # full_run: run_sequence's default, prepared ahead
         np.testing.assert_array_equal(r.optimized.poses, serial.optimized.poses)
         np.testing.assert_array_equal(r.raw.poses, serial.raw.poses)

@@ -269,6 +269,13 @@ STAT_MEANINGS = {
     "frames_prepared_ahead": "frames read, detected and through the pose network on a second core while the "
     "frame before them ran (run config prefetch; streamed: frames that waited in the queue, decoded and "
     "detected, without the pose window)",
+    "prefetch_balance": "the two cores' shares (lvo.pipeline.prefetch): seconds the worker spent preparing "
+    "frames, seconds the pipeline waited for it, and frames whose pose window and rotation pair it left to the "
+    "pipeline while it was behind",
+    "prefetch_balance.worker_s": "seconds the worker thread spent preparing frames",
+    "prefetch_balance.waited_s": "seconds the pipeline waited for a frame the worker had not finished",
+    "prefetch_balance.left_to_pipeline": "frames whose pose window and rotation pair the worker left to the "
+    "pipeline's thread because the pipeline had waited for it",
     "keyframes": "frames that became keyframes (reprojection factors and depth priors)",
     "keyframes_list": "the keyframes' frame indices",
     "frames_lost": "frames after the first initialization that the front end could not localize",

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from collections import deque
 from collections.abc import Generator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -84,12 +85,24 @@ class Prefetch:
         # network's window and the rotation pair of the frame to the pipeline's thread (which computes
         # what was not computed ahead), so the two threads share the work whichever is the slower
         self.behind = False
+        # where the time went, for the run's statistics (Pipeline.prefetch_balance)
+        self.worker_seconds = 0.0  # the worker preparing frames
+        self.wait_seconds = 0.0  # the pipeline waiting for a frame the worker had not finished
+        self.left_to_pipeline = 0  # frames whose window and rotation pair the worker left to the pipeline
 
     def _prepare(self, i: int) -> Prepared:
+        t0 = time.perf_counter()
+        try:
+            return self._prepare_frame(i)
+        finally:
+            self.worker_seconds += time.perf_counter() - t0
+
+    def _prepare_frame(self, i: int) -> Prepared:
         frame = self.seq[i]
         if frame.index != i:  # the stages index frames by their position in the stream
             frame = dataclasses.replace(frame, index=i)
         out = prepare(frame, self.pipe, self.detector)
+        self.left_to_pipeline += int(self.behind)
         pairs = self.pair_rotations
         if pairs is not None:  # the rotation gain's two-view pair ending here, on this core while it keeps ahead
             pairs.add(i, out.features)
@@ -114,9 +127,16 @@ class Prefetch:
                         nxt += 1
                     head = pending.popleft()
                     self.behind = not head.done()
+                    t0 = time.perf_counter()
                     prepared = head.result()
+                    self.wait_seconds += time.perf_counter() - t0
                     self.pipe.accept(prepared)
                     yield prepared.frame
             finally:
                 for f in pending:
                     f.cancel()
+                self.pipe.prefetch_balance = {
+                    "worker_s": round(self.worker_seconds, 3),
+                    "waited_s": round(self.wait_seconds, 3),
+                    "left_to_pipeline": self.left_to_pipeline,
+                }

@@ -151,6 +151,7 @@ class Pipeline:
         self._last_estimate: PoseEstimate | None = None
         self._windows_ahead: dict[int, np.ndarray] = {}  # pose-network windows predicted ahead, by last frame
         self.prepared_ahead = 0  # frames prepared on a second core (lvo.pipeline.prefetch)
+        self.prefetch_balance: dict | None = None  # how that second core's work went (Prefetch.frames)
         if mode is not None:
             self._build(mode, pose_ok=mode is Mode.FULL)
 
@@ -600,6 +601,7 @@ class Pipeline:
             "fps": n / seconds if seconds > 0 else None,
             "fps_online": n / seconds_online if seconds_online > 0 else None,
             "frames_prepared_ahead": self.prepared_ahead,
+            "prefetch_balance": self.prefetch_balance,
             "keyframes": len(set(self.keyframes)),
             "keyframes_list": sorted(set(self.keyframes)),
             "frames_lost": len(tr.lost),
