@@ -757,6 +757,21 @@ def test_pnp_translation_is_loosened_beside_the_network_only_while_its_rotations
     assert weighting(50 * gc.rot_sigma).fused_geometry_trans_sigma(alone, fused) == alone
 
 
+def _recording_pipeline(seq):
+    """A pipeline whose pose-window predictions and rotation pairs record the thread that computed
+    them: (pipe, predictor, its own window function, the windows' thread names, (t, thread) per pair)."""
+    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
+    pipe = Pipeline(pred, RunConfig(), name="09")
+    predicted, paired = [], []
+    window = pred.predict_poses_prepared
+    pred.predict_poses_prepared = lambda w: predicted.append(threading.current_thread().name) or window(w)
+    pairs = pipe.pair_rotations
+    assert pairs is not None
+    two_view = pairs._rotation
+    pairs._rotation = lambda a, b, t: paired.append((t, threading.current_thread().name)) or two_view(a, b, t)
+    return pipe, pred, window, predicted, paired
+
+
 @pytest.mark.parametrize("behind", [False, True])
 def test_the_threads_share_the_windows_and_the_pairs(seq, behind):
     """With the main thread never waiting for the worker, the worker predicts every window and
@@ -770,15 +785,8 @@ def test_the_threads_share_the_windows_and_the_pairs(seq, behind):
         _forced = False
 
     Forced._forced = behind
-    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
-    pipe = Pipeline(pred, RunConfig(), name="09")
-    predicted, paired = [], []
-    window = pred.predict_poses_prepared
-    pred.predict_poses_prepared = lambda w: predicted.append(threading.current_thread().name) or window(w)
+    pipe, pred, window, predicted, paired = _recording_pipeline(seq)
     pairs = pipe.pair_rotations
-    assert pairs is not None
-    two_view = pairs._rotation
-    pairs._rotation = lambda a, b, t: paired.append((t, threading.current_thread().name)) or two_view(a, b, t)
     for frame in Forced(seq, N, pipe, ahead=4).frames():
         pipe.push(frame)
     res = pipe.finish(seq.ground_truth)
@@ -803,15 +811,8 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
     trajectories are those of the serial run (``prefetch: false``)."""
     from lvo.pipeline.prefetch import Prefetch
 
-    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.05, rot_noise=0.01, seed=1)
-    pipe = Pipeline(pred, RunConfig(), name="09")
-    predicted, paired = [], []
-    window = pred.predict_poses_prepared
-    pred.predict_poses_prepared = lambda w: predicted.append(threading.current_thread().name) or window(w)
+    pipe, pred, window, predicted, paired = _recording_pipeline(seq)
     pairs = pipe.pair_rotations
-    assert pairs is not None
-    two_view = pairs._rotation
-    pairs._rotation = lambda a, b, t: paired.append((t, threading.current_thread().name)) or two_view(a, b, t)
     for frame in Prefetch(seq, N, pipe, ahead=ahead).frames():
         pipe.push(frame)
     res = pipe.finish(seq.ground_truth)

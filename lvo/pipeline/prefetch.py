@@ -102,16 +102,17 @@ class Prefetch:
         if frame.index != i:  # the stages index frames by their position in the stream
             frame = dataclasses.replace(frame, index=i)
         out = prepare(frame, self.pipe, self.detector)
-        self.left_to_pipeline += int(self.behind)
+        behind = self.behind  # read once: the pipeline's thread sets it meanwhile, and both go or stay together
+        self.left_to_pipeline += int(behind)
         pairs = self.pair_rotations
         if pairs is not None:  # the rotation gain's two-view pair ending here, on this core while it keeps ahead
             pairs.add(i, out.features)
-            if not self.behind:
+            if not behind:
                 pairs.measure(i)
         p = self.predictor
         if p is not None:
             self._inputs.append(out.net_input)
-            if len(self._inputs) == self._inputs.maxlen and not self.behind:
+            if len(self._inputs) == self._inputs.maxlen and not behind:
                 out.window = p.predict_poses_prepared(list(self._inputs))
         return out
 

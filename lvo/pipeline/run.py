@@ -132,7 +132,7 @@ class Pipeline:
         self._held: list[Frame] = []
         self._check: DomainCheck | None = None  # the start-up check, while it reads the held frames
         # each frame's features and pose-network input, computed once for the check and the run
-        keep = max(self._check_frames, 1)
+        keep = self._check_frames
         self.features = FrameFeatures(self.config.frontend, keep=keep)
         self.net_inputs = NetInputs(predictor, keep=keep) if predictor is not None else None
         self.times: list[float] = []
