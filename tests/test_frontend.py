@@ -522,6 +522,38 @@ def test_tracking_orb_only_up_to_scale(synth):
     assert ate < 0.02 * path, (ate, path)
 
 
+def test_the_frames_before_a_map_are_tracked_backwards_into_it(synth):
+    """A map built late (frames from 12 on): a tracker from it, fed the earlier frames newest first,
+    places every one of them (its keyframes add landmarks of their own), up to Sim(3) as close to the
+    synthetic world's poses as forward tracking is; localizing each against the first map alone
+    places fewer."""
+    seq, frames = synth
+    init = Initializer("orb_only", None, frontend=FE)
+    res = next(r for r in (init.push(f) for f in frames[12:]) if r is not None)
+    fwd = Tracker.from_init(res, config=TR, frontend=FE)
+    back = fwd.backwards(res)
+    assert np.allclose(back.pose, np.eye(4)) and len(back.map) == len(res)
+    earlier = [prepare_frame(f, FE, fwd.detector) for f in frames[res.ref_index - 1::-1]]
+    results = [back.track(f) for f in earlier]
+    assert all(r.ok for r in results) and len(results) == res.ref_index
+    made = [r for r in results if r.is_keyframe]
+    assert made and sum(len(r.new_landmarks) for r in made) > 0
+    idx = [res.ref_index, res.cur_index] + [r.frame_index for r in results]
+    est = np.array([T[:3, 3] for T in [np.eye(4), res.T_ref_cur] + [r.T_w_c for r in results]])
+    gt = np.array([se3.relative(seq.poses[res.ref_index], seq.poses[i])[:3, 3] for i in idx])
+    s, R, t = _umeyama_sim3(est, gt)
+    ate = np.sqrt(np.mean(np.sum((est @ (s * R).T + t - gt) ** 2, 1)))
+    path = np.sum(np.linalg.norm(np.diff(gt[np.argsort(idx)], axis=0), axis=1))
+    assert ate < 0.02 * path, (ate, path)
+    # the first map alone, around the nearest later pose
+    alone, guess = 0, np.eye(4)
+    for f in earlier:
+        found = fwd.localize(f, guess)
+        if found is not None:
+            alone, guess = alone + 1, found[0]
+    assert alone < len(results), alone
+
+
 def test_new_landmarks_are_triangulated_against_the_keyframe_before_last_too(synth):
     seq, frames = synth
     init = Initializer("orb_only", None, frontend=FE)

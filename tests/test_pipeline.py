@@ -388,27 +388,36 @@ def test_geometry_first_still_takes_the_detail_of_a_pose_network_that_passed(seq
 
 
 @pytest.mark.slow
-def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path):
-    """A late first initialization (a stricter parallax test than the default) on real KITTI: the
-    frames it passed over are localized against its map afterwards, those that cannot be are
-    extrapolated and flagged, none sits at the origin, and the trajectory is better for it."""
+def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path, monkeypatch):
+    """A late first map on real KITTI (the initializer made to find no pair in the first 15 frames):
+    the frames it passed over are tracked backwards into its map afterwards, none is left
+    unestimated or at the origin, and the trajectory is better for it; without recovery they are
+    extrapolated and flagged."""
     from lvo.data.source import open_input
+    from lvo.frontend.initializer import Initializer
     from lvo.outputs import write_frame_sources
 
+    real_push = Initializer.push
+
+    def push(self, frame):
+        if frame.index >= 15:
+            return real_push(self, frame)
+        self.last_frame = self.features(frame)  # what a failed attempt leaves: the frame prepared
+        self.last_attempt = None
+        return None
+
+    monkeypatch.setattr(Initializer, "push", push)
     seq = open_input(kitti_mini / "sequences" / "seq1")
     runs = {}
     for keep in (100, 0):
         cfg = RunConfig()
-        cfg = dataclasses.replace(
-            cfg,
-            init=dataclasses.replace(cfg.init, min_parallax_deg=1.5),
-            tracking=dataclasses.replace(cfg.tracking, recover_frames=keep),
-        )
+        cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, recover_frames=keep))
         runs[keep] = run_sequence(seq, None, cfg, progress=False)
     rec, off = runs[100], runs[0]
-    assert rec.stats["init_frames"][0] > 2  # the first map came late
-    assert rec.stats["frames_recovered"] >= 1 and off.stats["frames_recovered"] == 0
-    assert rec.stats["frames_unestimated"] < off.stats["frames_unestimated"]
+    first = rec.sources.index("init")  # the first map's reference frame
+    assert first >= 15 and off.sources.index("init") == first
+    assert rec.stats["frames_recovered"] == first and rec.stats["frames_unestimated"] == 0
+    assert off.stats["frames_recovered"] == 0 and off.stats["unestimated_frames"] == list(range(first))
     for r in runs.values():
         assert len(r.sources) == len(seq)
         assert [i for i, s in enumerate(r.sources) if s == "unestimated"] == r.stats["unestimated_frames"]
@@ -417,10 +426,11 @@ def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path):
     dist = np.linalg.norm(rec.optimized.poses[1:, :3, 3], axis=1)
     assert dist.min() > 1e-6
     assert _ate(rec, rec.optimized) < 0.5 * _ate(off, off.optimized)
-    write_frame_sources(tmp_path / "f.csv", rec)
-    lines = (tmp_path / "f.csv").read_text().splitlines()
-    assert lines[0] == "frame,timestamp,source" and len(lines) == len(seq) + 1
-    assert lines[1 + rec.stats["unestimated_frames"][0]].endswith(",unestimated")
+    for r, name in ((rec, "recovered"), (off, "unestimated")):
+        write_frame_sources(tmp_path / "f.csv", r)
+        lines = (tmp_path / "f.csv").read_text().splitlines()
+        assert lines[0] == "frame,timestamp,source" and len(lines) == len(seq) + 1
+        assert all(line.endswith("," + name) for line in lines[1 : first + 1])
 
 
 @pytest.mark.parametrize("n_fail", [4, 2], ids=["reinitialized", "resumed"])
@@ -430,6 +440,7 @@ def test_lost_frames_are_recovered(seq, monkeypatch, n_fail):
     frame tracking resumed on) are localized afterwards (flagged "recovered", not "unestimated"),
     close to their true poses, and their relative poses enter the graph; with ``recover_frames: 0``
     only the network's factors reach them."""
+    from lvo.frontend.features import FrontFrame
     from lvo.frontend.tracker import Tracker
     from lvo.geometry import se3
 
@@ -437,7 +448,7 @@ def test_lost_frames_are_recovered(seq, monkeypatch, n_fail):
     real_track = Tracker.track
 
     def track(self, frame, T_w_guess=None):
-        if frame.index not in fail:
+        if frame.index not in fail or isinstance(frame, FrontFrame):  # the recovery's tracker is not failed
             return real_track(self, frame, T_w_guess)
         ff = self.features(frame)  # what a real failure leaves: the frame prepared, no pose
         self.last_frame = ff

@@ -209,9 +209,17 @@ class LocalMap:
         self.n_found = np.concatenate([self.n_found, np.ones(k, np.int64)])
         self.n_visible = np.concatenate([self.n_visible, np.ones(k, np.int64)])
 
+    _FIELDS = ("points", "descriptors", "ids", "source", "last_seen", "n_found", "n_visible")
+
     def keep(self, mask: np.ndarray) -> None:
-        for name in ("points", "descriptors", "ids", "source", "last_seen", "n_found", "n_visible"):
+        for name in self._FIELDS:
             setattr(self, name, getattr(self, name)[mask])
+
+    def copy(self) -> LocalMap:
+        out = LocalMap()
+        for name in self._FIELDS:
+            setattr(out, name, getattr(self, name).copy())
+        return out
 
     def rows(self, ids: np.ndarray) -> np.ndarray:
         """Row of each id (-1 where the id is not in the map)."""
@@ -326,6 +334,29 @@ class Tracker:
                 created = _concat_new(created, extra)
         return created
 
+    def backwards(self, init: InitResult) -> Tracker:
+        """A tracker for the frames before ``init``'s reference, fed newest first; call it right after
+        :meth:`reinitialize` with ``init``.  It starts from a copy of this tracker's map (``init``'s
+        landmarks and those seeded from depth beside them), the reference as its last keyframe and
+        the current frame as the one before it, its motion model running from the current frame to
+        the reference, so on backwards.  Its keyframes triangulate landmarks of their own, so the map
+        reaches the frames the two views of ``init`` barely share.  Same configuration, detector and
+        feature cache as this one, no depth function (the frames it is fed may be features only);
+        this tracker's map is left as it was."""
+        if self._kf is not init.cur_frame or self._T_prev is None or self._T_last is None:
+            raise ValueError("backwards() follows reinitialize() with the same initialization")
+        back = Tracker(None, self.config, self.frontend, self.detector, self.features)
+        back.map = self.map.copy()
+        back.next_id, back.n_frames = self.next_id, self.n_frames
+        cur = _Keyframe(init.cur_frame, self._kf_assoc.copy(), self._T_w_kf.copy())
+        ref_assoc = np.full(len(init.ref_frame.features), -1, np.int64)
+        ref_assoc[init.ref_feature_idx] = self.map.ids[: len(init)]  # reinitialize adds them first
+        back._kf, back._kf_assoc, back._T_w_kf = init.ref_frame, ref_assoc, self._T_prev.copy()
+        back._kf_inliers, back._kf_frame_no = len(init), self.n_frames
+        back._older_kfs = [cur][: max(0, self.config.triangulate_keyframes - 1)]
+        back._T_prev, back._T_last = self._T_last.copy(), self._T_prev.copy()
+        return back
+
     @property
     def pose(self) -> np.ndarray | None:
         """The last successfully tracked pose T_w_c."""
@@ -382,7 +413,7 @@ class Tracker:
         )
 
     def track(self, frame, T_w_guess: np.ndarray | None = None) -> TrackResult:
-        """Track one :class:`lvo.data.frames.Frame` against the map.
+        """Track one :class:`lvo.data.frames.Frame` (or a prepared :class:`FrontFrame`) against the map.
 
         Args:
             T_w_guess: optional pose prior T_w_c (e.g. the last pose composed with the pose
@@ -391,7 +422,10 @@ class Tracker:
         c = self.config
         fc = self.frontend
         self.n_frames += 1
-        ff = self.features(frame) if self.features is not None else prepare_frame(frame, fc, self.detector)
+        if isinstance(frame, FrontFrame):
+            ff = frame
+        else:
+            ff = self.features(frame) if self.features is not None else prepare_frame(frame, fc, self.detector)
         self.last_frame = ff
         guess = self._guess(T_w_guess)
         if not finite_pose(guess):

@@ -4,13 +4,16 @@ Until a map exists, and after ``reinit_after_failures`` tracking failures in a r
 the initializer (depth-aided with the depth network in its domain, ORB-only otherwise); a new map
 is anchored at the current estimate of its reference frame, and an ORB-only re-initialization
 (unit baseline) is rescaled to the recent speed.  The frames before the first initialization are
-kept (``tracking.recover_frames`` of them) and, once the first map exists, localized against it
-by PnP: backwards from the reference frame, and between the reference and the current frame
-around the interpolated pose (:meth:`Tracking._recover`).  Otherwise the tracker localizes the frame by
-PnP against the map, guided by the pose network's motion when the networks are in their domain.  The
-frames lost on the way are kept too and localized the same way once a frame is placed again: against
-the new map after a re-initialization, or against the map around the interpolated pose when
-tracking resumes (:attr:`Tracking.recoveries`, which the pipeline takes into the graph).
+kept (``tracking.recover_frames`` of them) and, once the first map exists, placed in it: those
+before its reference tracked backwards, newest first, by a tracker that starts from the map and
+adds landmarks of its own at its keyframes (:meth:`Tracker.backwards`; the two views of a first
+map share little with frames a few metres back), those between the reference and the current
+frame localized by PnP around the interpolated pose (:meth:`Tracking._recover`).  Otherwise the
+tracker localizes the frame by PnP against the map, guided by the pose network's motion when the
+networks are in their domain.  The frames lost on the way are kept too and placed the same way
+once a frame is placed again: in the new map after a re-initialization, or against the map
+around the interpolated pose when tracking resumes (:attr:`Tracking.recoveries`, which the
+pipeline takes into the graph).
 """
 
 from __future__ import annotations
@@ -160,7 +163,7 @@ class Tracking:
         self.tracked[t] = T_w_ref @ init.T_ref_cur
         self._last_uv = {int(i): uv for i, uv in zip(created.ids, created.uv)}
         if first:
-            self._recover(self._before, init.ref_index, t)
+            self._recover(self._before, init.ref_index, t, init)
             self._before.clear()
             logger.info(
                 "frames before the first map: %d localized against it, %d not",
@@ -171,7 +174,7 @@ class Tracking:
             # the frames lost since the last tracked one: the new map is anchored at the reference's
             # estimate, so their poses against it join the graph's frame there
             n = len(self._since_lost)
-            done = self._recover(self._since_lost, init.ref_index, t)
+            done = self._recover(self._since_lost, init.ref_index, t, init)
             self._since_lost.clear()
             if done:
                 self.recoveries.append((init.ref_index, t, done))
@@ -198,10 +201,12 @@ class Tracking:
             init_depths=init.points[:, 2] if first else None,
         )
 
-    def _recover(self, kept, ref: int, cur: int) -> list[int]:
+    def _recover(self, kept, ref: int, cur: int, init: InitResult | None = None) -> list[int]:
         """Localize ``kept`` frames (features only) against the map just built from ``ref`` and ``cur``:
-        between them around the pose interpolated between theirs, before ``ref`` backwards from the
-        nearest later pose.  The frames localized, in that order."""
+        between them around the pose interpolated between theirs; before ``ref`` tracked backwards,
+        newest first, by a tracker of their own that starts from ``init``'s map and adds landmarks at
+        its keyframes (without ``init``, each localized against the map around the nearest later
+        pose).  The frames localized, in that order."""
         frames = {f.index: f for f in kept if f.index not in (ref, cur)}
         T_ref, T_cur = self.tracked[ref], self.tracked[cur]
         done = []
@@ -209,28 +214,37 @@ class Tracking:
         if between:
             guesses = se3.interpolate(np.array([ref, cur], float), np.array([T_ref, T_cur]), np.array(between, float))
             for i, guess in zip(between, guesses):
-                if self._recover_one(frames[i], guess) is not None:
+                if self._recover_one(frames[i], self.tracker.localize(frames[i], guess)):
                     done.append(i)
-        guess = T_ref
-        for i in sorted((i for i in frames if i < ref), reverse=True):
-            T = self._recover_one(frames[i], guess)
-            if T is not None:
-                guess = T
-                done.append(i)
+        earlier = sorted((i for i in frames if i < ref), reverse=True)
+        if earlier and init is not None:
+            back = self.tracker.backwards(init)
+            for i in earlier:
+                res = back.track(frames[i])
+                if self._recover_one(frames[i], res.T_w_c if res.ok else None):
+                    done.append(i)
+        else:
+            guess = T_ref
+            for i in earlier:
+                found = self.tracker.localize(frames[i], guess)
+                if self._recover_one(frames[i], found):
+                    guess = self.tracked[i]
+                    done.append(i)
         return done
 
     def _keep_lost(self, ff) -> None:
         if ff is not None and self.cfg.recover_frames > 0:
             self._since_lost.append(dataclasses.replace(ff, gray=NO_GRAY, image=NO_IMAGE))
 
-    def _recover_one(self, frame, guess: np.ndarray) -> np.ndarray | None:
-        found = self.tracker.localize(frame, guess)
+    def _recover_one(self, frame, found) -> bool:
+        """Book ``frame`` as recovered at ``found`` (a pose, or localize's (pose, inliers)) or, with
+        None, as not recovered."""
         if found is None:
             self.unrecovered.append(frame.index)
-            return None
-        self.tracked[frame.index] = found[0]
+            return False
+        self.tracked[frame.index] = found[0] if isinstance(found, tuple) else found
         self.recovered.append(frame.index)
-        return found[0]
+        return True
 
     def _recent_speed(self) -> float:
         ks = sorted(self.tracked)[-6:]
