@@ -583,3 +583,31 @@ def test_new_landmarks_are_triangulated_against_the_keyframe_before_last_too(syn
     assert not err[1, 1] and len(err[2, 1]) >= 20
     # the longer baseline's landmarks are as good as one keyframe back (measured: 9 % against 15 %)
     assert np.median(err[2, 1]) < np.median(err[1, 0]), (np.median(err[2, 1]), np.median(err[1, 0]))
+
+
+def test_the_refill_pass_runs_where_the_first_pass_falls_short_of_its_cap(kitti_seq, tum_mini):
+    """The refill at the lower FAST threshold is skipped where the first ORB pass filled its cap: on
+    kitti_mini seq1 (1226x370) it does on every frame checked, and the refill, forced, would change
+    under 2 % of the keypoints kept; on TUM fr1/rpy (640x480, blurred) the first pass falls short of
+    its cap and the refill adds keypoints to the buckets left short."""
+    from lvo.data.source import open_input
+    from lvo.frontend.features import prepare_frame
+
+    cfg = FrontendConfig()
+    skip = OrbDetector(cfg)
+    forced = OrbDetector(cfg)
+    forced._cap = 10**9  # never capped: the refill always runs
+    cap = skip._cap
+    for t in (0, 15, 30, 45):
+        gray = prepare_frame(kitti_seq[t], cfg, skip).gray
+        assert len(skip._orb_hi.detect(gray, None)) >= cap
+        a, b = skip.detect(gray), forced.detect(gray)
+        ka = {tuple(np.round(p, 1)) for p in a.uv}
+        kb = {tuple(np.round(p, 1)) for p in b.uv}
+        assert len(ka ^ kb) <= 0.02 * len(kb), (t, len(ka ^ kb), len(kb))
+    tum = open_input(tum_mini)
+    no_refill = OrbDetector(dataclasses.replace(cfg, min_fast_threshold=cfg.fast_threshold))
+    for t in (0, 150):
+        gray = prepare_frame(tum[t], cfg, skip).gray
+        assert len(skip._orb_hi.detect(gray, None)) < cap
+        assert len(skip.detect(gray).uv) > len(no_refill.detect(gray).uv)

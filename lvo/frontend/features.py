@@ -197,8 +197,9 @@ class OrbDetector:
         self.config = config
         c = config
         edge = max(3, int(c.patch_size))
+        self._cap = 4 * c.n_features  # the keypoints each ORB pass keeps at most
         self._orb_hi = cv2.ORB.create(
-            nfeatures=4 * c.n_features,
+            nfeatures=self._cap,
             scaleFactor=c.scale_factor,
             nlevels=c.n_levels,
             edgeThreshold=edge,
@@ -206,7 +207,7 @@ class OrbDetector:
             fastThreshold=c.fast_threshold,
         )
         self._orb_lo = cv2.ORB.create(
-            nfeatures=4 * c.n_features,
+            nfeatures=self._cap,
             scaleFactor=c.scale_factor,
             nlevels=c.n_levels,
             edgeThreshold=edge,
@@ -227,7 +228,11 @@ class OrbDetector:
         kps = list(self._orb_hi.detect(gray, None))
         _, cell, resp, key = _keypoint_arrays(kps, rows, cols, h, w)
         counts = np.bincount(cell, minlength=rows * cols)
-        if c.min_fast_threshold < c.fast_threshold and np.any(counts < per_cell):
+        # a first pass that filled ORB's cap had corners to spare at its own threshold: the lower
+        # threshold's extra corners are weaker, compete for the same cap and all but never make it
+        # (kitti_mini seq1: 0-5 keypoints a frame at 1226x370, for 11 ms), so the refill is skipped
+        capped = len(kps) >= self._cap
+        if c.min_fast_threshold < c.fast_threshold and np.any(counts < per_cell) and not capped:
             # refill the buckets left short from a detection at the lower FAST threshold
             lo = list(self._orb_lo.detect(gray, None))
             _, cell_lo, resp_lo, key_lo = _keypoint_arrays(lo, rows, cols, h, w)
