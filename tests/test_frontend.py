@@ -7,6 +7,7 @@ import dataclasses
 import hashlib
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -185,6 +186,48 @@ def test_matches_satisfy_kitti_epipolar_geometry(kitti_seq):
     lines = ha @ F.T
     d = np.abs(np.sum(lines * hb, 1)) / np.hypot(lines[:, 0], lines[:, 1])
     assert np.median(d) < 1.5 and np.mean(d < 2.0) > 0.85
+
+
+def _bf_reference(da, db, ratio, max_hamming, cross_check):
+    """The matching rule on cv2.BFMatcher's DMatch objects, one at a time."""
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
+    found = [(m[0].queryIdx, m[0].trainIdx) for m in bf.knnMatch(da, db, k=2)
+             if len(m) == 2 and m[0].distance <= max_hamming and m[0].distance < ratio * m[1].distance]
+    if cross_check:
+        back = {m.queryIdx: m.trainIdx for m in bf.match(db, da)}
+        found = [(i, j) for i, j in found if back.get(j) == i]
+    return np.array(sorted(found), np.int64).reshape(-1, 2)
+
+
+def test_matching_gives_the_pairs_of_cv2_bfmatcher(kitti_seq, tum_mini):
+    """The brute-force matching (arrays from cv2.batchDistance) against the same rule applied to
+    cv2.BFMatcher's knnMatch and match results, on real frames of both samples, with and without
+    the mutual check and with a distance cap that binds."""
+    from lvo.data.source import open_input
+
+    fe = FrontendConfig()
+    det = OrbDetector(fe)
+    tum = open_input(tum_mini)
+    frames = [prepare_frame(kitti_seq[i], fe, det) for i in (0, 2, 30)] + [prepare_frame(tum[i], fe, det) for i in (0, 3)]
+    n = 0
+    for a, b in [(frames[0], frames[1]), (frames[1], frames[2]), (frames[3], frames[4]), (frames[4], frames[3])]:
+        for ratio, cap, cross in [(0.8, 64, True), (0.9, 40, True), (0.8, 64, False)]:
+            got = match_descriptors(a.features.descriptors, b.features.descriptors, ratio, cap, cross)
+            ref = _bf_reference(a.features.descriptors, b.features.descriptors, ratio, cap, cross)
+            if not cross:  # one-to-one without the check: the closest a of each b, as match_descriptors keeps
+                ref = ref[np.isin(np.arange(len(ref)), _one_to_one(ref, a, b))]
+            assert np.array_equal(got, ref), (ratio, cap, cross, len(got), len(ref))
+            n += len(got)
+    assert n > 500
+
+
+def _one_to_one(pairs, a, b):
+    from lvo.frontend.features import _unique_by_distance, hamming
+
+    if len(pairs) == 0:
+        return np.zeros(0, np.int64)
+    kept = _unique_by_distance(pairs, hamming(a.features.descriptors[pairs[:, 0]], b.features.descriptors[pairs[:, 1]]))
+    return np.flatnonzero((pairs[:, None, :] == kept[None, :, :]).all(-1).any(1))
 
 
 # ----------------------------------------------------------------------------- initializer

@@ -287,7 +287,8 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def match_descriptors(
     desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8, max_hamming: int = 64, cross_check: bool = True
 ) -> np.ndarray:
-    """Global matching (cv2.BFMatcher, Hamming): Lowe ratio test, distance cap, optional mutual check.
+    """Global matching (brute force, Hamming: cv2.batchDistance, BFMatcher's search): Lowe ratio
+    test, distance cap, optional mutual check.
 
     Args:
         desc_a: (Na, 32) uint8; desc_b: (Nb, 32) uint8.
@@ -296,24 +297,21 @@ def match_descriptors(
     """
     if len(desc_a) < 2 or len(desc_b) < 2:
         return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
-    knn = bf.knnMatch(desc_a, desc_b, k=2)
-    found: list[tuple[int, int]] = []
-    for m in knn:
-        if len(m) < 2:
-            continue
-        best, second = m
-        if best.distance <= max_hamming and best.distance < ratio * second.distance:
-            found.append((best.queryIdx, best.trainIdx))
-    if not found:
+    # cv2.BFMatcher's knnMatch and match are cv2.batchDistance underneath: called directly, the two
+    # nearest (and, for the mutual check, the nearest the other way) come back as arrays, not as
+    # DMatch objects walked in Python (the same pairs, ties to the lower index as there)
+    a = np.ascontiguousarray(desc_a, np.uint8)
+    b = np.ascontiguousarray(desc_b, np.uint8)
+    dist, nidx = cv2.batchDistance(a, b, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    best, second = dist[:, 0].astype(np.float64), dist[:, 1].astype(np.float64)
+    ok = (nidx[:, 1] >= 0) & (best <= max_hamming) & (best < ratio * second)
+    ia = np.flatnonzero(ok)
+    if len(ia) == 0:
         return np.zeros((0, 2), np.int64)
-    pairs = np.array(found, np.int64)
+    pairs = np.stack([ia, nidx[ia, 0]], axis=1).astype(np.int64)
     if cross_check:
-        back = bf.match(desc_b, desc_a)
-        best_a_of_b = np.full(len(desc_b), -1, np.int64)
-        for mb in back:
-            best_a_of_b[mb.queryIdx] = mb.trainIdx
-        pairs = pairs[best_a_of_b[pairs[:, 1]] == pairs[:, 0]]
+        _, back = cv2.batchDistance(b, a, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
+        pairs = pairs[back[pairs[:, 1], 0] == pairs[:, 0]]
     else:
         # still one-to-one: a keypoint of b keeps only its closest a
         pairs = _unique_by_distance(pairs, hamming(desc_a[pairs[:, 0]], desc_b[pairs[:, 1]]))
