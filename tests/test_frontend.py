@@ -219,6 +219,19 @@ def test_matching_gives_the_pairs_of_cv2_bfmatcher(kitti_seq, tum_mini):
             assert np.array_equal(got, ref), (ratio, cap, cross, len(got), len(ref))
             n += len(got)
     assert n > 500
+    # ties: repeated descriptors, a side of two, all distances equal, a cap at a distance that occurs
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 256, (6, 32), dtype=np.uint8)
+    cases = [(np.repeat(base, 3, axis=0), base[rng.permutation(6)]), (base, base[:2]),
+             (np.zeros((5, 32), np.uint8), np.zeros((4, 32), np.uint8)), (base[:3], np.repeat(base[:3], 2, axis=0))]
+    for da, db in cases:
+        for ratio, cap, cross in [(0.8, 64, True), (1.0, 256, True), (1.5, 0, True), (0.8, 256, False)]:
+            want = _bf_reference(da, db, ratio, cap, cross)
+            if not cross:
+                from lvo.frontend.features import _unique_by_distance, hamming
+                want = _unique_by_distance(want, hamming(da[want[:, 0]], db[want[:, 1]])) if len(want) else want
+                want = want[np.argsort(want[:, 0])]
+            assert np.array_equal(match_descriptors(da, db, ratio, cap, cross), want), (ratio, cap, cross)
 
 
 def _one_to_one(pairs, a, b):

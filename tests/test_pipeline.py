@@ -402,6 +402,7 @@ def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path, monkeyp
     def push(self, frame):
         if frame.index >= 15:
             return real_push(self, frame)
+        self.frames_pushed += 1
         self.last_frame = self.features(frame)  # what a failed attempt leaves: the frame prepared
         self.last_attempt = None
         return None
@@ -416,8 +417,8 @@ def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path, monkeyp
     rec, off = runs[100], runs[0]
     first = rec.sources.index("init")  # the first map's reference frame
     assert first >= 15 and off.sources.index("init") == first
-    assert rec.stats["frames_recovered"] == first and rec.stats["frames_unestimated"] == 0
-    assert off.stats["frames_recovered"] == 0 and off.stats["unestimated_frames"] == list(range(first))
+    assert rec.sources[:first] == ["recovered"] * first and rec.stats["frames_unestimated"] == 0
+    assert off.sources[:first] == ["unestimated"] * first and off.stats["frames_recovered"] == 0
     for r in runs.values():
         assert len(r.sources) == len(seq)
         assert [i for i, s in enumerate(r.sources) if s == "unestimated"] == r.stats["unestimated_frames"]

@@ -229,7 +229,7 @@ class OrbDetector:
         _, cell, resp, key = _keypoint_arrays(kps, rows, cols, h, w)
         counts = np.bincount(cell, minlength=rows * cols)
         # a first pass that filled ORB's cap had corners to spare at its own threshold: the lower
-        # threshold's extra corners are weaker, compete for the same cap and all but never make it
+        # threshold's extra corners compete for the same cap, and measured they hardly make it
         # (kitti_mini seq1: 0-5 keypoints a frame at 1226x370, for 11 ms), so the refill is skipped
         capped = len(kps) >= self._cap
         if c.min_fast_threshold < c.fast_threshold and np.any(counts < per_cell) and not capped:

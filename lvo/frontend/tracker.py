@@ -337,24 +337,35 @@ class Tracker:
     def backwards(self, init: InitResult) -> Tracker:
         """A tracker for the frames before ``init``'s reference, fed newest first; call it right after
         :meth:`reinitialize` with ``init``.  It starts from a copy of this tracker's map (``init``'s
-        landmarks and those seeded from depth beside them), the reference as its last keyframe and
-        the current frame as the one before it, its motion model running from the current frame to
-        the reference, so on backwards.  Its keyframes triangulate landmarks of their own, so the map
-        reaches the frames the two views of ``init`` barely share.  Same configuration, detector and
-        feature cache as this one, no depth function (the frames it is fed may be features only);
-        this tracker's map is left as it was."""
-        if self._kf is not init.cur_frame or self._T_prev is None or self._T_last is None:
+        landmarks and those seeded from depth beside them), the reference as its last keyframe (with
+        ``triangulate_keyframes`` of 2 or more, the current frame as the one before it), its motion
+        model one frame of the current-to-reference motion, so on backwards.  Its keyframes
+        triangulate landmarks of their own, so the map reaches the frames the two views of ``init``
+        barely share; their ids lie in a range of their own, 2**40 past this tracker's, so they never
+        meet the ids this tracker hands out.  Same configuration, detector and feature cache as this
+        one, no depth function (the frames it is fed may be features only); this tracker is left as
+        it was."""
+        if (
+            self._kf is not init.cur_frame
+            or self.n_frames != self._kf_frame_no  # a frame tracked since: poses and map moved on
+            or self._T_prev is None
+            or self._T_last is None
+        ):
             raise ValueError("backwards() follows reinitialize() with the same initialization")
+        T_ref, T_cur = self._T_prev, self._T_last
         back = Tracker(None, self.config, self.frontend, self.detector, self.features)
         back.map = self.map.copy()
-        back.next_id, back.n_frames = self.next_id, self.n_frames
+        back.next_id, back.n_frames = self.next_id + (1 << 40), self.n_frames
         cur = _Keyframe(init.cur_frame, self._kf_assoc.copy(), self._T_w_kf.copy())
         ref_assoc = np.full(len(init.ref_frame.features), -1, np.int64)
         ref_assoc[init.ref_feature_idx] = self.map.ids[: len(init)]  # reinitialize adds them first
-        back._kf, back._kf_assoc, back._T_w_kf = init.ref_frame, ref_assoc, self._T_prev.copy()
+        back._kf, back._kf_assoc, back._T_w_kf = init.ref_frame, ref_assoc, T_ref.copy()
         back._kf_inliers, back._kf_frame_no = len(init), self.n_frames
         back._older_kfs = [cur][: max(0, self.config.triangulate_keyframes - 1)]
-        back._T_prev, back._T_last = self._T_last.copy(), self._T_prev.copy()
+        # the motion model: the pose one frame after the reference on the way to the current frame
+        gap = max(1, int(init.cur_index) - int(init.ref_index))
+        ahead = T_cur.copy() if gap == 1 else se3.interpolate(np.array([0.0, gap]), np.array([T_ref, T_cur]), np.ones(1))[0]
+        back._T_prev, back._T_last = ahead, T_ref.copy()
         return back
 
     @property
