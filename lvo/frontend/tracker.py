@@ -364,7 +364,9 @@ class Tracker:
         back._older_kfs = [cur][: max(0, self.config.triangulate_keyframes - 1)]
         # the motion model: the pose one frame after the reference on the way to the current frame
         gap = max(1, int(init.cur_index) - int(init.ref_index))
-        ahead = T_cur.copy() if gap == 1 else se3.interpolate(np.array([0.0, gap]), np.array([T_ref, T_cur]), np.ones(1))[0]
+        ahead = T_cur.copy()
+        if gap > 1:
+            ahead = se3.interpolate(np.array([0.0, gap]), np.array([T_ref, T_cur]), np.ones(1))[0]
         back._T_prev, back._T_last = ahead, T_ref.copy()
         return back
 
