@@ -388,16 +388,28 @@ def test_geometry_first_still_takes_the_detail_of_a_pose_network_that_passed(seq
 
 
 @pytest.mark.slow
-def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path, monkeypatch):
+@pytest.mark.parametrize("lose", [None, 13], ids=["tracked", "one_lost_backwards"])
+def test_frames_before_the_first_map_are_recovered(kitti_mini, tmp_path, monkeypatch, lose):
     """A late first map on real KITTI (the initializer made to find no pair in the first 15 frames):
-    the frames it passed over are tracked backwards into its map afterwards, none is left
-    unestimated or at the origin, and the trajectory is better for it; without recovery they are
-    extrapolated and flagged."""
+    the frames it passed over are tracked backwards into its map afterwards (a frame the backward
+    tracker loses is localized against the map, and the backward tracker goes on from it), none is
+    left unestimated or at the origin, and the trajectory is better for it; without recovery they
+    are extrapolated and flagged."""
     from lvo.data.source import open_input
+    from lvo.frontend.features import FrontFrame
     from lvo.frontend.initializer import Initializer
+    from lvo.frontend.tracker import Tracker
     from lvo.outputs import write_frame_sources
 
-    real_push = Initializer.push
+    real_push, real_track = Initializer.push, Tracker.track
+
+    def track(self, frame, T_w_guess=None):
+        if isinstance(frame, FrontFrame) and frame.index == lose:  # only the backward tracker gets these
+            self.last_frame = frame
+            return self._fail(frame, self._guess(T_w_guess), "made to fail")
+        return real_track(self, frame, T_w_guess)
+
+    monkeypatch.setattr(Tracker, "track", track)
 
     def push(self, frame):
         if frame.index >= 15:

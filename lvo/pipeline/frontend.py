@@ -7,7 +7,8 @@ is anchored at the current estimate of its reference frame, and an ORB-only re-i
 kept (``tracking.recover_frames`` of them) and, once the first map exists, placed in it: those
 before its reference tracked backwards, newest first, by a tracker that starts from the map and
 adds landmarks of its own at its keyframes (:meth:`Tracker.backwards`; the two views of a first
-map share little with frames a few metres back), those between the reference and the current
+map share little with frames a few metres back; a frame it loses is localized against the map
+itself, around the nearest later pose, and it goes on from there), those between the reference and the current
 frame localized by PnP around the interpolated pose (:meth:`Tracking._recover`).  Otherwise the
 tracker localizes the frame by PnP against the map, guided by the pose network's motion when the
 networks are in their domain.  The frames lost on the way are kept too and placed the same way
@@ -214,35 +215,41 @@ class Tracking:
         if between:
             guesses = se3.interpolate(np.array([ref, cur], float), np.array([T_ref, T_cur]), np.array(between, float))
             for i, guess in zip(between, guesses):
-                if self._recover_one(frames[i], self.tracker.localize(frames[i], guess)):
+                found = self.tracker.localize(frames[i], guess)
+                if self._recover_one(frames[i], None if found is None else found[0]):
                     done.append(i)
         earlier = sorted((i for i in frames if i < ref), reverse=True)
-        if earlier and init is not None:
-            back = self.tracker.backwards(init)
-            for i in earlier:
+        back = self.tracker.backwards(init) if earlier and init is not None else None
+        guess = T_ref
+        for i in earlier:
+            T = None
+            if back is not None:
                 res = back.track(frames[i])
-                if self._recover_one(frames[i], res.T_w_c if res.ok else None):
-                    done.append(i)
-        else:
-            guess = T_ref
-            for i in earlier:
+                T = res.T_w_c if res.ok else None
+            if T is None:
+                # the backward tracker lost it (or there is none): the map itself, around the nearest
+                # later pose, where the backward map has culled what the camera turns back to; the
+                # backward tracker goes on from there
                 found = self.tracker.localize(frames[i], guess)
-                if self._recover_one(frames[i], found):
-                    guess = self.tracked[i]
-                    done.append(i)
+                if found is not None:
+                    T = found[0]
+                    if back is not None:
+                        back.set_pose(T)
+            if self._recover_one(frames[i], T):
+                guess = T
+                done.append(i)
         return done
 
     def _keep_lost(self, ff) -> None:
         if ff is not None and self.cfg.recover_frames > 0:
             self._since_lost.append(dataclasses.replace(ff, gray=NO_GRAY, image=NO_IMAGE))
 
-    def _recover_one(self, frame, found) -> bool:
-        """Book ``frame`` as recovered at ``found`` (a pose, or localize's (pose, inliers)) or, with
-        None, as not recovered."""
-        if found is None:
+    def _recover_one(self, frame, T: np.ndarray | None) -> bool:
+        """Book ``frame`` as recovered at pose ``T`` or, with None, as not recovered."""
+        if T is None:
             self.unrecovered.append(frame.index)
             return False
-        self.tracked[frame.index] = found[0] if isinstance(found, tuple) else found
+        self.tracked[frame.index] = T
         self.recovered.append(frame.index)
         return True
 
