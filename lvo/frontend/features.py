@@ -68,9 +68,12 @@ class FrontendConfig:
         int, at_least(0, "0: OpenCV's fixed RANSAC sampling; k: matches shuffled with seed k first (run-to-run spread)")
     ] = 0
 
-    def ransac_rng(self) -> np.random.Generator | None:
-        """The generator of the RANSAC input order (None with ``ransac_seed`` 0)."""
-        return np.random.default_rng(self.ransac_seed) if self.ransac_seed else None
+    def ransac_rng(self, *stream: int) -> np.random.Generator | None:
+        """The generator of the RANSAC input order (None with ``ransac_seed`` 0); ``stream``: the key of
+        an independent generator of the same seed (a pair's own, whoever measures it and when)."""
+        if not self.ransac_seed:
+            return None
+        return np.random.default_rng((self.ransac_seed, *stream) if stream else self.ransac_seed)
 
 
 @dataclass

@@ -129,9 +129,8 @@ class DomainCheck:
         self.frames: list[Frame] = []
         self.ffs: list[FrontFrame] = []
         self.inputs: list[Any] = []
-        seed = frontend.ransac_seed
         self.rng_pose = frontend.ransac_rng()
-        self.rng_depth = np.random.default_rng((seed, 1)) if seed else None
+        self.rng_depth = frontend.ransac_rng(1)
         self.rot: list[float] = []
         self.dirs: list[float] = []
         self.fractions: list[float] = []

@@ -67,7 +67,6 @@ class PairRotations:
         self.rotations: dict[int, np.ndarray] = {}
         self._recent: dict[int, FrontFrame] = {}
         self._measured: set[int] = set()  # the last frames of the pairs measured (or found unmeasurable)
-        self.seed = int(frontend.ransac_seed)
         self._lock = threading.Lock()  # the prefetch worker adds and measures while the pipeline forgets
 
     def add(self, t: int, ff: FrontFrame) -> None:
@@ -105,7 +104,7 @@ class PairRotations:
         self.forget(t)
 
     def _rotation(self, a: FrontFrame, b: FrontFrame, t: int) -> np.ndarray | None:
-        rng = np.random.default_rng((self.seed, t)) if self.seed else None
+        rng = self.frontend.ransac_rng(t)
         res = essential_inliers(a, b, self.frontend, self.min_matches, rng)
         if res is None or res[1].sum() < self.min_matches:
             return None
