@@ -8,8 +8,8 @@ kept (``tracking.recover_frames`` of them) and, once the first map exists, place
 before its reference tracked backwards, newest first, by a tracker that starts from the map and
 adds landmarks of its own at its keyframes (:meth:`Tracker.backwards`; the two views of a first
 map share little with frames a few metres back; a frame it loses is localized against the map
-itself, around the nearest later pose, and it goes on from there), those between the reference and the current
-frame localized by PnP around the interpolated pose (:meth:`Tracking._recover`).  Otherwise the
+itself, around the nearest later pose, and it goes on from there), those between the reference
+and the current frame localized by PnP around the interpolated pose (:meth:`Tracking._recover`).  Otherwise the
 tracker localizes the frame by PnP against the map, guided by the pose network's motion when the
 networks are in their domain.  The frames lost on the way are kept too and placed the same way
 once a frame is placed again: in the new map after a re-initialization, or against the map
@@ -206,8 +206,8 @@ class Tracking:
         """Localize ``kept`` frames (features only) against the map just built from ``ref`` and ``cur``:
         between them around the pose interpolated between theirs; before ``ref`` tracked backwards,
         newest first, by a tracker of their own that starts from ``init``'s map and adds landmarks at
-        its keyframes (without ``init``, each localized against the map around the nearest later
-        pose).  The frames localized, in that order."""
+        its keyframes, and where it loses one (or without ``init``) localized against the map around
+        the nearest later pose.  The frames localized, in that order."""
         frames = {f.index: f for f in kept if f.index not in (ref, cur)}
         T_ref, T_cur = self.tracked[ref], self.tracked[cur]
         done = []
