@@ -189,14 +189,21 @@ def test_matches_satisfy_kitti_epipolar_geometry(kitti_seq):
 
 
 def _bf_reference(da, db, ratio, max_hamming, cross_check):
-    """The matching rule on cv2.BFMatcher's DMatch objects, one at a time."""
+    """The matching rule on cv2.BFMatcher's DMatch objects, one at a time (without the mutual check,
+    one-to-one as match_descriptors keeps it: the closest a of each b)."""
+    from lvo.frontend.features import _unique_by_distance, hamming
+
     bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
     found = [(m[0].queryIdx, m[0].trainIdx) for m in bf.knnMatch(da, db, k=2)
              if len(m) == 2 and m[0].distance <= max_hamming and m[0].distance < ratio * m[1].distance]
     if cross_check:
         back = {m.queryIdx: m.trainIdx for m in bf.match(db, da)}
         found = [(i, j) for i, j in found if back.get(j) == i]
-    return np.array(sorted(found), np.int64).reshape(-1, 2)
+    pairs = np.array(sorted(found), np.int64).reshape(-1, 2)
+    if not cross_check and len(pairs):
+        pairs = _unique_by_distance(pairs, hamming(da[pairs[:, 0]], db[pairs[:, 1]]))
+        pairs = pairs[np.argsort(pairs[:, 0])]
+    return pairs
 
 
 def test_matching_gives_the_pairs_of_cv2_bfmatcher(kitti_seq, tum_mini):
@@ -214,8 +221,6 @@ def test_matching_gives_the_pairs_of_cv2_bfmatcher(kitti_seq, tum_mini):
         for ratio, cap, cross in [(0.8, 64, True), (0.9, 40, True), (0.8, 64, False)]:
             got = match_descriptors(a.features.descriptors, b.features.descriptors, ratio, cap, cross)
             ref = _bf_reference(a.features.descriptors, b.features.descriptors, ratio, cap, cross)
-            if not cross:  # one-to-one without the check: the closest a of each b, as match_descriptors keeps
-                ref = ref[np.isin(np.arange(len(ref)), _one_to_one(ref, a, b))]
             assert np.array_equal(got, ref), (ratio, cap, cross, len(got), len(ref))
             n += len(got)
     assert n > 500
@@ -227,20 +232,7 @@ def test_matching_gives_the_pairs_of_cv2_bfmatcher(kitti_seq, tum_mini):
     for da, db in cases:
         for ratio, cap, cross in [(0.8, 64, True), (1.0, 256, True), (1.5, 0, True), (0.8, 256, False)]:
             want = _bf_reference(da, db, ratio, cap, cross)
-            if not cross:
-                from lvo.frontend.features import _unique_by_distance, hamming
-                want = _unique_by_distance(want, hamming(da[want[:, 0]], db[want[:, 1]])) if len(want) else want
-                want = want[np.argsort(want[:, 0])]
             assert np.array_equal(match_descriptors(da, db, ratio, cap, cross), want), (ratio, cap, cross)
-
-
-def _one_to_one(pairs, a, b):
-    from lvo.frontend.features import _unique_by_distance, hamming
-
-    if len(pairs) == 0:
-        return np.zeros(0, np.int64)
-    kept = _unique_by_distance(pairs, hamming(a.features.descriptors[pairs[:, 0]], b.features.descriptors[pairs[:, 1]]))
-    return np.flatnonzero((pairs[:, None, :] == kept[None, :, :]).all(-1).any(1))
 
 
 # ----------------------------------------------------------------------------- initializer
