@@ -857,3 +857,46 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
         np.testing.assert_array_equal(r.raw.poses, serial.raw.poses)
         assert r.stats["keyframes_list"] == serial.stats["keyframes_list"]
         assert r.stats["rotation_gain"] == serial.stats["rotation_gain"]
+
+
+@pytest.mark.parametrize("depth_priors", [False, True])
+def test_landmark_cap_per_keyframe_is_higher_without_depth_priors(depth_priors):
+    """Without depth priors the map's own landmarks alone carry its scale, so a keyframe admits up to
+    landmarks.max_new_without_depth of them; with depth priors landmarks.max_new (each with its prior).
+    Two keyframes 1 m apart see 150 points; the second sighting admits them into a real gtsam graph."""
+    from lvo.frontend.tracker import NewLandmarks
+    from lvo.geometry import se3
+    from lvo.geometry.camera import Intrinsics
+    from lvo.graph.smoother import KeyframeGraph
+    from lvo.pipeline.landmarks import LandmarkAdmission
+    from lvo.pipeline.types import FrameKind, FrontendResult
+    from lvo.pipeline.weighting import Weighting
+
+    cfg = RunConfig()
+    assert cfg.landmarks.max_new_without_depth > cfg.landmarks.max_new
+    intr = Intrinsics(400.0, 400.0, 320.0, 120.0, 640, 240)
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-8, 8, 150), rng.uniform(-3, 3, 150), np.full(150, 20.0)]
+    poses = {0: np.eye(4), 1: se3.make(np.eye(3), [1.0, 0.0, 0.0])}
+    g = KeyframeGraph(cfg.graph, calibration=intr)
+    for t, T in poses.items():
+        g.add_node(t, T, prior=True)
+    weighting = Weighting(cfg.weighting, cfg.graph, cfg.fusion, full=depth_priors, use_net=depth_priors)
+    adm = LandmarkAdmission(cfg.landmarks, weighting, depth_priors, lambda t: poses[t])
+    depth_map = np.full((intr.height, intr.width), 20.0, np.float32) if depth_priors else None
+    depth_factors = []
+    add_depth_prior = g.add_depth_prior
+    g.add_depth_prior = lambda *a, **k: depth_factors.append(add_depth_prior(*a, **k))  # type: ignore[method-assign]
+    ids = np.arange(150, dtype=np.int64)
+    for t, T in poses.items():
+        Tc = se3.invert(T)
+        pc = pts @ Tc[:3, :3].T + Tc[:3, 3]
+        uv = np.c_[intr.fx * pc[:, 0] / pc[:, 2] + intr.cx, intr.fy * pc[:, 1] / pc[:, 2] + intr.cy]
+        assert np.all((uv >= 0) & (uv < [intr.width, intr.height]))
+        res = FrontendResult(FrameKind.KEYFRAME, T, intr, NewLandmarks.empty(), ids, uv, pts)
+        adm.add_keyframe(g, t, res, depth_map)
+    cap = cfg.landmarks.max_new if depth_priors else cfg.landmarks.max_new_without_depth
+    assert g.stats()["landmarks"] == cap
+    assert g.stats()["rejected_total"] == 0
+    assert len(depth_factors) == (cap if depth_priors else 0) and None not in depth_factors
+    assert g.update() is not None and g.stats()["failed_updates"] == 0
