@@ -104,7 +104,6 @@ fusion:  # the factors beside the networks
   bridge_trans_sigma: 2.0          # m: the same
 landmarks:  # landmark admission per keyframe
   max_new: 60                       # landmarks entering the graph per keyframe
-  max_new_without_depth: 120        # the same without depth priors (then the landmarks alone carry the map's scale)
   max_projections: 150              # reprojection factors per keyframe
   prior_ratio: 1.0                  # weak point prior on each landmark: sigma = ratio x its depth
   prior_ratio_without_depth: 100.0  # the same without depth priors: a regularizer only

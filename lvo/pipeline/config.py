@@ -125,9 +125,6 @@ class LandmarkConfig:
     """Which landmarks and projections enter the graph at a keyframe (:mod:`lvo.pipeline.landmarks`)."""
 
     max_new: Annotated[int, at_least(0, "landmarks entering the graph per keyframe")] = 60
-    max_new_without_depth: Annotated[
-        int, at_least(0, "the same without depth priors (then the landmarks alone carry the map's scale)")
-    ] = 120
     max_projections: Annotated[int, at_least(0, "reprojection factors per keyframe")] = 150
     prior_ratio: Annotated[float, positive("weak point prior on each landmark: sigma = ratio x its depth")] = 1.0
     prior_ratio_without_depth: Annotated[float, positive("the same without depth priors: a regularizer only")] = 100.0

@@ -8,14 +8,6 @@ triangulations the point priors would otherwise hold the graph to the tracker's 
 that keeps nearly degenerate points from making the system indeterminate.  Later keyframes add
 their projections.  At most ``max_new`` landmarks enter and ``max_projections`` projections are
 added per keyframe, best-spread first, so iSAM2's work per keyframe stays bounded.
-
-Without depth priors (geometry first, or no networks) the cap is ``max_new_without_depth``, by
-default twice as many: nothing but the landmarks the keyframes share then carries the map's scale
-from one keyframe to the next, and on kitti_mini seq1 (1226x370, a median of 79 new landmarks a
-keyframe, 109 at the 90th percentile) a cap of 60 kept a part of what the tracker triangulated out
-of the graph, and the map's scale drifted more (``docs/experiments.md``, 2026-12-25).  With depth
-priors the network's depth holds the scale; there more landmarks made the 4,541-frame drive worse
-(a prior on each) or no better (priors on 60 of them) and TUM fr1/rpy worse, so the cap stays.
 """
 
 from __future__ import annotations
@@ -77,7 +69,6 @@ class LandmarkAdmission:
             else (np.zeros(len(ids)), np.zeros(len(ids), bool))
         )
         order = spread_order(uvs, intr.width, intr.height)
-        max_new = self.cfg.max_new if self.depth_priors else self.cfg.max_new_without_depth
         n_proj = n_new = 0
         self._world_to_cam = {}  # node -> T_c_w: no estimate moves before the next graph update
         for j in order:
@@ -96,7 +87,7 @@ class LandmarkAdmission:
                 continue
             if first[0] == t:
                 continue
-            if n_new >= max_new:
+            if n_new >= self.cfg.max_new:
                 continue
             if self._add_landmark(g, lid, pts[j], [first[:2], (t, uvs[j])], first[2]):
                 n_new += 1
@@ -116,7 +107,7 @@ class LandmarkAdmission:
                 d = float(z_new[j]) if ok_new[j] else None
                 prev = int(prev_frames[j])
                 two_view = in_graph.get(prev, False) and prev != t and (j < n_both or nl.source[j] == "triangulated")
-                if two_view and n_new < max_new:
+                if two_view and n_new < self.cfg.max_new:
                     if self._add_landmark(
                         g, int(lid), nl.points_w[j], [(prev, nl.prev_uv[j]), (t, nl.uv[j])], None, depth_at=(t, d)
                     ):
