@@ -316,8 +316,8 @@ def match_descriptors(
         _, back = cv2.batchDistance(b, a, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
         pairs = pairs[back[pairs[:, 1], 0] == pairs[:, 0]]
     else:
-        # still one-to-one: a keypoint of b keeps only its closest a
-        pairs = _unique_by_distance(pairs, hamming(desc_a[pairs[:, 0]], desc_b[pairs[:, 1]]))
+        # still one-to-one: a keypoint of b keeps only its closest a (the distances batchDistance gave)
+        pairs = _unique_by_distance(pairs, dist[ia, 0].astype(np.int64))
     return pairs[np.argsort(pairs[:, 0])]
 
 
