@@ -400,9 +400,11 @@ def test_tracking_depth_aided_metric(synth):
     assert np.max(np.linalg.norm(uv - r.uv, axis=1)) < 2.6
     # tracked landmarks carry the descriptor of their latest match (the last frame's keypoints)
     ff = prepare_frame(frames[r.frame_index], FE, OrbDetector(FE))
-    rows = tr.map.rows(r.landmark_ids)
+    # (the ones matched to a keypoint: those followed by optical flow, the last n_followed, are not)
+    n_kp = len(r.landmark_ids) - r.n_followed
+    rows = tr.map.rows(r.landmark_ids[:n_kp])
     assert np.sum(rows >= 0) >= 30
-    for row, p in zip(rows, r.uv):
+    for row, p in zip(rows, r.uv[:n_kp]):
         if row >= 0:  # the keypoint(s) at that pixel (several octaves may share it)
             at = np.flatnonzero(np.linalg.norm(ff.features.uv - p, axis=1) < 1e-9)
             assert any(np.array_equal(tr.map.descriptors[row], ff.features.descriptors[k]) for k in at)
@@ -659,3 +661,54 @@ def test_the_refill_pass_runs_where_the_first_pass_falls_short_of_its_cap(kitti_
         gray = prepare_frame(tum[t], cfg, skip).gray
         assert len(skip._orb_hi.detect(gray, None)) < cap
         assert len(skip.detect(gray).uv) > len(no_refill.detect(gray).uv)
+
+
+def _track_with(frames, depth, config):
+    init = Initializer("depth_aided", depth, frontend=FE)
+    res = None
+    for f in frames:
+        res = init.push(f)
+        if res is not None:
+            break
+    tr = Tracker.from_init(res, depth_fn=depth, config=config, frontend=FE)
+    return res, [tr.track(f) for f in frames[res.cur_index + 1:]]
+
+
+def test_optical_flow_follows_landmarks_to_their_true_pixels(synth):
+    """``TrackerConfig.flow``: the landmarks descriptor matching misses are followed from the last
+    frame by Lucas-Kanade flow.  Against the renderer's exact depth and poses, each followed pixel
+    lies where the landmark's pixel in the frame before truly moved, and the landmarks are observed
+    in more frames than by descriptor matching alone."""
+    seq, frames = synth
+    depth = GTDepth(frames)
+    _, plain = _track_with(frames, depth, dataclasses.replace(TR, flow=False))
+    _, followed = _track_with(frames, depth, dataclasses.replace(TR, flow=True))
+    assert all(r.ok for r in plain + followed)
+    assert sum(r.n_followed for r in followed) > 200 and all(r.n_followed == 0 for r in plain)
+
+    def views_per_landmark(results):
+        ids, counts = np.unique(np.concatenate([r.landmark_ids for r in results]), return_counts=True)
+        return counts.mean()
+
+    assert views_per_landmark(followed) > 1.2 * views_per_landmark(plain)
+    errs = []
+    for before, r in zip(followed, followed[1:]):
+        K = r.intrinsics.K
+        last = dict(zip(before.landmark_ids.tolist(), before.uv))
+        T = se3.relative(seq.poses[r.frame_index], seq.poses[before.frame_index])  # T_cur<-before
+        gt_depth = frames[before.frame_index].depth
+        for lid, uv in zip(r.landmark_ids[len(r.landmark_ids) - r.n_followed:], r.uv[len(r.uv) - r.n_followed:]):
+            p0 = last.get(int(lid))
+            if p0 is None:
+                continue
+            z, ok = sample_depth(gt_depth, p0[None], W, H, None)
+            if not ok[0]:
+                continue
+            X = se3.transform_points(T, backproject_points(p0[None], z, K))
+            true_uv = X[:, :2] / X[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+            errs.append(np.linalg.norm(true_uv[0] - uv))
+    errs = np.array(errs)
+    assert len(errs) > 100
+    # the pixel a frame before is a keypoint's or itself followed; the renderer's depth at a
+    # keypoint's pixel is exact, so the spread is the flow's (and the keypoint's sub-pixel) error
+    assert np.median(errs) < 0.5 and np.percentile(errs, 90) < 1.5, (np.median(errs), np.percentile(errs, 90))

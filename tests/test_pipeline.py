@@ -178,6 +178,33 @@ def test_geometry_only_tracks_real_kitti(kitti_mini):
     assert _ate(res, res.optimized) < 0.02 * res.ground_truth.path_lengths()[-1]
 
 
+@pytest.mark.slow
+def test_optical_flow_holds_the_scale_of_a_monocular_map_on_real_kitti(kitti_mini):
+    """Without depth the map's scale lives in its landmarks' tracks.  On the real KITTI sample
+    descriptor matching re-finds a landmark in a median of one or two frames; followed by optical
+    flow as well (``tracking.flow_without_depth``, the default) the tracks are longer, and over three
+    RANSAC seeds the trajectory is closer to the ground truth on every seed (measured: Sim(3) ATE
+    0.028-0.032 m against 0.091-0.220 m, over a path of 59.9 m)."""
+    seq = KittiOdometrySequence(kitti_mini, "seq1", load_depth=False)
+    path = seq.ground_truth.path_lengths()[-1]
+    for seed in (0, 1, 2):
+        runs = {}
+        for flow in (True, False):
+            cfg = RunConfig()
+            cfg = dataclasses.replace(
+                cfg,
+                frontend=dataclasses.replace(cfg.frontend, ransac_seed=seed),
+                tracking=dataclasses.replace(cfg.tracking, flow_without_depth=flow),
+            )
+            runs[flow] = run_sequence(seq, None, cfg, progress=False)
+        on, off = runs[True], runs[False]
+        assert on.stats["mode"] == off.stats["mode"] == "geometry_only"
+        assert on.stats["frames_unestimated"] == 0
+        assert on.stats["landmarks_followed"] > 0.2 and off.stats["landmarks_followed"] == 0
+        assert _ate(on, on.optimized) < _ate(off, off.optimized), seed
+        assert _ate(on, on.optimized) < 0.001 * path, (seed, _ate(on, on.optimized), path)
+
+
 class _Faulty:
     """A sequence with black and saturated frames and a network that sometimes outputs NaN."""
 

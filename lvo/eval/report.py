@@ -259,6 +259,8 @@ STAT_MEANINGS = {
     "initialization) or few_estimated (the front end estimated under half the frames)",
     "verdict_reason": "why the run is not a result, in words",
     "frames_tracked": "frames the front end localized (initializations included)",
+    "landmarks_followed": "fraction of the tracked frames' landmark observations followed by optical flow "
+    "(tracker.flow; the rest matched to a keypoint)",
     "frames_static": "tracked frames whose features did not move since the previous one",
     "mode": "how the networks took part: full, geometry_first (network failed the start-up check), "
     "geometry_only (no network) or rgbd (sensor depth)",

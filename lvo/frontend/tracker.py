@@ -41,7 +41,9 @@ import logging
 from dataclasses import dataclass, field
 from typing import Literal
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..config import Annotated, at_least, doc, fraction, positive
 from ..geometry import se3
@@ -106,6 +108,10 @@ class TrackerConfig:
     refresh_descriptors: Annotated[bool, doc("a tracked landmark takes the descriptor of its latest inlier match")] = (
         True
     )
+    flow: Annotated[
+        bool, doc("landmarks the descriptor matching missed followed from the previous frame by optical flow")
+    ] = False
+    flow_fb_px: Annotated[float, positive("forward-backward disagreement a followed landmark keeps under, px")] = 0.5
 
 
 @dataclass
@@ -164,6 +170,8 @@ class TrackResult:
         landmark_ids: (K,) int64 ids of the inlier landmarks; uv: (K, 2) their pixels
             (front-end resolution); points_w: (K, 3) their current world positions.
         n_matches: guided/global matches before PnP; n_inliers: PnP inliers (= K).
+        n_followed: how many of the K (the last ones) were followed by optical flow rather than
+            matched to a keypoint (``TrackerConfig.flow``).
         is_keyframe / keyframe_reason: keyframe decision ("" if not a keyframe).
         new_landmarks: landmarks created on this keyframe.
         intrinsics: the front end's intrinsics (for the reprojection factors).
@@ -182,6 +190,7 @@ class TrackResult:
     new_landmarks: NewLandmarks
     intrinsics: Intrinsics
     reason: str = ""
+    n_followed: int = 0
 
 
 class LocalMap:
@@ -280,6 +289,7 @@ class Tracker:
         self._T_prev: np.ndarray | None = None
         self._T_last: np.ndarray | None = None
         self.last_frame: FrontFrame | None = None  # the last frame track() prepared, tracked or not
+        self._flow_from: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (gray, ids, pixels) last frame
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -322,6 +332,8 @@ class Tracker:
         self._T_prev, self._T_last = T_w_ref, T_w_cur
         self.consecutive_failures = 0
         self.n_keyframes += 1
+        if self.config.flow:  # the initial landmarks are followed from the current frame of the initialization
+            self._flow_from = (cur.gray, ids.copy(), np.asarray(init.uv_cur, np.float32).reshape(-1, 2))
         z_cur = (pts_w @ se3.invert(T_w_cur)[:3, :3].T + se3.invert(T_w_cur)[:3, 3])[:, 2]
         created = NewLandmarks(
             ids, pts_w, init.uv_cur.copy(), z_cur, init.source.copy(), init.ref_index, init.uv_ref.copy()
@@ -368,6 +380,7 @@ class Tracker:
         if gap > 1:
             ahead = se3.interpolate(np.array([0.0, gap]), np.array([T_ref, T_cur]), np.ones(1))[0]
         back._T_prev, back._T_last = ahead, T_ref.copy()
+        back._flow_from = None
         return back
 
     @property
@@ -408,6 +421,7 @@ class Tracker:
 
     def _fail(self, ff: FrontFrame, guess: np.ndarray, reason: str, n_matches: int = 0) -> TrackResult:
         self.n_lost += 1
+        self._flow_from = None
         self.consecutive_failures += 1
         return TrackResult(
             ff.index,
@@ -448,41 +462,148 @@ class Tracker:
         if len(ff.features) < c.min_inliers:
             return self._fail(ff, guess, f"too few features ({len(ff.features)})")
         found = self._solve(ff, guess, T_w_guess)
+        flow_rows, flow_uv = np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+        if not isinstance(found, str) and len(found[1]) >= c.min_inliers:
+            # the landmarks descriptor matching missed, followed from the last frame around the pose found
+            flow_rows, flow_uv = self._follow(ff, found[0], found[1][:, 0])
+            found = self._combine(ff, found, np.zeros((0, 2), np.int64), flow_rows, flow_uv)
+        elif c.flow:
+            # descriptor matching found too little: the pose from the followed landmarks
+            flow_rows, flow_uv = self._follow(ff, guess, np.zeros(0, np.int64))
+            T_f, inl_f = (
+                pnp_ransac(
+                    self.map.points[flow_rows],
+                    flow_uv.astype(np.float64),
+                    ff.intrinsics.K,
+                    c.pnp_threshold_px,
+                    c.pnp_iterations,
+                    T_w_guess=guess,
+                    rng=self.rng,
+                )
+                if len(flow_rows) >= c.min_inliers
+                else (None, None)
+            )
+            if T_f is not None and inl_f is not None and inl_f.sum() >= c.min_inliers:
+                g, vis = self._guided(ff, T_f, self._guided_radius(ff))
+                found = (T_f, np.zeros((0, 2), np.int64), vis, len(g) + int(inl_f.sum()))
+                found = self._combine(ff, found, g, flow_rows, flow_uv)
         if isinstance(found, str):
             return self._fail(ff, guess, found)
-        best_T, best, visible, n_matches = found
-        if len(best) < c.min_inliers or not finite_pose(best_T):
-            return self._fail(ff, guess, f"too few inliers ({len(best)})", n_matches)
+        best_T, best, visible, n_matches = found[:4]
+        flow_rows, flow_uv = found[4:] if len(found) > 4 else (flow_rows[:0], flow_uv[:0])
+        if len(best) + len(flow_rows) < c.min_inliers or not finite_pose(best_T):
+            return self._fail(ff, guess, f"too few inliers ({len(best) + len(flow_rows)})", n_matches)
         # map bookkeeping
+        rows_all = np.concatenate([best[:, 0], flow_rows])
         self.map.n_visible[visible] += 1
-        self.map.n_found[best[:, 0]] += 1
-        self.map.last_seen[best[:, 0]] = self.n_frames
+        self.map.n_found[rows_all] += 1
+        self.map.last_seen[rows_all] = self.n_frames
         if c.refresh_descriptors:  # the latest appearance: a landmark seen ever closer changes scale
             self.map.descriptors[best[:, 0]] = ff.features.descriptors[best[:, 1]]
         self._T_prev, self._T_last = self._T_last, best_T
         self.consecutive_failures = 0
-        ids = self.map.ids[best[:, 0]].copy()
+        ids = self.map.ids[rows_all].copy()
+        uv_obs = np.concatenate([ff.features.uv[best[:, 1]], flow_uv.astype(np.float64)])
         res = TrackResult(
             ff.index,
             True,
             best_T.copy(),
             ids,
-            ff.features.uv[best[:, 1]].copy(),
-            self.map.points[best[:, 0]].copy(),
+            uv_obs.copy(),
+            self.map.points[rows_all].copy(),
             n_matches,
-            len(best),
+            len(rows_all),
             False,
             "",
             NewLandmarks.empty(),
             ff.intrinsics,
+            n_followed=len(flow_rows),
         )
+        if c.flow:
+            self._flow_from = (ff.gray, ids.copy(), uv_obs.astype(np.float32))
+        # keyframes follow the descriptor matches: flow follows landmarks the detector no longer finds
+        # (and drifts a little each frame), while only a keyframe makes landmarks of new keypoints
         reason = self._keyframe_reason(best_T, len(best), best[:, 0])
         if reason:
             res.is_keyframe = True
             res.keyframe_reason = reason
-            res.new_landmarks = self._make_keyframe(ff, best_T, best)
+            near = self._near(ff, flow_rows, flow_uv, taken=best[:, 1])
+            res.new_landmarks = self._make_keyframe(ff, best_T, np.concatenate([best, near]))
+            self._kf_inliers = len(best)  # the keyframe policy counts descriptor matches (above)
+            if c.flow and self._flow_from is not None:  # the keyframe's new landmarks are followed from here too
+                nl = res.new_landmarks
+                g, i0, u0 = self._flow_from
+                self._flow_from = (g, np.concatenate([i0, nl.ids]), np.concatenate([u0, np.asarray(nl.uv, np.float32)]))
         self._cull()
         return res
+
+    def _combine(self, ff: FrontFrame, found: tuple, more: np.ndarray, flow_rows: np.ndarray, flow_uv: np.ndarray):
+        """``found`` (pose, descriptor inlier pairs, visible, matches) with the descriptor pairs ``more``
+        and the followed landmarks not matched by descriptor: the pose refined on all of them, each kind's
+        inliers kept; ``(pose, pairs, visible, matches, flow rows, flow pixels)``."""
+        c = self.config
+        best_T, best, visible, n_matches = found
+        pairs = np.concatenate([best, more]) if len(more) else best
+        if len(pairs):
+            _, first = np.unique(pairs[:, 0], return_index=True)
+            pairs = pairs[np.sort(first)]
+        sel = ~np.isin(flow_rows, pairs[:, 0])
+        flow_rows, flow_uv = flow_rows[sel], flow_uv[sel]
+        if len(flow_rows) == 0 and len(more) == 0:
+            return best_T, best, visible, n_matches, flow_rows, flow_uv
+        pts = np.concatenate([self.map.points[pairs[:, 0]], self.map.points[flow_rows]])
+        uv_all = np.concatenate([ff.features.uv[pairs[:, 1]], flow_uv.astype(np.float64)])
+        # the pose is already refined on the descriptor matches: one round at the inlier threshold
+        T2, inl2 = pnp_refine(pts, uv_all, ff.intrinsics.K, best_T, c.pnp_threshold_px, c.min_inliers, schedule=(1.0,))
+        if T2 is None or inl2.sum() < len(best):
+            return best_T, best, visible, n_matches, flow_rows[:0], flow_uv[:0]
+        k = len(pairs)
+        return T2, pairs[inl2[:k]], visible, n_matches, flow_rows[inl2[k:]], flow_uv[inl2[k:]]
+
+    def _follow(self, ff: FrontFrame, T_w_guess: np.ndarray, found: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The landmarks observed in the previous frame followed here by pyramidal Lucas-Kanade flow
+        (started at their projection with ``T_w_guess``), kept where the flow back lands within
+        ``flow_fb_px`` of where it started: (map rows, pixels)."""
+        c = self.config
+        none = (np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
+        if not c.flow or self._flow_from is None:
+            return none
+        g0, ids0, uv0 = self._flow_from
+        if g0.shape != ff.gray.shape or g0.size == 0:  # frames kept as features only have no image
+            return none
+        rows0 = self.map.rows(ids0)
+        sel = (rows0 >= 0) & ~np.isin(rows0, found)
+        if not sel.any():
+            return none
+        rows0, p0 = rows0[sel], uv0[sel].reshape(-1, 2).astype(np.float32)
+        pred, z = project_world(self.map.points[rows0], T_w_guess, ff.intrinsics.K)
+        w, h = ff.intrinsics.width, ff.intrinsics.height
+        start = np.where(np.isfinite(pred) & (z[:, None] > 0), pred, p0).astype(np.float32)
+        p1, st1, _ = _lucas_kanade(g0, ff.gray, p0, start)
+        back, st2, _ = _lucas_kanade(ff.gray, g0, p1.reshape(-1, 2), p0)
+        p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
+        fb = np.linalg.norm(back - p0, axis=1)
+        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < c.flow_fb_px) & _in_image(p1.astype(np.float64), w, h)
+        return rows0[ok], p1[ok]
+
+    def _near(
+        self, ff: FrontFrame, rows: np.ndarray, uv: np.ndarray, taken: np.ndarray, radius: float = 2.0
+    ) -> np.ndarray:
+        """(map row, feature) pairs of the followed landmarks with a free keypoint within ``radius`` px
+        (so a keyframe does not make a second landmark of it)."""
+        if len(rows) == 0 or len(ff.features) == 0:
+            return np.zeros((0, 2), np.int64)
+        free = np.ones(len(ff.features), bool)
+        free[taken] = False
+        cand = np.flatnonzero(free)
+        if len(cand) == 0:
+            return np.zeros((0, 2), np.int64)
+        dist, k = cKDTree(ff.features.uv[cand]).query(np.asarray(uv, np.float64), k=1)
+        ok = dist < radius
+        j = cand[np.minimum(k, len(cand) - 1)]
+        pairs = np.stack([rows[ok], j[ok]], 1).astype(np.int64)
+        _, first = np.unique(pairs[:, 1], return_index=True)
+        return pairs[np.sort(first)]
 
     def _solve(self, ff: FrontFrame, guess: np.ndarray, T_w_guess: np.ndarray | None):
         """The pose of a prepared frame against the map: ``(T_w_c, inlier pairs (map row, feature),
@@ -493,8 +614,7 @@ class Tracker:
         c = self.config
         fc = self.frontend
         K = ff.intrinsics.K
-        w = ff.intrinsics.width
-        radius = fc.guided_radius * w if fc.guided_radius < 1 else fc.guided_radius
+        radius = self._guided_radius(ff)
         pairs, T, inl = self._localize(ff, guess, 3.0 * radius)
         if (T is None or inl.sum() < c.min_inliers) and T_w_guess is not None and finite_pose(T_w_guess):
             # the given guess was poor: the constant-velocity prediction
@@ -541,6 +661,11 @@ class Tracker:
             if T2 is not None and inl2.sum() >= len(best):
                 best_T, best = T2, g[inl2]
         return best_T, best, visible, max(len(pairs), len(g))
+
+    def _guided_radius(self, ff: FrontFrame) -> float:
+        """The guided search radius in pixels (``guided_radius``: pixels, or a fraction of the width)."""
+        r = self.frontend.guided_radius
+        return float(r * ff.intrinsics.width if r < 1 else r)
 
     def localize(self, frame, T_w_guess: np.ndarray) -> tuple[np.ndarray, int] | None:
         """The pose ``T_w_c`` of a frame against the map and its PnP inliers, or None, leaving the
@@ -746,6 +871,18 @@ class Tracker:
                 if len(assoc):
                     gone = (assoc >= 0) & (m.rows(np.maximum(assoc, 0)) < 0)
                     assoc[gone] = -1
+
+
+def _lucas_kanade(a: np.ndarray, b: np.ndarray, pts: np.ndarray, start: np.ndarray):
+    """Pyramidal Lucas-Kanade flow of ``pts`` (N, 2) from gray image ``a`` to ``b``, started at
+    ``start``: (pixels, status, error) as cv2.calcOpticalFlowPyrLK gives them.  Small windows: the
+    start is a projection with a predicted pose, a few pixels from the answer."""
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
+    p1 = np.ascontiguousarray(start, np.float32).reshape(-1, 1, 2).copy()
+    return cv2.calcOpticalFlowPyrLK(
+        a, b, p0, p1, winSize=(11, 11), maxLevel=3, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW
+    )
 
 
 def _in_image(uv: np.ndarray, w: int, h: int) -> np.ndarray:

@@ -57,6 +57,13 @@ class TrackingConfig:
             "tracker.triangulate_min_parallax_deg",
         ),
     ] = 0.3
+    flow_without_depth: Annotated[
+        bool,
+        doc(
+            "without depth seeding (geometry first/only) the landmarks descriptor matching misses are "
+            "followed by optical flow (tracker.flow; with depth, tracker.flow as configured)"
+        ),
+    ] = True
     recover_frames: Annotated[
         int,
         at_least(

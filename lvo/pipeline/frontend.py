@@ -81,6 +81,8 @@ class Tracking:
         self.min_flow_px = init.min_flow_px  # "no motion": the initializer's own criterion
         self.static_frames: list[int] = []  # tracked frames whose features did not move
         self.init_attempts = 0
+        self.observations = 0  # landmark observations of the tracked frames
+        self.followed = 0  # of them followed by optical flow (tracker.flow)
         self.init_no_motion = 0  # initialization attempts that found no motion
         self._last_uv: dict[int, np.ndarray] = {}  # landmark -> pixel in the previous tracked frame
         self._before: deque = deque(maxlen=cfg.recover_frames or None)  # frames before the first map
@@ -112,6 +114,8 @@ class Tracking:
             logger.debug("frame %d: tracking lost (%s)", t, res.reason)
             return None
         self.tracked[t] = res.T_w_c
+        self.observations += len(res.landmark_ids)
+        self.followed += res.n_followed
         if self._since_lost:
             # tracking resumed on the same map: the frames lost in between, around the poses interpolated
             # between the last tracked frame before them and this one (a better guess than the motion

@@ -169,8 +169,12 @@ class Pipeline:
         self.net_detail = self.use_net if detail is None else bool(detail and self.predictor is not None)
         tracker_cfg = cfg.tracker
         if not depth_on:  # without depth seeding, triangulation is the only source of landmarks
+            # and their tracks the only hold on the map's scale: the ones descriptor matching misses
+            # are followed by optical flow (docs/experiments.md, 2026-12-25)
             tracker_cfg = dataclasses.replace(
-                tracker_cfg, triangulate_min_parallax_deg=float(cfg.tracking.parallax_without_depth_deg)
+                tracker_cfg,
+                triangulate_min_parallax_deg=float(cfg.tracking.parallax_without_depth_deg),
+                flow=tracker_cfg.flow or cfg.tracking.flow_without_depth,
             )
         if mode is Mode.RGBD:  # the sensor's depth is metric: it sets the map's unit, it is not rescaled to it
             tracker_cfg = dataclasses.replace(tracker_cfg, metric_depth=True)
@@ -611,6 +615,7 @@ class Pipeline:
             "unestimated_frames": unestimated[:200],
             "frames_recovered": len(tr.recovered),
             "frames_tracked": len(tr.tracked),
+            "landmarks_followed": tr.followed / tr.observations if tr.observations else 0.0,
             "frames_static": len(tr.static_frames),
             "init_frames": tr.init_frames,
             "initializations": len(tr.init_frames),
