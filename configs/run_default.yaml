@@ -57,6 +57,8 @@ tracker:  # tracking and keyframes (lvo.frontend.TrackerConfig)
   cull_after_frames: 30              # frames before an unproductive landmark is culled
   cull_min_found_ratio: 0.25         # found/visible ratio a landmark keeps at least
   refresh_descriptors: true          # a tracked landmark takes the descriptor of its latest inlier match
+  flow: false                        # landmarks the descriptor matching missed followed from the previous frame by optical flow
+  flow_fb_px: 0.5                    # forward-backward disagreement a followed landmark keeps under, px
 graph:  # the keyframe graph (lvo.graph.GraphConfig)
   rot_sigma: 0.01                  # rad, one adjacent network prediction (x sqrt(k) over k steps)
   trans_sigma: 0.05                # m, one adjacent network prediction
@@ -87,6 +89,7 @@ tracking:  # the pipeline's use of the front end
   reinit_after_failures: 3         # tracking failures in a row before Algorithm 1 re-initializes
   nominal_depth: 15.0              # m: median landmark depth of a street scene; translation sigmas are scaled by median initial depth / this (the map unit)
   parallax_without_depth_deg: 0.3  # triangulation parallax without depth seeding (geometry first/only), replacing tracker.triangulate_min_parallax_deg
+  flow_without_depth: true         # without depth seeding (geometry first/only) the landmarks descriptor matching misses are followed by optical flow (tracker.flow; with depth, tracker.flow as configured)
   recover_frames: 100              # frames before the first initialization kept to be localized against its map (every frame gets a pose; older ones are bridged and flagged); 0: off
 fusion:  # the factors beside the networks
   use_network_poses: true          # pose-network windows as between factors
