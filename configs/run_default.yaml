@@ -59,6 +59,7 @@ tracker:  # tracking and keyframes (lvo.frontend.TrackerConfig)
   refresh_descriptors: true          # a tracked landmark takes the descriptor of its latest inlier match
   flow: false                        # landmarks the descriptor matching missed followed from the previous frame by optical flow
   flow_fb_px: 0.5                    # forward-backward disagreement a followed landmark keeps under, px
+  keyframe_counts_followed: false    # the keyframe policy counts the landmarks followed by flow as tracked (fewer keyframes: faster, rougher); false: only those matched to a keypoint
 graph:  # the keyframe graph (lvo.graph.GraphConfig)
   rot_sigma: 0.01                  # rad, one adjacent network prediction (x sqrt(k) over k steps)
   trans_sigma: 0.05                # m, one adjacent network prediction

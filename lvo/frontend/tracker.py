@@ -112,6 +112,13 @@ class TrackerConfig:
         bool, doc("landmarks the descriptor matching missed followed from the previous frame by optical flow")
     ] = False
     flow_fb_px: Annotated[float, positive("forward-backward disagreement a followed landmark keeps under, px")] = 0.5
+    keyframe_counts_followed: Annotated[
+        bool,
+        doc(
+            "the keyframe policy counts the landmarks followed by flow as tracked (fewer keyframes: "
+            "faster, rougher); false: only those matched to a keypoint"
+        ),
+    ] = False
 
 
 @dataclass
@@ -521,15 +528,14 @@ class Tracker:
         )
         if c.flow:
             self._flow_from = (ff.gray, ids.copy(), uv_obs.astype(np.float32))
-        # keyframes follow the descriptor matches: flow follows landmarks the detector no longer finds
-        # (and drifts a little each frame), while only a keyframe makes landmarks of new keypoints
-        reason = self._keyframe_reason(best_T, len(best), best[:, 0])
+        kf_rows = rows_all if c.keyframe_counts_followed else best[:, 0]
+        reason = self._keyframe_reason(best_T, len(kf_rows), kf_rows)
         if reason:
             res.is_keyframe = True
             res.keyframe_reason = reason
             near = self._near(ff, flow_rows, flow_uv, taken=best[:, 1])
             res.new_landmarks = self._make_keyframe(ff, best_T, np.concatenate([best, near]))
-            self._kf_inliers = len(best)  # the keyframe policy counts descriptor matches (above)
+            self._kf_inliers = len(kf_rows)  # what the keyframe policy counts
             if c.flow and self._flow_from is not None:  # the keyframe's new landmarks are followed from here too
                 nl = res.new_landmarks
                 g, i0, u0 = self._flow_from
