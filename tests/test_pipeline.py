@@ -884,3 +884,14 @@ def test_frames_prepared_ahead_change_nothing(seq, full_run, ahead):
         np.testing.assert_array_equal(r.raw.poses, serial.raw.poses)
         assert r.stats["keyframes_list"] == serial.stats["keyframes_list"]
         assert r.stats["rotation_gain"] == serial.stats["rotation_gain"]
+
+
+def test_a_map_without_depth_measures_no_rotation_pairs(geometry_run, full_run):
+    """The rotation gain is a depth-seeded map's: a run without depth seeding (no network here)
+    measures no two-view pair for it and says why, while a depth-aided run measures them."""
+    res = geometry_run
+    assert res.stats["mode"] == "geometry_only"
+    gain = res.stats["rotation_gain"]
+    assert gain["pairs"] == 0 and not gain["applied"] and "depth" in gain["skipped"]
+    assert full_run.stats["mode"] == "full" and full_run.stats["rotation_gain"]["pairs"] > 0
+    assert "skipped" not in full_run.stats["rotation_gain"]

@@ -68,18 +68,26 @@ class PairRotations:
         self._recent: dict[int, FrontFrame] = {}
         self._measured: set[int] = set()  # the last frames of the pairs measured (or found unmeasurable)
         self._lock = threading.Lock()  # the prefetch worker adds and measures while the pipeline forgets
+        self.enabled = True  # False once :meth:`stop` was called: nothing more is added or measured
+
+    def stop(self) -> None:
+        """Measure no more pairs (a run whose map has no gain to measure); the features kept are dropped."""
+        with self._lock:
+            self.enabled = False
+            self._recent.clear()
 
     def add(self, t: int, ff: FrontFrame) -> None:
         """Frame ``t``'s features, kept until :meth:`forget` (a frame added twice keeps the first)."""
         with self._lock:
-            self._recent.setdefault(t, ff)
+            if self.enabled:
+                self._recent.setdefault(t, ff)
 
     def measure(self, t: int) -> None:
         """The rotation of the pair ending at frame ``t``, if both its frames were added and it was not
         measured yet (one thread measures a given pair: the prefetch worker before the frame is
         pushed, or the pipeline once it is)."""
         with self._lock:  # the bookkeeping only: the two-view geometry runs outside it
-            if t < self.gap or t in self._measured:
+            if not self.enabled or t < self.gap or t in self._measured:
                 return
             a, b = self._recent.get(t - self.gap), self._recent.get(t)
             if a is None or b is None:

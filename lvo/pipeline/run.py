@@ -178,6 +178,10 @@ class Pipeline:
             )
         if mode is Mode.RGBD:  # the sensor's depth is metric: it sets the map's unit, it is not rescaled to it
             tracker_cfg = dataclasses.replace(tracker_cfg, metric_depth=True)
+        if not depth_on and self.pair_rotations is not None:
+            # the rotation gain is a depth-seeded map's (lvo.pipeline.rotation_gain): a triangulated map's
+            # rotations are the two-view geometry's own, so no pair is measured for it
+            self.pair_rotations.stop()
         self.depth_fn: DepthCache | SensorDepth | None = None
         if mode is Mode.RGBD:
             self.depth_fn = SensorDepth()
@@ -517,9 +521,17 @@ class Pipeline:
                 "graph": np.round(w["graph"], 4).tolist(),
                 "network": np.round(w["network"], 4).tolist(),
             }
-        if self.pair_rotations is not None:
+        if self.pair_rotations is not None and self.pair_rotations.enabled:
             M, self._rotation_gain = rotation_gain(est, self.pair_rotations.rotations, self.pair_rotations.gap)
             est = apply_rotation_gain(est, M)
+        elif self.pair_rotations is not None:
+            self._rotation_gain = {
+                "pairs": 0,
+                "gap": self.pair_rotations.gap,
+                "applied": False,
+                "axes": [],
+                "skipped": "a map without depth seeding: its rotations are the two-view geometry's own",
+            }
         est = se3.invert(est[0]) @ est  # first pose is the identity (KITTI convention)
         verdict, why = self._verdict(n)
         if verdict == "static":  # the images say the camera stood still, whatever the network chained
