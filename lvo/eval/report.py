@@ -303,7 +303,8 @@ STAT_MEANINGS = {
     "rotation_gain.pairs": "frame pairs whose two-view (essential-matrix) rotation was measured",
     "rotation_gain.gap": "frames between the two views of each pair",
     "rotation_gain.applied": "whether the final trajectory's rotations were corrected by the measured gain",
-    "rotation_gain.skipped": "why no pair was measured (a map without depth seeding has no gain to measure)",
+    "rotation_gain.skipped": "why no pair is used (a map without depth seeding has no gain to measure; "
+    "the pairs measured while the start-up check held the first frames are dropped)",
     "rotation_gain.axes": "per principal axis of the trajectory's pair rotations: its direction, the gain, its "
     "standard errors (the fit's, se; the 8-block jackknife's, se_jackknife), signal and noise (rad), applied",
     "noise_measured": "the noise of the network and PnP relative motions was measured (full mode)",

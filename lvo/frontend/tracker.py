@@ -9,8 +9,14 @@ pixel) are what the pipeline turns into reprojection factors.  A tracked landmar
 descriptor of its latest match (``refresh_descriptors``): driving towards a point changes its
 scale in the image faster than keyframes are made at speed.
 
+Optical flow (``flow``): the landmarks observed in the last frame that descriptor matching did not
+find are followed by Lucas-Kanade flow, forward-backward checked, and kept where the pose refined on
+both kinds explains them (``TrackResult.n_followed``; the pipeline turns it on in maps without depth,
+``tracking.flow_without_depth``).
+
 Keyframes: a frame becomes a keyframe when it tracks fewer than ``keyframe_min_tracked_ratio``
-of the inliers of the last keyframe, fewer than ``keyframe_min_inliers`` inliers, moved more than
+of the inliers of the last keyframe, fewer than ``keyframe_min_inliers`` inliers (the keypoint
+matches; with ``keyframe_counts_followed`` the followed landmarks too), moved more than
 ``keyframe_baseline_ratio`` of the median landmark depth or turned more than
 ``keyframe_rotation_deg`` since the last keyframe, or is ``keyframe_max_interval`` frames after
 it.  On a keyframe, unmatched features get new landmarks: triangulated against the previous
@@ -176,7 +182,9 @@ class TrackResult:
         T_w_c: (4, 4) camera pose in the map's world frame.
         landmark_ids: (K,) int64 ids of the inlier landmarks; uv: (K, 2) their pixels
             (front-end resolution); points_w: (K, 3) their current world positions.
-        n_matches: guided/global matches before PnP; n_inliers: PnP inliers (= K).
+        n_matches: guided/global matches before PnP (where the pose came from the followed
+            landmarks: the guided matches around it and the flow's RANSAC inliers); n_inliers: PnP
+            inliers (= K).
         n_followed: how many of the K (the last ones) were followed by optical flow rather than
             matched to a keypoint (``TrackerConfig.flow``).
         is_keyframe / keyframe_reason: keyframe decision ("" if not a keyframe).
@@ -339,8 +347,6 @@ class Tracker:
         self._T_prev, self._T_last = T_w_ref, T_w_cur
         self.consecutive_failures = 0
         self.n_keyframes += 1
-        if self.config.flow:  # the initial landmarks are followed from the current frame of the initialization
-            self._flow_from = (cur.gray, ids.copy(), np.asarray(init.uv_cur, np.float32).reshape(-1, 2))
         z_cur = (pts_w @ se3.invert(T_w_cur)[:3, :3].T + se3.invert(T_w_cur)[:3, 3])[:, 2]
         created = NewLandmarks(
             ids, pts_w, init.uv_cur.copy(), z_cur, init.source.copy(), init.ref_index, init.uv_ref.copy()
@@ -351,6 +357,8 @@ class Tracker:
             extra = self._seed_from_depth(cur, T_w_cur, init.cur_feature_idx, inl_rows, self._kf_assoc)
             if len(extra):
                 created = _concat_new(created, extra)
+        if self.config.flow:  # every landmark of the new map is followed from its current frame
+            self._flow_from = (cur.gray, created.ids.copy(), np.asarray(created.uv, np.float32).reshape(-1, 2))
         return created
 
     def backwards(self, init: InitResult) -> Tracker:

@@ -7,7 +7,9 @@ depends on no depth, so its rotation, noisy pair by pair, is a reference without
 
 During the run :class:`PairRotations` keeps the two-view rotation of every frame pair ``gap`` apart
 (OpenCV's essential-matrix RANSAC and decomposition on the frames' own ORB features; its own random
-generator, so the run's other estimates are untouched).  At the end :func:`rotation_gain` measures
+generator, so the run's other estimates are untouched).  A map without depth seeding is triangulated
+and has no gain to measure: :meth:`PairRotations.stop` ends the measuring once the start-up check has
+chosen one.  At the end :func:`rotation_gain` measures
 the trajectory's gain along each principal axis of its pair rotations: the robust (Huber)
 least-squares slope, through the origin, of the two-view rotation on the trajectory's.  An axis is
 corrected only where both say it is measured:
