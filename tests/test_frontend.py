@@ -362,14 +362,14 @@ def test_many_bad_frames_in_a_row(synth):
 
 
 # ----------------------------------------------------------------------------- tracking
-def _track(frames, mode, depth):
+def _track(frames, mode, depth, config=TR):
     init = Initializer(mode, depth, frontend=FE)
     res = None
     for f in frames:
         res = init.push(f)
         if res is not None:
             break
-    tr = Tracker.from_init(res, depth_fn=depth, config=TR, frontend=FE)
+    tr = Tracker.from_init(res, depth_fn=depth, config=config, frontend=FE)
     poses = {res.ref_index: np.eye(4), res.cur_index: res.T_ref_cur}
     results = []
     for f in frames[res.cur_index + 1:]:
@@ -663,17 +663,6 @@ def test_the_refill_pass_runs_where_the_first_pass_falls_short_of_its_cap(kitti_
         assert len(skip.detect(gray).uv) > len(no_refill.detect(gray).uv)
 
 
-def _track_with(frames, depth, config):
-    init = Initializer("depth_aided", depth, frontend=FE)
-    res = None
-    for f in frames:
-        res = init.push(f)
-        if res is not None:
-            break
-    tr = Tracker.from_init(res, depth_fn=depth, config=config, frontend=FE)
-    return res, [tr.track(f) for f in frames[res.cur_index + 1:]]
-
-
 def test_optical_flow_follows_landmarks_to_their_true_pixels(synth):
     """``TrackerConfig.flow``: the landmarks descriptor matching misses are followed from the last
     frame by Lucas-Kanade flow.  Against the renderer's exact depth and poses, each followed pixel
@@ -681,8 +670,8 @@ def test_optical_flow_follows_landmarks_to_their_true_pixels(synth):
     in more frames than by descriptor matching alone."""
     seq, frames = synth
     depth = GTDepth(frames)
-    _, plain = _track_with(frames, depth, dataclasses.replace(TR, flow=False))
-    _, followed = _track_with(frames, depth, dataclasses.replace(TR, flow=True))
+    plain = _track(frames, "depth_aided", depth, dataclasses.replace(TR, flow=False))[3]
+    followed = _track(frames, "depth_aided", depth, dataclasses.replace(TR, flow=True))[3]
     assert all(r.ok for r in plain + followed)
     assert sum(r.n_followed for r in followed) > 200 and all(r.n_followed == 0 for r in plain)
 

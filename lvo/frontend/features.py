@@ -75,6 +75,12 @@ class FrontendConfig:
             return None
         return np.random.default_rng((self.ransac_seed, *stream) if stream else self.ransac_seed)
 
+    def guided_radius_px(self, width: int) -> float:
+        """The guided search radius in pixels for an image ``width`` wide (``guided_radius``: pixels, or
+        a fraction of the width below 1)."""
+        r = self.guided_radius
+        return float(r * width if r < 1 else r)
+
 
 @dataclass
 class Features:

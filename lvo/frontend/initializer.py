@@ -412,7 +412,7 @@ class Initializer:
             att.reason = "PnP failed"
             return None
         best_T, best_pairs = T, cand[inl]
-        radius = fc.guided_radius * cur.intrinsics.width if fc.guided_radius < 1 else fc.guided_radius
+        radius = fc.guided_radius_px(cur.intrinsics.width)
         for r in (2.0 * radius, radius):  # guided search with the PnP pose, then refine
             pred, _ = project_world(pts, best_T, K)
             g = guided_match(

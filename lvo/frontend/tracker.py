@@ -477,35 +477,15 @@ class Tracker:
         if len(ff.features) < c.min_inliers:
             return self._fail(ff, guess, f"too few features ({len(ff.features)})")
         found = self._solve(ff, guess, T_w_guess)
-        flow_rows, flow_uv = np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
         if not isinstance(found, str) and len(found[1]) >= c.min_inliers:
             # the landmarks descriptor matching missed, followed from the last frame around the pose found
-            flow_rows, flow_uv = self._follow(ff, found[0], found[1][:, 0])
-            found = self._combine(ff, found, np.zeros((0, 2), np.int64), flow_rows, flow_uv)
-        elif c.flow:
-            # descriptor matching found too little: the pose from the followed landmarks
-            flow_rows, flow_uv = self._follow(ff, guess, np.zeros(0, np.int64))
-            T_f, inl_f = (
-                pnp_ransac(
-                    self.map.points[flow_rows],
-                    flow_uv.astype(np.float64),
-                    ff.intrinsics.K,
-                    c.pnp_threshold_px,
-                    c.pnp_iterations,
-                    T_w_guess=guess,
-                    rng=self.rng,
-                )
-                if len(flow_rows) >= c.min_inliers
-                else (None, None)
-            )
-            if T_f is not None and inl_f is not None and inl_f.sum() >= c.min_inliers:
-                g, vis = self._guided(ff, T_f, self._guided_radius(ff))
-                found = (T_f, np.zeros((0, 2), np.int64), vis, len(g) + int(inl_f.sum()))
-                found = self._combine(ff, found, g, flow_rows, flow_uv)
+            found = self._combine(ff, found, np.zeros((0, 2), np.int64), *self._follow(ff, found[0], found[1][:, 0]))
+        elif c.flow:  # descriptor matching found too little: the pose from the followed landmarks
+            found = self._pose_from_flow(ff, guess) or found
         if isinstance(found, str):
             return self._fail(ff, guess, found)
-        best_T, best, visible, n_matches = found[:4]
-        flow_rows, flow_uv = found[4:] if len(found) > 4 else (flow_rows[:0], flow_uv[:0])
+        best_T, best, visible, n_matches, *followed = found
+        flow_rows, flow_uv = followed or (np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
         if len(best) + len(flow_rows) < c.min_inliers or not finite_pose(best_T):
             return self._fail(ff, guess, f"too few inliers ({len(best) + len(flow_rows)})", n_matches)
         # map bookkeeping
@@ -524,7 +504,7 @@ class Tracker:
             True,
             best_T.copy(),
             ids,
-            uv_obs.copy(),
+            uv_obs,
             self.map.points[rows_all].copy(),
             n_matches,
             len(rows_all),
@@ -550,6 +530,29 @@ class Tracker:
                 self._flow_from = (g, np.concatenate([i0, nl.ids]), np.concatenate([u0, np.asarray(nl.uv, np.float32)]))
         self._cull()
         return res
+
+    def _pose_from_flow(self, ff: FrontFrame, guess: np.ndarray) -> tuple | None:
+        """The pose from the landmarks followed from the last frame (PnP RANSAC around ``guess``), the
+        guided matches around it and both combined (as :meth:`_combine` gives them), or None."""
+        c = self.config
+        flow_rows, flow_uv = self._follow(ff, guess, np.zeros(0, np.int64))
+        if len(flow_rows) < c.min_inliers:
+            return None
+        K = ff.intrinsics.K
+        T, inl = pnp_ransac(
+            self.map.points[flow_rows],
+            flow_uv.astype(np.float64),
+            K,
+            c.pnp_threshold_px,
+            c.pnp_iterations,
+            T_w_guess=guess,
+            rng=self.rng,
+        )
+        if T is None or inl is None or inl.sum() < c.min_inliers:
+            return None
+        g, vis = self._guided(ff, T, self.frontend.guided_radius_px(ff.intrinsics.width))
+        found = (T, np.zeros((0, 2), np.int64), vis, len(g) + int(inl.sum()))
+        return self._combine(ff, found, g, flow_rows, flow_uv)
 
     def _combine(self, ff: FrontFrame, found: tuple, more: np.ndarray, flow_rows: np.ndarray, flow_uv: np.ndarray):
         """``found`` (pose, descriptor inlier pairs, visible, matches) with the descriptor pairs ``more``
@@ -628,7 +631,7 @@ class Tracker:
         c = self.config
         fc = self.frontend
         K = ff.intrinsics.K
-        radius = self._guided_radius(ff)
+        radius = fc.guided_radius_px(ff.intrinsics.width)
         pairs, T, inl = self._localize(ff, guess, 3.0 * radius)
         if (T is None or inl.sum() < c.min_inliers) and T_w_guess is not None and finite_pose(T_w_guess):
             # the given guess was poor: the constant-velocity prediction
@@ -675,11 +678,6 @@ class Tracker:
             if T2 is not None and inl2.sum() >= len(best):
                 best_T, best = T2, g[inl2]
         return best_T, best, visible, max(len(pairs), len(g))
-
-    def _guided_radius(self, ff: FrontFrame) -> float:
-        """The guided search radius in pixels (``guided_radius``: pixels, or a fraction of the width)."""
-        r = self.frontend.guided_radius
-        return float(r * ff.intrinsics.width if r < 1 else r)
 
     def localize(self, frame, T_w_guess: np.ndarray) -> tuple[np.ndarray, int] | None:
         """The pose ``T_w_c`` of a frame against the map and its PnP inliers, or None, leaving the
