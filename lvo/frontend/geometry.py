@@ -142,18 +142,42 @@ def recover_pose(
     return T
 
 
+def _sampson(F: np.ndarray, ha: np.ndarray, hb: np.ndarray, dF: np.ndarray | None = None):
+    """Sampson distances of homogeneous pixel pairs (N, 3) under F; with ``dF`` (k, 3, 3), also their
+    derivatives (N, k) along each of the k directions of F."""
+    Fa = ha @ F.T
+    Fb = hb @ F
+    num = np.sum(hb * Fa, 1)
+    den = np.maximum(np.sqrt(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2), 1e-12)
+    r = num / den
+    if dF is None:
+        return r, None
+    dFa = ha @ dF.transpose(0, 2, 1)  # (k, N, 3): dF @ ha
+    dFb = hb @ dF  # dF^T @ hb
+    dnum = np.sum(hb * dFa, 2)
+    dden = (Fa[:, 0] * dFa[..., 0] + Fa[:, 1] * dFa[..., 1] + Fb[:, 0] * dFb[..., 0] + Fb[:, 1] * dFb[..., 1]) / den
+    return r, (dnum / den - num * dden / den**2).T
+
+
+def _homogeneous(uv: np.ndarray) -> np.ndarray:
+    return np.hstack([uv, np.ones((len(uv), 1))])
+
+
 def sampson_errors(T_a_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Sampson distances (pixels, signed) of matches under the relative pose T_a->b."""
     T_b_a = se3.invert(np.asarray(T_a_b, np.float64))
     Kinv = np.linalg.inv(K)
     F = Kinv.T @ se3.skew(T_b_a[:3, 3]) @ T_b_a[:3, :3] @ Kinv
-    ha = np.hstack([uv_a, np.ones((len(uv_a), 1))])
-    hb = np.hstack([uv_b, np.ones((len(uv_b), 1))])
-    Fa = ha @ F.T
-    Fb = hb @ F
-    num = np.sum(hb * Fa, 1)
-    den = np.sqrt(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2)
-    return num / np.maximum(den, 1e-12)
+    return _sampson(F, _homogeneous(uv_a), _homogeneous(uv_b))[0]
+
+
+def _so3_right_jacobian(w: np.ndarray) -> np.ndarray:
+    """J_r(w): exp(w + d) = exp(w) exp(J_r(w) d) to first order."""
+    theta = float(np.linalg.norm(w))
+    W = se3.skew(w)
+    if theta < 1e-8:
+        return np.eye(3) - 0.5 * W
+    return np.eye(3) - (1 - np.cos(theta)) / theta**2 * W + (theta - np.sin(theta)) / theta**3 * (W @ W)
 
 
 def refine_relative_pose(
@@ -161,8 +185,8 @@ def refine_relative_pose(
 ) -> np.ndarray:
     """Refine a unit-translation relative pose T_a->b on inlier matches: robust (Huber)
     least squares of the Sampson distances over the 5 degrees of freedom (rotation and
-    translation direction; OpenCV's RANSAC does no local optimization).  Returns the input if
-    the refinement fails or does not lower the cost."""
+    translation direction; OpenCV's RANSAC does no local optimization), with their exact
+    Jacobian.  Returns the input if the refinement fails or does not lower the cost."""
     T0 = np.asarray(T_a_b, np.float64)
     if len(uv_a) < 8:
         return T0
@@ -172,6 +196,8 @@ def refine_relative_pose(
     b1 = np.cross(t0, e)
     b1 /= np.linalg.norm(b1)
     b2 = np.cross(t0, b1)
+    Kinv = np.linalg.inv(K)
+    ha, hb = _homogeneous(np.asarray(uv_a, np.float64)), _homogeneous(np.asarray(uv_b, np.float64))
 
     def pose(x):
         T = np.eye(4)
@@ -180,11 +206,33 @@ def refine_relative_pose(
         T[:3, 3] = t / np.linalg.norm(t)
         return T
 
+    def sampson(x, derivatives: bool):
+        # T_b->a = inv(T_a->b) = (R^T, -R^T t), so E = [-R^T t]x R^T = -R^T [t]x
+        R = T0[:3, :3] @ se3.so3_exp(x[:3])
+        u = t0 + x[3] * b1 + x[4] * b2
+        nu = np.linalg.norm(u)
+        t = u / nu
+        Tx = se3.skew(t)
+        F = -Kinv.T @ R.T @ Tx @ Kinv
+        if not derivatives:
+            return _sampson(F, ha, hb)[0]
+        dE = np.empty((5, 3, 3))
+        # rotation: dR = R [J_r e_k]x, so dE = [a_k]x R^T [t]x
+        A = se3.skew(_so3_right_jacobian(x[:3]).T)  # rows of J_r^T: the columns a_k of J_r
+        dE[:3] = A @ (R.T @ Tx)
+        # translation direction: dt = (I - t t^T) b_j / |u|, dE = -R^T [dt]x
+        P = (np.eye(3) - np.outer(t, t)) / nu
+        dE[3:] = -R.T @ se3.skew(np.stack([P @ b1, P @ b2]))
+        return _sampson(F, ha, hb, Kinv.T @ dE @ Kinv)[1]
+
     def fun(x):
-        return sampson_errors(pose(x), uv_a, uv_b, K)
+        return sampson(x, False)
+
+    def jac(x):
+        return sampson(x, True)
 
     try:
-        sol = least_squares(fun, np.zeros(5), loss="huber", f_scale=loss_scale_px, max_nfev=100)
+        sol = least_squares(fun, np.zeros(5), jac=jac, loss="huber", f_scale=loss_scale_px, max_nfev=100)
     except (ValueError, np.linalg.LinAlgError) as exc:
         logger.debug("refine_relative_pose: least squares failed (%s), the pose is kept", exc)
         return T0
