@@ -332,7 +332,9 @@ STAT_MEANINGS = {
     "domain_check.dir_deg": "median translation-direction disagreement, degrees",
     "domain_check.depth_inlier_fraction": "PnP-consistent fraction of the depth-seeded matches",
     "domain_check.pairs": "frame pairs the pose check compared",
-    "domain_check.depth_unusable": "depth maps of the check with no usable depth (NaN, non-positive or constant)",
+    "domain_check.depth_unusable": "depth maps of the check with no usable depth (NaN, non-positive or constant, "
+    "or none smooth enough to sample at the matches)",
+    "domain_check.frames": "frames the check read (it stops once the remaining pairs cannot change its decision)",
     "depth_calls": "times the depth network (or the sensor's depth) was read",
     "landmarks": "3-D points in the graph",
     "rejected_factors": "graph factors refused before entering the graph (bad pose, sigmas, keys, landmark)",

@@ -11,6 +11,11 @@ Before any map exists, the networks are compared with two-view geometry on the f
   scale.
 
 Out of domain (any median past its threshold), the run goes geometry first (:class:`Mode`).
+
+The check stops reading frames as soon as its decision is settled: once more than half of the
+pairs it can still compare lie on one side of a threshold, that median's side cannot change,
+whatever the remaining pairs give (:attr:`DomainCheck.decided`).  The decision is then the one
+the whole check would take; its figures are the medians of the pairs compared.
 """
 
 from __future__ import annotations
@@ -50,6 +55,13 @@ def _usable(depth: np.ndarray | None) -> bool:
     return bool(valid.size) and float(valid.max() - valid.min()) > 1e-6 * float(valid.max())
 
 
+def _settled(above: int, below: int, remaining: int) -> bool:
+    """A median's side of a threshold cannot change: ``above`` and ``below`` values on either side,
+    ``remaining`` still to come (each may also be missing).  More than half of any final set on one
+    side puts both middle values there."""
+    return remaining <= 0 or above > below + remaining or below > above + remaining
+
+
 def essential_inliers(a: FrontFrame, b: FrontFrame, fc: FrontendConfig, min_matches: int, rng=None):
     """Matched pixels of a and b with the essential-matrix RANSAC's E and inlier mask, or None."""
     pairs = match_descriptors(a.features.descriptors, b.features.descriptors, fc.ratio, fc.max_hamming, fc.cross_check)
@@ -77,6 +89,8 @@ def network_in_domain(
     check = DomainCheck(predictor, frontend, cfg, depth_of=depth_of, features=features, net_inputs=net_inputs)
     for i in range(min(len(seq) - start, check.frames_needed)):
         check.add(seq[start + i])
+        if check.decided:
+            break
     return check.result()
 
 
@@ -135,6 +149,28 @@ class DomainCheck:
         self.dirs: list[float] = []
         self.fractions: list[float] = []
         self.unusable = 0
+        self.pose_tried = 0  # pose pairs compared or skipped (too few matches, no pose)
+        self.depth_tried = 0
+
+    @property
+    def decided(self) -> bool:
+        """The decision can no longer change (every frame read, or the remaining pairs cannot move a
+        median to the other side of its threshold): the check needs no more frames."""
+        cfg = self.cfg
+        if cfg.pairs <= 0 or len(self.frames) >= self.frames_needed:
+            return True
+        if len(self.frames) < self.n:  # not one pose window yet: result() would call it no check at all
+            return False
+        left = cfg.pairs - self.pose_tried
+        rot = np.asarray(self.rot, float)
+        a, b = int(np.sum(rot > cfg.rot_deg)), int(np.sum(rot <= cfg.rot_deg))
+        d = np.asarray(self.dirs, float)
+        da, db = int(np.sum(d > cfg.dir_deg)), int(np.sum(d <= cfg.dir_deg))  # NaN on neither side
+        bad_pose = a > b + left or da > db + left
+        pose = bad_pose or (_settled(a, b, left) and _settled(da, db, left))
+        f = np.asarray(self.fractions, float)
+        fa, fb = int(np.sum(f < cfg.depth_inlier_fraction)), int(np.sum(f >= cfg.depth_inlier_fraction))
+        return pose and _settled(fa, fb, cfg.depth_pairs - self.depth_tried)
 
     def add(self, frame: Frame) -> None:
         """The next frame (past :attr:`frames_needed`, nothing is read)."""
@@ -147,8 +183,10 @@ class DomainCheck:
             self.inputs.append(self.prepare(frame.image))
         j = i - self.n + 1  # the pose pair whose window ends here
         if 0 <= j < self.cfg.pairs:
+            self.pose_tried += 1
             self._pose_pair(j)
-        if i >= self.gap and (i - self.gap) % max(1, self.gap) == 0:
+        if i >= self.gap and (i - self.gap) % max(1, self.gap) == 0 and self.depth_tried < self.cfg.depth_pairs:
+            self.depth_tried += 1
             self._depth_pair(i - self.gap)
 
     def _pose_pair(self, i: int) -> None:
@@ -191,6 +229,10 @@ class DomainCheck:
             return
         z, ok = sample_depth(depth, uva, fa.intrinsics.width, fa.intrinsics.height)
         if ok.sum() < cfg.min_depth_points:
+            # the matches are there but the depth is not: none sampled smooth at them (per-pixel noise
+            # fails the edge test everywhere), which explains no match either
+            self.unusable += 1
+            self.fractions.append(0.0)
             return
         pts = backproject_points(uva[ok], z[ok], fa.intrinsics.K)
         T, inliers = pnp_ransac(
@@ -205,7 +247,8 @@ class DomainCheck:
 
     def result(self) -> dict:
         """The figures and the decision over the frames added: ``{"in_domain", "pose_in_domain",
-        "depth_in_domain", "rot_deg", "dir_deg", "depth_inlier_fraction", "pairs", "depth_unusable"}``
+        "depth_in_domain", "rot_deg", "dir_deg", "depth_inlier_fraction", "pairs", "frames",
+        "depth_unusable"}`` (``frames``: the frames read)
         (with fewer frames than one pose window, no check: in domain)."""
         cfg = self.cfg
         out: dict[str, Any] = {
@@ -216,6 +259,7 @@ class DomainCheck:
             "dir_deg": None,
             "depth_inlier_fraction": None,
             "pairs": 0,
+            "frames": len(self.frames),
         }
         if cfg.pairs <= 0 or len(self.frames) < self.n:
             return out

@@ -127,7 +127,7 @@ class Pipeline:
         self.mode: Mode | None = mode
         dc = self.config.domain
         n = predictor.n_frames if predictor is not None else 0
-        # frames the start-up check reads (none when it is off)
+        # frames the start-up check reads at most (none when it is off; fewer once its decision is settled)
         self._check_frames = max(1, check_frames(dc, n))
         self._held: list[Frame] = []
         self._check: DomainCheck | None = None  # the start-up check, while it reads the held frames
@@ -278,7 +278,7 @@ class Pipeline:
                     windows=self._windows_ahead if self.adapter is None else None,
                 )
             self._check.add(frame)  # the check goes on while the frames are held, not in a burst after
-            if len(self._held) < self._check_frames:
+            if not self._check.decided:  # at most _check_frames frames
                 return PoseEstimate(t, frame.timestamp, np.eye(4), False, "held")
             self._decide_mode()
             assert self._last_estimate is not None
