@@ -123,6 +123,42 @@ def test_pnp_ransac_and_refine_recover_the_pose():
     assert pnp_refine(pts, uv, K, lost, 2.5, 30)[0] is None
 
 
+def test_relative_pose_refinement_reaches_the_optimum_numerical_derivatives_reach():
+    """The two-view refinement with its exact Jacobian lands where scipy's least squares with
+    finite-difference derivatives of the same Sampson distances lands (the independent reference),
+    much closer to the true motion than the perturbed start."""
+    from scipy.optimize import least_squares
+
+    from lvo.frontend.geometry import refine_relative_pose, sampson_errors
+
+    rng = np.random.default_rng(11)
+    K = np.array([[718.9, 0, 607.2], [0, 718.9, 185.2], [0, 0, 1.0]])
+    for trial in range(3):
+        T = se3.vec_to_mat(np.r_[rng.normal(0, 0.1, 2), 1.0, rng.normal(0, 0.03, 3)])
+        T[:3, 3] /= np.linalg.norm(T[:3, 3])
+        pa = np.c_[rng.uniform(-15, 15, 400), rng.uniform(-3, 3, 400), rng.uniform(5, 50, 400)]
+        pb = se3.transform_points(se3.invert(T), pa)
+        uva = pa[:, :2] / pa[:, 2:] * K[0, 0] + K[:2, 2]
+        uvb = pb[:, :2] / pb[:, 2:] * K[0, 0] + K[:2, 2] + rng.normal(0, 0.7, (400, 2))
+        start = T @ se3.vec_to_mat(np.r_[0.02, -0.01, 0.0, 0.004, -0.003, 0.005])
+        start[:3, 3] /= np.linalg.norm(start[:3, 3])
+        refined = refine_relative_pose(start, uva, uvb, K)
+
+        def fun(x):  # the same 5 degrees of freedom, on the rotation vector and a translation direction
+            Tx = start @ se3.vec_to_mat(np.r_[0.0, 0.0, 0.0, x[:3]])
+            Tx[:3, 3] = start[:3, 3] + x[3:6]
+            Tx[:3, 3] /= np.linalg.norm(Tx[:3, 3])
+            return sampson_errors(Tx, uva, uvb, K)
+
+        ref = least_squares(fun, np.zeros(6), loss="huber", f_scale=1.0, x_scale=1.0, max_nfev=400)
+        T_ref = start @ se3.vec_to_mat(np.r_[0.0, 0.0, 0.0, ref.x[:3]])
+        T_ref[:3, 3] = start[:3, 3] + ref.x[3:6]
+        T_ref[:3, 3] /= np.linalg.norm(T_ref[:3, 3])
+        assert _rot_err_deg(refined, T_ref) < 1e-3, trial
+        assert np.degrees(np.arccos(min(1.0, refined[:3, 3] @ T_ref[:3, 3]))) < 1e-2, trial
+        assert _rot_err_deg(refined, T) < 0.2 * _rot_err_deg(start, T), trial
+
+
 def test_pnp_ransac_survives_a_consensus_set_epnp_cannot_fit():
     """353 guided matches of TUM fr1/rpy frame 198 against its depth-seeded map (recorded from
     ``lvo-run`` with RANSAC seed 2; points 0.05-36 m from the camera).  OpenCV's pose is its final

@@ -114,8 +114,8 @@ def test_the_start_up_check_shares_features_and_network_inputs(seq, monkeypatch)
         return pipe, pipe.finish()
 
     pipe, shared = run()
-    held = pipe._check_frames
-    assert held > 1
+    held = shared.stats["domain_check"]["frames"]  # the frames the check read before it was settled
+    assert 1 < held <= pipe._check_frames
     assert (pipe.features.misses, pipe.features.hits) == (n, held)
     assert pipe.net_inputs.calls == n
     monkeypatch.setattr(FrameFeatures, "__call__", lambda self, f: prepare_frame(f, self.config, OrbDetector(self.config)))
@@ -145,6 +145,44 @@ def test_the_start_up_check_reads_the_held_frames_as_they_come(seq, n):
     assert res.stats["domain_check"] == at_once
     assert at_once["pairs"] == min(cfg.domain.pairs, n - pred.n_frames + 1)
     assert at_once["depth_inlier_fraction"] is not None
+
+
+@pytest.mark.parametrize("case", ["in_domain", "wrong_poses", "no_depth", "half_depth"])
+def test_the_start_up_check_stops_once_its_decision_is_settled(seq, case):
+    """The check reads frames only until the remaining pairs can no longer move a median across its
+    threshold: its decision is the one the check over every frame it could read takes, on networks
+    in their domain, with confidently wrong poses, with depth that explains nothing, and with depth
+    that is right on every other pair (a split that only the last pair settles)."""
+    from lvo.pipeline.domain import DomainCheck, network_in_domain
+
+    cfg = RunConfig()
+    pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.01, rot_noise=0.002, seed=5)
+    if case == "wrong_poses":
+        pred.corrupt = True
+    elif case == "no_depth":
+        pred.predict_depth = lambda images: np.full((len(images),) + np.shape(images)[1:3], np.nan)
+    elif case == "half_depth":  # the depth pairs start at frames 0, 2, 4, ...: every other one inverted
+        exact = pred.predict_depth
+
+        def predict_depth(images):
+            d = exact(images)
+            bad = [pred._find(im) % 4 == 2 for im in images]
+            return np.where(np.asarray(bad)[:, None, None], 40.0 / d, d)
+
+        pred.predict_depth = predict_depth
+    early = network_in_domain(seq, pred, cfg.frontend, cfg.domain)
+    full = DomainCheck(pred, cfg.frontend, cfg.domain)
+    for t in range(full.frames_needed):
+        full.add(seq[t])
+    every = full.result()
+    assert every["frames"] == full.frames_needed
+    for key in ("in_domain", "pose_in_domain", "depth_in_domain"):
+        assert early[key] == every[key], (key, early, every)
+    assert early["frames"] <= every["frames"]
+    if case == "half_depth":
+        assert early["frames"] == every["frames"], early
+    else:  # clear-cut: settled well before the end
+        assert early["frames"] < every["frames"], early
 
 
 @pytest.mark.parametrize("ransac_seed", [0, 1, 2])
@@ -300,7 +338,7 @@ def test_stream_gives_the_same_result_as_run_sequence(seq, full_run):
     np.testing.assert_array_equal(res.optimized.poses, full_run.optimized.poses)
     np.testing.assert_array_equal(res.raw.poses, full_run.raw.poses)
     held = [e for e in estimates if e.kind == "held"]
-    assert len(held) == pipe._check_frames - 1 and not any(e.estimated for e in held)
+    assert len(held) == res.stats["domain_check"]["frames"] - 1 and not any(e.estimated for e in held)
     # the frame that ends the check brings the held frames' poses as updates
     first = estimates[len(held)]
     assert set(range(len(held))) <= set(first.updated)
@@ -362,14 +400,18 @@ def test_sensor_depth_gives_a_metric_rgbd_run(synth_root):
     assert np.median(ratio) == pytest.approx(1.0, abs=0.02) and np.percentile(ratio, 90) < 1.06
 
 
-@pytest.mark.parametrize("kind", ["nan", "constant"])
+@pytest.mark.parametrize("kind", ["nan", "constant", "noise"])
 def test_a_depth_network_without_usable_depth_is_out_of_domain(seq, kind):
-    """A depth network that outputs NaN, or one value everywhere, explains no two-view match: the
-    start-up check says out of domain and the run goes geometry first (it used to pass as in domain)."""
+    """A depth network that outputs NaN, one value everywhere, or noise at every pixel explains no
+    two-view match: the start-up check says out of domain and the run goes geometry first (the first
+    two used to pass as in domain; noise, whose every pixel fails the depth sampling's edge test,
+    left the check without a depth pair and passed too)."""
 
     class NoDepth(OraclePredictor):
         def predict_depth(self, images):
             d = super().predict_depth(images)
+            if kind == "noise":
+                return np.random.default_rng(0).uniform(1.0, 50.0, d.shape)
             return np.full_like(d, np.nan) if kind == "nan" else np.full_like(d, 7.0)
 
     pred = NoDepth(seq, depth_scale=0.5, trans_noise=0.01, rot_noise=0.002, seed=5)
@@ -710,6 +752,39 @@ def test_network_detail_keeps_real_motion_and_drops_shared_noise():
     x = w["graph"][:, 0] + w["network"][:, 0]
     assert x[2] > 0.8 and x[3] > 0.8
     assert np.all(w["graph"][:, 1] + w["network"][:, 1] < 0.3)
+
+
+def test_network_detail_keeps_the_graph_s_wide_bands_on_a_short_sequence():
+    """51 frames of a slow S-bend seen by a good graph and a poor network (independent, drifting
+    errors): the 8- to 32-step bands hold 1.5-6 independent samples each, too few to tell the bend
+    from noise, and are kept as the graph has them instead of being shrunk with the real motion in
+    them (which made kitti_mini seq1's ATE worse on 9 of 10 RANSAC seeds, and these paths' up to 26
+    times the graph's)."""
+    from lvo.data.trajectory import Trajectory
+    from lvo.geometry import se3
+    from lvo.pipeline.detail import MIN_BAND_SAMPLES, band_halves, network_detail
+
+    n = 51
+    k = np.arange(n - 1)
+    steps = np.tile(np.eye(4), (n - 1, 1, 1))
+    steps[:, :3, 3] = np.stack([0.25 * np.sin(2 * np.pi * k / 50), np.zeros(n - 1), np.ones(n - 1)], axis=1)
+    t = np.arange(n, dtype=float)
+    gt = Trajectory(se3.chain(steps), t, name="gt")
+    halves = band_halves(32)
+    wide = [i for i, h in enumerate(halves) if (n - 1) < MIN_BAND_SAMPLES * h]
+    assert [halves[i] for i in wide] == [8, 16, 32]
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        g = steps.copy()
+        g[:, :3, 3] += rng.normal(0, 0.01, (n - 1, 3))
+        q = steps.copy()
+        q[:, :3, 3] += rng.normal(0, 0.1, (n - 1, 3)) + np.cumsum(rng.normal(0, 0.05, (n - 1, 3)), axis=0)
+        graph = se3.chain(g)
+        fused, w = network_detail(graph, q, half=32)
+        np.testing.assert_array_equal(w["graph"][wide], 1.0)
+        np.testing.assert_array_equal(w["network"][wide], 0.0)
+        ratio = _ate_traj(gt, Trajectory(fused, t, name="f")) / _ate_traj(gt, Trajectory(graph, t, name="g"))
+        assert ratio < 1.5, (seed, ratio)
 
 
 def test_a_pipeline_runs_blas_on_one_thread():

@@ -12,7 +12,9 @@ over 1, 2, 4, ... up to ``h`` steps, and the smooth rest over ``2h+1`` steps:
   ``a g + b n`` (:func:`band_weights`): their covariance measures the motion's power in the band,
   each one's variance beyond it its noise.  A source with less noise gets more say, and a band that
   is mostly noise in both is shrunk towards the smooth motion (a Wiener filter measured from the two
-  sources alone, no constant fitted to a sample).
+  sources alone, no constant fitted to a sample);
+- a band too wide for the sequence to measure (fewer than :data:`MIN_BAND_SAMPLES` independent
+  samples, about ``steps / half``) is the graph's.
 
 Rotations are the graph's; where the network has no step the graph's is used.
 """
@@ -27,7 +29,7 @@ from ..geometry import se3
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["band_weights", "bands", "network_detail"]
+__all__ = ["MIN_BAND_SAMPLES", "band_weights", "bands", "network_detail"]
 
 
 def _moving_average(x: np.ndarray, half: int) -> np.ndarray:
@@ -59,14 +61,21 @@ def bands(x: np.ndarray, halves: list[int]) -> tuple[list[np.ndarray], np.ndarra
     return out, prev
 
 
-def band_weights(graph: np.ndarray, net: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+#: independent samples a band needs for its weights to be measured (below: the graph's kept)
+MIN_BAND_SAMPLES = 8
+
+
+def band_weights(graph: np.ndarray, net: np.ndarray, half: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Per axis, the weights ``(a, b)`` of the graph's and the network's part of one band in the
     least-squares estimate of the true motion's part: with ``g = d + e_g``, ``n = d + e_n`` and
     independent noises, the two parts' covariance is the true part's power ``S``, and each one's
     variance less ``S`` its noise ``N`` (measured from the two alone); then
     ``a = (S/N_g) / (1 + S/N_g + S/N_n)`` and ``b`` likewise.  A band that is mostly noise in both is
-    shrunk towards the smooth motion; where the steps are too few to tell, the graph's is kept."""
-    if len(graph) < 8:
+    shrunk towards the smooth motion.  ``half``: the band's half width in steps; its parts are
+    correlated over about that many steps, so ``len / half`` of them are independent, and with fewer
+    than :data:`MIN_BAND_SAMPLES` the moments cannot tell motion from noise: the graph's part is kept
+    (on a short sequence the wide bands' shrinking took real motion out of the trajectory)."""
+    if len(graph) < MIN_BAND_SAMPLES * max(1, int(half)):
         return np.ones(graph.shape[1]), np.zeros(graph.shape[1])
     # plain moments: a band's motion is heavy-tailed (a turn), and a median-based spread reads it as
     # noise (less accurate over snippets on synthetic 09/10 with either model)
@@ -106,8 +115,8 @@ def network_detail(optimized: np.ndarray, network_steps: np.ndarray, half: int, 
     parts_o, fused = bands(o, halves)
     parts_n, _ = bands(steps, halves)
     wg, wn = [], []
-    for g, q in zip(parts_o, parts_n):
-        a, b = band_weights(g[ok], q[ok])
+    for h, g, q in zip(halves, parts_o, parts_n):
+        a, b = band_weights(g[ok], q[ok], h)
         fused = fused + a * g + b * q
         wg.append(a)
         wn.append(b)
