@@ -124,7 +124,7 @@ domain:  # the start-up domain check
   dir_deg: 30.0                # median translation-direction disagreement above this, deg
   depth_inlier_fraction: 0.65  # PnP-consistent fraction of depth-seeded matches below this: out of domain
   depth_gap: 2                 # frames between the two views of the depth check
-  depth_pairs: 8               # view pairs of the depth check
+  depth_pairs: 8               # view pairs of the depth check (0: no depth check)
   min_matches: 30              # matches a view pair needs to be compared
   min_depth_points: 20         # depth-seeded points a depth pair needs
   pnp_threshold_px: 2.0        # PnP inlier threshold of the depth check, px

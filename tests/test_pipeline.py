@@ -147,7 +147,7 @@ def test_the_start_up_check_reads_the_held_frames_as_they_come(seq, n):
     assert at_once["depth_inlier_fraction"] is not None
 
 
-@pytest.mark.parametrize("case", ["in_domain", "wrong_poses", "no_depth", "half_depth"])
+@pytest.mark.parametrize("case", ["in_domain", "wrong_poses", "nan_poses", "no_depth", "half_depth"])
 def test_the_start_up_check_stops_once_its_decision_is_settled(seq, case):
     """The check reads frames only until the remaining pairs can no longer move a median across its
     threshold: its decision is the one the check over every frame it could read takes, on networks
@@ -159,6 +159,13 @@ def test_the_start_up_check_stops_once_its_decision_is_settled(seq, case):
     pred = OraclePredictor(seq, depth_scale=0.5, trans_noise=0.01, rot_noise=0.002, seed=5)
     if case == "wrong_poses":
         pred.corrupt = True
+    elif case == "nan_poses":  # no pose at all: out of domain (a NaN median used to pass the rotation check)
+        exact_poses = pred.predict_poses
+
+        def predict_poses(window):
+            return np.full_like(exact_poses(window), np.nan)
+
+        pred.predict_poses = predict_poses
     elif case == "no_depth":
         pred.predict_depth = lambda images: np.full((len(images),) + np.shape(images)[1:3], np.nan)
     elif case == "half_depth":  # the depth pairs start at frames 0, 2, 4, ...: every other one inverted
@@ -179,6 +186,7 @@ def test_the_start_up_check_stops_once_its_decision_is_settled(seq, case):
     for key in ("in_domain", "pose_in_domain", "depth_in_domain"):
         assert early[key] == every[key], (key, early, every)
     assert early["frames"] <= every["frames"]
+    assert early["pose_in_domain"] is (case not in ("wrong_poses", "nan_poses"))
     if case == "half_depth":
         assert early["frames"] == every["frames"], early
     else:  # clear-cut: settled well before the end

@@ -318,7 +318,7 @@ def _adaptation_figures(seq, before, after, args, config) -> dict:
     head = [seq[i] for i in range(min(n, 17))]
     out = {}
     for tag, pred in (("before", before), ("after", after)):
-        dom = network_in_domain(head, pred, config.frontend, config.domain)
+        dom = network_in_domain(head, pred, config.frontend, config.domain, settle=False)  # the same pairs
         out[f"adapt_in_domain_{tag}"] = dom["in_domain"]
         out[f"adapt_depth_inlier_fraction_{tag}"] = dom["depth_inlier_fraction"]
         out[f"adapt_rot_deg_{tag}"] = dom["rot_deg"]

@@ -333,7 +333,7 @@ STAT_MEANINGS = {
     "domain_check.depth_inlier_fraction": "PnP-consistent fraction of the depth-seeded matches",
     "domain_check.pairs": "frame pairs the pose check compared",
     "domain_check.depth_unusable": "depth maps of the check with no usable depth (NaN, non-positive or constant, "
-    "or none smooth enough to sample at the matches)",
+    "or not smooth enough to be sampled at most of the pair's matches)",
     "domain_check.frames": "frames the check read (it stops once the remaining pairs cannot change its decision)",
     "depth_calls": "times the depth network (or the sensor's depth) was read",
     "landmarks": "3-D points in the graph",

@@ -166,7 +166,7 @@ class DomainConfig:
         float, fraction("PnP-consistent fraction of depth-seeded matches below this: out of domain")
     ] = 0.65
     depth_gap: Annotated[int, at_least(1, "frames between the two views of the depth check")] = 2
-    depth_pairs: Annotated[int, at_least(0, "view pairs of the depth check")] = 8
+    depth_pairs: Annotated[int, at_least(0, "view pairs of the depth check (0: no depth check)")] = 8
     min_matches: Annotated[int, at_least(8, "matches a view pair needs to be compared")] = 30
     min_depth_points: Annotated[int, at_least(6, "depth-seeded points a depth pair needs")] = 20
     pnp_threshold_px: Annotated[float, positive("PnP inlier threshold of the depth check, px")] = 2.0

@@ -14,7 +14,7 @@ over 1, 2, 4, ... up to ``h`` steps, and the smooth rest over ``2h+1`` steps:
   is mostly noise in both is shrunk towards the smooth motion (a Wiener filter measured from the two
   sources alone, no constant fitted to a sample);
 - a band too wide for the sequence to measure (fewer than :data:`MIN_BAND_SAMPLES` independent
-  samples, about ``steps / half``) is the graph's.
+  samples, about ``steps / half`` over the steps the network predicted) is the graph's.
 
 Rotations are the graph's; where the network has no step the graph's is used.
 """

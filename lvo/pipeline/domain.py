@@ -14,8 +14,11 @@ Out of domain (any median past its threshold), the run goes geometry first (:cla
 
 The check stops reading frames as soon as its decision is settled: once more than half of the
 pairs it can still compare lie on one side of a threshold, that median's side cannot change,
-whatever the remaining pairs give (:attr:`DomainCheck.decided`).  The decision is then the one
-the whole check would take; its figures are the medians of the pairs compared.
+whatever the remaining pairs give or whether they are compared at all (:attr:`DomainCheck.decided`).
+The decision is then the one the check over all its frames takes; its figures are the medians of
+the pairs compared.  A pose window the network returns without a finite pose counts as infinitely
+far from the geometry; a depth pair where most matches fall on depth that cannot be sampled, as
+explaining none of them.
 """
 
 from __future__ import annotations
@@ -83,13 +86,16 @@ def network_in_domain(
     depth_of: Callable[[Frame], np.ndarray] | None = None,
     features: FrameFeatures | None = None,
     net_inputs: Callable[[np.ndarray], Any] | None = None,
+    settle: bool = True,
 ) -> dict:
     """Compare the networks with two-view geometry on the first frames of ``seq`` (from ``start``):
-    :class:`DomainCheck` over the frames it reads.  Returns :meth:`DomainCheck.result`."""
+    :class:`DomainCheck` over the frames it reads, until its decision is settled (``settle=False``:
+    every frame it can read, so two networks' figures cover the same pairs).  Returns
+    :meth:`DomainCheck.result`."""
     check = DomainCheck(predictor, frontend, cfg, depth_of=depth_of, features=features, net_inputs=net_inputs)
     for i in range(min(len(seq) - start, check.frames_needed)):
         check.add(seq[start + i])
-        if check.decided:
+        if settle and check.decided:
             break
     return check.result()
 
@@ -196,6 +202,10 @@ class DomainCheck:
         if window is None:  # predicted here, and kept for the run's own window ending there
             window = self.windows[last] = self.predictor.predict_poses_prepared(self.inputs[i : i + self.n])
         T_net = window[0]
+        if not np.all(np.isfinite(T_net)):  # no pose at all: as far from the geometry as it gets
+            self.rot.append(float("inf"))
+            self.dirs.append(float("nan"))
+            return
         res = essential_inliers(self.ffs[i], self.ffs[i + 1], self.frontend, self.cfg.min_matches, self.rng_pose)
         if res is None:
             return
@@ -229,10 +239,12 @@ class DomainCheck:
             return
         z, ok = sample_depth(depth, uva, fa.intrinsics.width, fa.intrinsics.height)
         if ok.sum() < cfg.min_depth_points:
-            # the matches are there but the depth is not: none sampled smooth at them (per-pixel noise
-            # fails the edge test everywhere), which explains no match either
-            self.unusable += 1
-            self.fractions.append(0.0)
+            if 2 * ok.sum() < len(ok):
+                # the matches are there but the depth is not: most of them fall where the map cannot
+                # be sampled (per-pixel noise fails the edge test almost everywhere; a sensor's holes
+                # and occlusion edges leave most corners sampled), which explains no match either
+                self.unusable += 1
+                self.fractions.append(0.0)
             return
         pts = backproject_points(uva[ok], z[ok], fa.intrinsics.K)
         T, inliers = pnp_ransac(
