@@ -138,3 +138,17 @@ def test_table_cli_and_bad_inputs(runs, tmp_path, capsys):
     assert not out2.exists()
     with pytest.raises(InputError, match="no run folder"):
         write_run_table(out2, [])
+
+
+def test_runs_that_agree_have_their_value_as_mean_and_no_spread():
+    """Three runs with the same figure: its mean is that figure and its spread exactly 0 (numpy's mean
+    of three copies of this value is off by one unit in the last place, and its std is 5.6e-17)."""
+    from lvo.eval.table import TableRow
+
+    x = 0.384871747143818
+    assert np.mean([x, x, x]) != x  # the case this guards
+    row = TableRow("09", "full", "raw", values={"ate_rmse": [x, x, x], "snippet": [0.1, 0.2, None]})
+    st = row.stats("ate_rmse")
+    assert st == {"mean": x, "std": 0.0, "max": x, "n": 3}
+    sn = row.stats("snippet")
+    assert sn["n"] == 2 and sn["mean"] == pytest.approx(0.15) and sn["std"] == pytest.approx(np.std([0.1, 0.2]))

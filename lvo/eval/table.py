@@ -77,7 +77,11 @@ class TableRow:
         vals = np.array([v for v in self.values.get(key, []) if v is not None and math.isfinite(v)], dtype=float)
         if len(vals) == 0:
             return {"mean": None, "std": None, "max": None, "n": 0}
-        return {"mean": float(vals.mean()), "std": float(vals.std()), "max": float(vals.max()), "n": int(len(vals))}
+        # about the first run's value: runs that agree give it back exactly, and a spread of exactly 0
+        # (the sum of three equal floats divided by 3 is not always that float again)
+        dev = vals - vals[0]
+        mean, std = float(vals[0] + dev.mean()), float(dev.std())
+        return {"mean": mean, "std": std, "max": float(vals.max()), "n": int(len(vals))}
 
 
 def parse_run_args(items: list[str | Path]) -> list[tuple[str | None, Path]]:
