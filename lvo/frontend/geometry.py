@@ -199,17 +199,20 @@ def refine_relative_pose(
     Kinv = np.linalg.inv(K)
     ha, hb = _homogeneous(np.asarray(uv_a, np.float64)), _homogeneous(np.asarray(uv_b, np.float64))
 
+    def parts(x):
+        """The rotation and the unnormalized translation direction at ``x``."""
+        return T0[:3, :3] @ se3.so3_exp(x[:3]), t0 + x[3] * b1 + x[4] * b2
+
     def pose(x):
         T = np.eye(4)
-        T[:3, :3] = T0[:3, :3] @ se3.so3_exp(x[:3])
-        t = t0 + x[3] * b1 + x[4] * b2
-        T[:3, 3] = t / np.linalg.norm(t)
+        R, u = parts(x)
+        T[:3, :3] = R
+        T[:3, 3] = u / np.linalg.norm(u)
         return T
 
     def sampson(x, derivatives: bool):
         # T_b->a = inv(T_a->b) = (R^T, -R^T t), so E = [-R^T t]x R^T = -R^T [t]x
-        R = T0[:3, :3] @ se3.so3_exp(x[:3])
-        u = t0 + x[3] * b1 + x[4] * b2
+        R, u = parts(x)
         nu = np.linalg.norm(u)
         t = u / nu
         Tx = se3.skew(t)
