@@ -100,6 +100,8 @@ fusion:  # the factors beside the networks
   rotation_gain: true              # the final trajectory's rotation gain measured against the two-view rotations of frame pairs rotation_gain_gap apart and taken out where significant (lvo.pipeline.rotation_gain)
   rotation_gain_gap: 2             # frames between the two views of the rotation-gain pairs
   network_detail_frames: 32        # where the pose network passed its check: the optimized translations keep their moving average over 2N+1 frames, their detail fused with the network's band by band (lvo.pipeline.detail); 0: the graph's as they are
+  network_rotations: pairs         # pairs: each frame pair's rotation enters the graph once, the chordal mean of the overlapping windows' predictions of it with a sigma grown by their spread (network_spread_gain), the window factors carrying the network's translations only; windows: every window's adjacent and composed factors carry its rotations too (each pair's rotation then counted up to n-1 times over)
+  network_spread_gain: 2.0         # pairs: a pair's rotation sigma is sqrt(floor^2 + (gain x spread)^2), the spread the rms angle of the overlapping predictions about their mean, the floor the network's measured rotation noise
   keyframe_pose_from_graph: false  # the next PnP relative pose starts from the optimized keyframe
   geometry_rot_sigma: 0.01         # rad: PnP relative pose between consecutive tracked frames
   geometry_trans_sigma: 0.05       # m (map units): the same, geometry alone

@@ -978,3 +978,87 @@ def test_a_map_without_depth_measures_no_rotation_pairs(geometry_run, full_run):
     assert gain["pairs"] == 0 and not gain["applied"] and "depth" in gain["skipped"]
     assert full_run.stats["mode"] == "full" and full_run.stats["rotation_gain"]["pairs"] > 0
     assert "skipped" not in full_run.stats["rotation_gain"]
+
+
+def test_overlapping_predictions_fuse_to_their_chordal_mean_and_spread():
+    """fuse_predictions against scipy's rotation mean (the chordal L2 mean) and the spread's definition."""
+    from scipy.spatial.transform import Rotation
+
+    from lvo.geometry import se3
+    from lvo.pipeline.networks import fuse_predictions
+
+    rng = np.random.default_rng(3)
+    base = se3.make(se3.so3_exp(np.array([0.01, 0.04, -0.02])), np.array([0.1, 0.0, 1.0]))
+    preds = np.array([base @ se3.vec_to_mat(np.r_[rng.normal(0, 0.05, 3), rng.normal(0, 0.01, 3)]) for _ in range(4)])
+    T, rot, trans = fuse_predictions(preds)
+    ref = Rotation.from_matrix(preds[:, :3, :3]).mean().as_matrix()
+    np.testing.assert_allclose(T[:3, :3], ref, atol=1e-9)
+    np.testing.assert_allclose(T[:3, 3], preds[:, :3, 3].mean(0), atol=1e-12)
+    angles = [np.linalg.norm(Rotation.from_matrix(ref.T @ P[:3, :3]).as_rotvec()) for P in preds]
+    assert rot == pytest.approx(np.sqrt(np.mean(np.square(angles))), rel=1e-6)
+    assert trans == pytest.approx(np.sqrt(np.mean(np.sum((preds[:, :3, 3] - T[:3, 3]) ** 2, 1))), rel=1e-9)
+    # about one axis, +-a: the mean is the middle and the spread a
+    a = 0.003
+    two = [se3.make(se3.so3_exp(np.array([0.0, 0.02 + d, 0.0])), np.zeros(3)) for d in (-a, a)]
+    T, rot, trans = fuse_predictions(two)
+    np.testing.assert_allclose(se3.so3_log(T[:3, :3]), [0.0, 0.02, 0.0], atol=1e-12)
+    assert rot == pytest.approx(a, rel=1e-6) and trans == 0.0
+    T, rot, trans = fuse_predictions([base, base])
+    np.testing.assert_allclose(T, base, atol=1e-12)
+    assert rot < 1e-7 and trans == 0.0
+    T, rot, trans = fuse_predictions([base])
+    np.testing.assert_allclose(T, base, atol=1e-12)
+    assert np.isnan(rot) and np.isnan(trans)
+
+
+class _OneWindowOff(OraclePredictor):
+    """The oracle, but the window starting at frame ``off`` turns each of its pairs by 0.05 rad more."""
+
+    def __init__(self, seq, off, **kw):
+        super().__init__(seq, **kw)
+        self.off = off
+
+    def predict_poses(self, window):
+        out = super().predict_poses(window)
+        if self._find(window[0]) == self.off:
+            from lvo.geometry import se3
+
+            out = np.array([T @ se3.make(se3.so3_exp(np.array([0.0, 0.05, 0.0])), np.zeros(3)) for T in out])
+        return out
+
+
+@pytest.mark.slow
+def test_each_pair_s_rotation_enters_the_graph_once_weighted_by_the_windows_spread(seq):
+    """Under ``fusion.network_rotations: pairs`` the window factors leave the rotations free, and each
+    pair gets one rotation factor from the windows' fused predictions; where the windows holding a
+    pair disagree, its sigma grows with their spread."""
+    from lvo.pipeline.run import FREE_ROT_SIGMA
+
+    off, n = 20, 40
+    pred = _OneWindowOff(seq, off, depth_scale=0.5, trans_noise=0.05, rot_noise=0.001, seed=1)
+    pipe = Pipeline(pred, RunConfig(), name="09")
+    for t in range(n):
+        pipe.push(seq[t])
+    res = pipe.finish(seq.ground_truth)
+    assert res.stats["mode"] == "full"
+    g = pipe.graph.current
+    frame_of = {k: i for i, k in g._nodes.items()}
+    net = [r for r in g._factors.values() if r.kind == "between" and r.source == "network"]
+    windows = [r for r in net if r.sigmas[0] >= FREE_ROT_SIGMA]
+    pairs = [r for r in net if r.sigmas[0] < FREE_ROT_SIGMA]
+    # the window factors (adjacent and composed) constrain the translations alone
+    assert windows and all(np.all(r.sigmas[3:] < r.sigmas[:3] / 100) for r in windows)
+    per_pair = {}
+    for r in pairs:
+        i, j = (frame_of[k] for k in r.keys)
+        assert j == i + 1
+        per_pair[i] = per_pair.get(i, 0) + 1
+        assert np.all(r.sigmas[3:] > 100 * r.sigmas[:3])  # translation free: the windows carry it
+    assert set(per_pair.values()) == {1}, per_pair
+    first = min(per_pair)
+    assert set(per_pair) == set(range(first, n - 1))  # every pair from the first network factor on, the last ones too
+    sigma = {frame_of[r.keys[0]]: r.sigmas[0] for r in pairs}
+    # pairs off and off+1 (two 3-frame windows each, one of them 0.05 rad off: spread 0.025 rad)
+    for i in (off, off + 1):
+        assert sigma[i] == pytest.approx(2.0 * 0.025, rel=0.1), (i, sigma[i])
+        assert sigma[i] > 5 * sigma[off + 10]

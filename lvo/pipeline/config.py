@@ -105,6 +105,23 @@ class FusionConfig:
             "0: the graph's as they are",
         ),
     ] = 32
+    network_rotations: Annotated[
+        Literal["pairs", "windows"],
+        doc(
+            "pairs: each frame pair's rotation enters the graph once, the chordal mean of the overlapping "
+            "windows' predictions of it with a sigma grown by their spread (network_spread_gain), the "
+            "window factors carrying the network's translations only; windows: every window's adjacent and "
+            "composed factors carry its rotations too (each pair's rotation then counted up to n-1 times over)"
+        ),
+    ] = "pairs"
+    network_spread_gain: Annotated[
+        float,
+        at_least(
+            0.0,
+            "pairs: a pair's rotation sigma is sqrt(floor^2 + (gain x spread)^2), the spread the rms angle of "
+            "the overlapping predictions about their mean, the floor the network's measured rotation noise",
+        ),
+    ] = 2.0
     keyframe_pose_from_graph: Annotated[bool, doc("the next PnP relative pose starts from the optimized keyframe")] = (
         False
     )

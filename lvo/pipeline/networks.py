@@ -2,8 +2,10 @@
 
 The pose network sees the last n frames and predicts the n-1 adjacent poses ``T_i->i+1``; each
 frame is resized for it once (:meth:`Predictor.prepare_images`).  The *raw* trajectory chains,
-for every pair (i, i+1), the prediction of the first window that holds it.  The depth network
-runs only when the front end or the landmarks ask (:class:`DepthCache`).
+for every pair (i, i+1), the prediction of the first window that holds it.  The n-1 windows that
+hold a pair each predict it; :func:`fuse_predictions` gives their mean and spread, which the graph
+takes as the pair's rotation and its uncertainty (``fusion.network_rotations: pairs``).  The depth
+network runs only when the front end or the landmarks ask (:class:`DepthCache`).
 """
 
 from __future__ import annotations
@@ -21,7 +23,33 @@ from .types import Predictor
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DepthCache", "NetInputs", "PoseWindows", "SensorDepth"]
+__all__ = ["DepthCache", "NetInputs", "PoseWindows", "SensorDepth", "fuse_predictions"]
+
+
+def fuse_predictions(preds) -> tuple[np.ndarray, float, float]:
+    """The mean of several predictions ``(m, 4, 4)`` of one relative pose and their spread.
+
+    Returns ``(T, rot_spread, trans_spread)``: T's rotation is the chordal L2 mean (the rotation
+    nearest the sum of the rotation matrices), its translation the mean; ``rot_spread`` (rad) is the
+    rms angle of the predictions' rotations about T's, ``trans_spread`` the rms distance of their
+    translations from T's (NaN for both with one prediction).
+
+    The pose network predicts nearly the same motion for every pair of a window, so where the motion
+    changes inside a window (a turn begins or ends) the windows holding a pair disagree, and they err:
+    on the synthetic 4,541-frame drive the mean's rotation error is 0.03 deg rms where the spread is
+    under 0.02 deg and 0.87 deg where it is over 0.7 deg (docs/experiments.md, 2026-12-25).
+    """
+    P = np.asarray(preds, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(P[:, :3, :3].sum(0))
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(U @ Vt)))])
+    R = U @ D @ Vt
+    t = P[:, :3, 3].mean(0)
+    if len(P) < 2:
+        return se3.make(R, t), float("nan"), float("nan")
+    ang = np.array([np.linalg.norm(se3.so3_log(R.T @ Rk)) for Rk in P[:, :3, :3]])
+    rot = float(np.sqrt(np.mean(ang**2)))
+    trans = float(np.sqrt(np.mean(np.sum((P[:, :3, 3] - t) ** 2, axis=1))))
+    return se3.make(R, t), rot, trans
 
 
 class DepthCache:
@@ -105,6 +133,7 @@ class PoseWindows:
         self.n = predictor.n_frames
         self.buffer: deque = deque(maxlen=self.n)
         self.raw_adj: dict[int, np.ndarray] = {}
+        self.pair_preds: dict[int, list[np.ndarray]] = {}  # pair i -> the windows' predictions of T_i->i+1
         self.failures = 0
         self.seconds = 0.0
 
@@ -127,7 +156,21 @@ class PoseWindows:
         first = t - self.n + 1
         for k in range(self.n - 1):
             self.raw_adj.setdefault(first + k, adj[k])
+            self.pair_preds.setdefault(first + k, []).append(adj[k])
         return adj
+
+    def take_pair(self, i: int) -> tuple[np.ndarray, float, float, int] | None:
+        """Pair ``(i, i+1)``'s predictions so far, fused (:func:`fuse_predictions`) and forgotten:
+        ``(T, rot_spread, trans_spread, count)``, or None where no window predicted it.  After frame
+        ``i + n - 1`` no window brings another."""
+        preds = self.pair_preds.pop(i, None)
+        if not preds:
+            return None
+        return (*fuse_predictions(preds), len(preds))
+
+    def pending_pairs(self) -> list[int]:
+        """Pairs with predictions not yet taken, oldest first."""
+        return sorted(self.pair_preds)
 
     def raw_chain(self, n: int) -> np.ndarray | None:
         """The raw trajectory ``(n, 4, 4)`` (identity where no window gave a pair), or None."""

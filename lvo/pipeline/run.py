@@ -7,9 +7,11 @@ the stages in order (:meth:`Pipeline._step`):
 1. **networks** (:mod:`lvo.pipeline.networks`): the pose network's window of the last n frames;
 2. **front end** (:mod:`lvo.pipeline.frontend`): initialize (Algorithm 1) or track;
 3. **graph** (:meth:`Pipeline._graph_step`): node X(t), the network window's adjacent and composed
-   between factors, the PnP relative pose of consecutive tracked frames, and on keyframes the
-   reprojection factors and depth priors (:mod:`lvo.pipeline.landmarks`); one iSAM2 step; the
-   graph is closed every ``graph.segment_frames`` frames (:mod:`lvo.graph.segments`);
+   between factors (its translations; each pair's rotation enters once, fused over the windows that
+   predicted it and weighted by their spread: ``fusion.network_rotations``), the PnP relative pose
+   of consecutive tracked frames, and on keyframes the reprojection factors and depth priors
+   (:mod:`lvo.pipeline.landmarks`); one iSAM2 step; the graph is closed every
+   ``graph.segment_frames`` frames (:mod:`lvo.graph.segments`);
 4. **trajectories** (:meth:`Pipeline.finish`): the optimized poses (frames no factor reached are
    interpolated and counted), with network poses in the graph their translation detail from the
    network (:mod:`lvo.pipeline.detail`), the raw network chain, run statistics.
@@ -65,6 +67,12 @@ from .types import FrameKind, FrontendResult, Mode, PoseEstimate, Predictor, Run
 from .weighting import Weighting
 
 logger = logging.getLogger(__name__)
+
+#: rad: the rotation sigma of the window factors under ``fusion.network_rotations: pairs`` (1000
+#: nominal sigmas: they constrain the translations alone; each pair's rotation enters once)
+FREE_ROT_SIGMA = 10.0
+#: the pair rotation factors' translation sigma, in nominal translation sigmas (free: the windows carry it)
+FREE_TRANS_SIGMA = 1000.0
 
 __all__ = [
     "Pipeline",
@@ -380,11 +388,15 @@ class Pipeline:
             w.observe_pair(adj[-1], T_geo, t)
         if T_geo is not None and (t - 2) in tracked:
             w.observe_velocity(se3.relative(tracked[t - 2], tracked[t - 1]), T_geo)
-        # the network window: adjacent and composed between factors
+        # the network window: adjacent and composed between factors (under network_rotations: pairs their
+        # translations, and the rotation of the pair that no later window holds, fused over its windows)
         net_factors = self.use_net and w.scale_ready()
         if adj is not None and net_factors:
             gc = self.config.graph
             sig, mult = w.network_sigmas(gc.rot_sigma, gc.trans_sigma)
+            pairs = fu.network_rotations == "pairs"
+            if pairs:  # the windows carry translations; each pair's rotation goes in once, below
+                sig = np.concatenate([np.full(3, FREE_ROT_SIGMA), sig[3:]])
             g.add_window(
                 list(range(t - self.n_win + 1, t + 1)),
                 adj,
@@ -393,6 +405,8 @@ class Pipeline:
                 translation_scale=w.net_scale(),
             )
             self._net_frames.update(range(t - self.n_win + 1, t + 1))
+            if pairs:
+                self._network_rotation(t - self.n_win + 1, mult)
         # geometry between consecutive tracked frames
         if T_geo is not None:
             g.add_between(t - 1, t, T_geo, sigmas=self._geometry_sigmas(), source="geometry")
@@ -445,6 +459,41 @@ class Pipeline:
                 ids, pts = g.landmark_estimates(front.landmark_ids)
                 if len(ids):
                     self.tracking.tracker.update_landmarks(ids, pts)
+
+    def _network_rotation(self, i: int, mult: float) -> None:
+        """Pair (i, i+1)'s rotation as the windows predicted it (:meth:`PoseWindows.take_pair`): one
+        between factor, its rotation sigma ``sqrt(floor^2 + (gain x spread)^2)`` times the network's
+        disagreement multiplier, the floor the network's measured rotation noise (the configured
+        ``graph.rot_sigma`` before it is measured, and for a pair one window predicted), its
+        translation left free (the windows' factors carry it)."""
+        assert self.windows is not None
+        fused = self.windows.take_pair(i)
+        g = self.graph.current
+        if fused is None or not (g.has_node(i) and g.has_node(i + 1)):
+            return
+        T, spread, _, count = fused
+        w, gc = self.weighting, self.config.graph
+        floor = w.network_rotation_noise()
+        if floor is None or count < 2 or not np.isfinite(spread):
+            rot = np.full(3, gc.rot_sigma)
+        else:
+            rot = np.sqrt(floor**2 + (self.config.fusion.network_spread_gain * spread) ** 2)
+        trans = np.full(3, FREE_TRANS_SIGMA * gc.trans_sigma * w.unit)
+        g.add_between(i, i + 1, w.scaled(T), sigmas=np.concatenate([rot, trans]), sigma_scale=mult, source="network")
+
+    def _flush_network_rotations(self) -> None:
+        """At the end: the last pairs' rotations, from the windows that came (fewer than n-1)."""
+        if self.windows is None or self.config.fusion.network_rotations != "pairs" or not self.use_net:
+            return
+        if not self.weighting.scale_ready():
+            return
+        pending = self.windows.pending_pairs()
+        if not pending:
+            return
+        _, mult = self.weighting.network_sigmas(self.config.graph.rot_sigma, self.config.graph.trans_sigma)
+        for i in pending:
+            self._network_rotation(i, mult)
+        self.graph.current.update()
 
     def _geometry_sigmas(self) -> np.ndarray:
         """The sigmas of a PnP relative pose: beside the networks the PnP translation carries the map's
@@ -503,6 +552,7 @@ class Pipeline:
         if self.mode is None:
             self._decide_mode()
         self._flush_pending()
+        self._flush_network_rotations()
         t_end_online = time.perf_counter()
         final = self.graph.final_poses(batch_lm=self.config.batch_lm)
         times = np.asarray(self.times, dtype=np.float64)

@@ -230,6 +230,13 @@ class Weighting:
             return self.noise.net.copy(), 1.0
         return self.sigmas(rot, trans), self.net_multiplier()
 
+    def network_rotation_noise(self) -> np.ndarray | None:
+        """The network's measured rotation noise (rad, per axis of the rotation vector), None before
+        it is measured (and outside full mode)."""
+        if self.noise is None or self.noise.net is None:
+            return None
+        return self.noise.net[:3].copy()
+
     def geometry_sigmas(self, rot: float, trans: float) -> np.ndarray:
         """Sigmas of a PnP relative pose of consecutive frames: measured, else the configured ones."""
         if self.measured():
