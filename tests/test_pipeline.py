@@ -1062,3 +1062,72 @@ def test_each_pair_s_rotation_enters_the_graph_once_weighted_by_the_windows_spre
     for i in (off, off + 1):
         assert sigma[i] == pytest.approx(2.0 * 0.025, rel=0.1), (i, sigma[i])
         assert sigma[i] > 5 * sigma[off + 10]
+
+
+class _OneWindowNaN(OraclePredictor):
+    """The oracle, but the window starting at frame ``bad`` comes back non-finite."""
+
+    def __init__(self, seq, bad, **kw):
+        super().__init__(seq, **kw)
+        self.bad = bad
+
+    def predict_poses(self, window):
+        out = super().predict_poses(window)
+        return np.full_like(out, np.nan) if self._find(window[0]) == self.bad else out
+
+
+@pytest.mark.slow
+def test_pair_rotations_go_in_once_each_in_their_own_segment(seq, monkeypatch):
+    """Each pair's rotation factor goes in exactly once, also where a window fails (the pair then takes
+    the windows that came) and where a graph segment closes before the later windows could complete it
+    (those pairs go into the closing segment, not into the next one, where both nodes are fixed)."""
+    from lvo.graph.segments import SegmentedGraph
+    from lvo.graph.smoother import KeyframeGraph
+    from lvo.pipeline.run import FREE_ROT_SIGMA
+
+    n, bad = 50, 24
+    pred = _OneWindowNaN(seq, bad, depth_scale=0.5, trans_noise=0.05, rot_noise=0.001, seed=1)
+    cfg = RunConfig()
+    cfg = dataclasses.replace(cfg, graph=dataclasses.replace(cfg.graph, segment_frames=15))
+    pipe = Pipeline(pred, cfg, name="09")
+    emitted: list[tuple[int, int]] = []  # (pair, frame it went in at)
+    closes: list[int] = []
+    frame = [0]
+    add = KeyframeGraph.add_between
+
+    def add_between(self, i, j, T, sigmas=None, **kw):
+        if kw.get("source") == "network" and sigmas is not None and sigmas[0] < FREE_ROT_SIGMA:
+            assert j == i + 1
+            emitted.append((i, frame[0]))
+        return add(self, i, j, T, sigmas, **kw)
+
+    close = SegmentedGraph.maybe_close
+
+    def maybe_close(self, t):
+        kept = close(self, t)
+        if kept is not None:
+            closes.append(t)
+        return kept
+
+    step = pipe._graph_step
+
+    def graph_step(f, *args):  # the frame the graph works on (the start-up check holds the first ones)
+        frame[0] = f.index
+        return step(f, *args)
+
+    monkeypatch.setattr(KeyframeGraph, "add_between", add_between)
+    monkeypatch.setattr(SegmentedGraph, "maybe_close", maybe_close)
+    monkeypatch.setattr(pipe, "_graph_step", graph_step)
+    for t in range(n):
+        pipe.push(seq[t])
+    frame[0] = n
+    res = pipe.finish(seq.ground_truth)
+    assert res.stats["mode"] == "full" and len(closes) >= 2
+    pairs = [i for i, _ in emitted]
+    assert len(pairs) == len(set(pairs)), sorted(pairs)
+    assert set(pairs) == set(range(min(pairs), n - 1))
+    assert {bad, bad + 1} <= set(pairs)  # held by the failed window, taken from the others
+    w = pred.n_frames
+    for i, at in emitted:
+        assert at <= i + w - 1  # never later than the last window holding it
+        assert not any(i + 1 <= c < at for c in closes), (i, at, closes)  # not after its segment closed

@@ -134,6 +134,7 @@ class PoseWindows:
         self.buffer: deque = deque(maxlen=self.n)
         self.raw_adj: dict[int, np.ndarray] = {}
         self.pair_preds: dict[int, list[np.ndarray]] = {}  # pair i -> the windows' predictions of T_i->i+1
+        self.taken_through = -1  # pairs up to this one are taken (their later predictions are not kept)
         self.failures = 0
         self.seconds = 0.0
 
@@ -142,6 +143,9 @@ class PoseWindows:
         t0 = time.perf_counter()
         self.buffer.append(self.inputs(image))
         ready = self.ahead.pop(t, None)
+        first = t - self.n + 1
+        for i in [i for i in self.pair_preds if i < first]:  # due at an earlier frame and not taken then
+            del self.pair_preds[i]
         if len(self.buffer) < self.n:
             return None
         if ready is not None:
@@ -153,17 +157,18 @@ class PoseWindows:
             self.failures += 1
             logger.debug("pose network: non-finite window ending at frame %d", t)
             return None
-        first = t - self.n + 1
         for k in range(self.n - 1):
             self.raw_adj.setdefault(first + k, adj[k])
-            self.pair_preds.setdefault(first + k, []).append(adj[k])
+            if first + k > self.taken_through:
+                self.pair_preds.setdefault(first + k, []).append(adj[k])
         return adj
 
     def take_pair(self, i: int) -> tuple[np.ndarray, float, float, int] | None:
         """Pair ``(i, i+1)``'s predictions so far, fused (:func:`fuse_predictions`) and forgotten:
         ``(T, rot_spread, trans_spread, count)``, or None where no window predicted it.  After frame
-        ``i + n - 1`` no window brings another."""
+        ``i + n - 1`` no window brings another; a pair not taken by the next frame is forgotten."""
         preds = self.pair_preds.pop(i, None)
+        self.taken_through = max(self.taken_through, i)
         if not preds:
             return None
         return (*fuse_predictions(preds), len(preds))

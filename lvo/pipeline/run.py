@@ -322,6 +322,8 @@ class Pipeline:
             return self._last_estimate
         self._flush_pending()
         self._graph_step(frame, adj, motion, front)
+        if self.graph.closes(t):  # the pairs the next windows would complete belong to this segment
+            self._flush_network_rotations()
         kept = self.graph.maybe_close(t)
         if kept is not None:
             self.landmarks.keep_first_seen_at(kept)
@@ -391,21 +393,22 @@ class Pipeline:
         # the network window: adjacent and composed between factors (under network_rotations: pairs their
         # translations, and the rotation of the pair that no later window holds, fused over its windows)
         net_factors = self.use_net and w.scale_ready()
-        if adj is not None and net_factors:
+        pairs = fu.network_rotations == "pairs"
+        if net_factors and (adj is not None or pairs):
             gc = self.config.graph
             sig, mult = w.network_sigmas(gc.rot_sigma, gc.trans_sigma)
-            pairs = fu.network_rotations == "pairs"
-            if pairs:  # the windows carry translations; each pair's rotation goes in once, below
-                sig = np.concatenate([np.full(3, FREE_ROT_SIGMA), sig[3:]])
-            g.add_window(
-                list(range(t - self.n_win + 1, t + 1)),
-                adj,
-                sigmas=sig,
-                sigma_scale=mult,
-                translation_scale=w.net_scale(),
-            )
-            self._net_frames.update(range(t - self.n_win + 1, t + 1))
-            if pairs:
+            if adj is not None:
+                if pairs:  # the windows carry translations; each pair's rotation goes in once, below
+                    sig = np.concatenate([np.full(3, FREE_ROT_SIGMA), sig[3:]])
+                g.add_window(
+                    list(range(t - self.n_win + 1, t + 1)),
+                    adj,
+                    sigmas=sig,
+                    sigma_scale=mult,
+                    translation_scale=w.net_scale(),
+                )
+                self._net_frames.update(range(t - self.n_win + 1, t + 1))
+            if pairs:  # the pair no later window holds (also when this frame's window failed)
                 self._network_rotation(t - self.n_win + 1, mult)
         # geometry between consecutive tracked frames
         if T_geo is not None:
@@ -482,7 +485,8 @@ class Pipeline:
         g.add_between(i, i + 1, w.scaled(T), sigmas=np.concatenate([rot, trans]), sigma_scale=mult, source="network")
 
     def _flush_network_rotations(self) -> None:
-        """At the end: the last pairs' rotations, from the windows that came (fewer than n-1)."""
+        """At the end, and where a graph segment closes: the last pairs' rotations, from the windows
+        that came (fewer than n-1), into the live segment (one iSAM2 step)."""
         if self.windows is None or self.config.fusion.network_rotations != "pairs" or not self.use_net:
             return
         if not self.weighting.scale_ready():
