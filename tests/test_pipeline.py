@@ -1077,10 +1077,9 @@ class _OneWindowNaN(OraclePredictor):
 
 
 @pytest.mark.slow
-def test_pair_rotations_go_in_once_each_in_their_own_segment(seq, monkeypatch):
-    """Each pair's rotation factor goes in exactly once, also where a window fails (the pair then takes
-    the windows that came) and where a graph segment closes before the later windows could complete it
-    (those pairs go into the closing segment, not into the next one, where both nodes are fixed)."""
+def test_pair_rotations_go_in_once_also_past_a_failed_window(seq, monkeypatch):
+    """Each pair's rotation factor goes in exactly once and no later than the last window holding it,
+    also where a window fails (the pair then takes the windows that came) and across graph segments."""
     from lvo.graph.segments import SegmentedGraph
     from lvo.graph.smoother import KeyframeGraph
     from lvo.pipeline.run import FREE_ROT_SIGMA
@@ -1130,4 +1129,3 @@ def test_pair_rotations_go_in_once_each_in_their_own_segment(seq, monkeypatch):
     w = pred.n_frames
     for i, at in emitted:
         assert at <= i + w - 1  # never later than the last window holding it
-        assert not any(i + 1 <= c < at for c in closes), (i, at, closes)  # not after its segment closed

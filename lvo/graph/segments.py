@@ -36,22 +36,18 @@ class SegmentedGraph:
             return self.current.pose(node_id)
         return self.closed.get(node_id)
 
-    def closes(self, t: int) -> bool:
-        """:meth:`maybe_close` at frame ``t`` would close the live segment."""
-        seg = self.config.segment_frames
-        if seg <= 0 or t - self.start < seg:
-            return False
-        g = self.current
-        return g.is_committed(t) and sum(g.is_committed(i) for i in g.node_ids()) >= 2
-
     def maybe_close(self, t: int) -> set[int] | None:
         """Close the live segment after ``segment_frames`` frames once frame ``t`` is committed.
 
         Returns the nodes carried into the new segment, or None when the segment stays open."""
-        if not self.closes(t):
+        seg = self.config.segment_frames
+        if seg <= 0 or t - self.start < seg:
             return None
         g = self.current
         ids = g.node_ids()
+        committed = [i for i in ids if g.is_committed(i)]
+        if len(committed) < 2 or not g.is_committed(t):
+            return None
         for i, T in zip(ids, g.poses()):
             if g.is_committed(i):
                 self.closed[i] = T

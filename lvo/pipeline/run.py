@@ -322,8 +322,6 @@ class Pipeline:
             return self._last_estimate
         self._flush_pending()
         self._graph_step(frame, adj, motion, front)
-        if self.graph.closes(t):  # the pairs the next windows would complete belong to this segment
-            self._flush_network_rotations()
         kept = self.graph.maybe_close(t)
         if kept is not None:
             self.landmarks.keep_first_seen_at(kept)
@@ -485,8 +483,10 @@ class Pipeline:
         g.add_between(i, i + 1, w.scaled(T), sigmas=np.concatenate([rot, trans]), sigma_scale=mult, source="network")
 
     def _flush_network_rotations(self) -> None:
-        """At the end, and where a graph segment closes: the last pairs' rotations, from the windows
-        that came (fewer than n-1), into the live segment (one iSAM2 step)."""
+        """At the end: the last pairs' rotations, from the windows that came (fewer than n-1), into
+        the live segment (one iSAM2 step).  Where a graph segment closes, the n-2 pairs before its last
+        frame get theirs in the next segment, where both nodes are fixed: those pairs go without (taking
+        them into the closing segment, tried, bent seed 0 of the 4,541-frame run by 8.8 deg at a frame)."""
         if self.windows is None or self.config.fusion.network_rotations != "pairs" or not self.use_net:
             return
         if not self.weighting.scale_ready():
