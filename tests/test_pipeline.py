@@ -1011,20 +1011,23 @@ def test_overlapping_predictions_fuse_to_their_chordal_mean_and_spread():
     assert np.isnan(rot) and np.isnan(trans)
 
 
-class _OneWindowOff(OraclePredictor):
-    """The oracle, but the window starting at frame ``off`` turns each of its pairs by 0.05 rad more."""
+class _OneWindowChanged(OraclePredictor):
+    """The oracle, but the window starting at frame ``start`` comes back as ``change(its poses)``."""
 
-    def __init__(self, seq, off, **kw):
+    def __init__(self, seq, start, change, **kw):
         super().__init__(seq, **kw)
-        self.off = off
+        self.start, self.change = start, change
 
     def predict_poses(self, window):
         out = super().predict_poses(window)
-        if self._find(window[0]) == self.off:
-            from lvo.geometry import se3
+        return self.change(out) if self._find(window[0]) == self.start else out
 
-            out = np.array([T @ se3.make(se3.so3_exp(np.array([0.0, 0.05, 0.0])), np.zeros(3)) for T in out])
-        return out
+
+def _turned(poses):
+    """Each pose turned by 0.05 rad more about the camera's y axis."""
+    from lvo.geometry import se3
+
+    return np.array([T @ se3.make(se3.so3_exp(np.array([0.0, 0.05, 0.0])), np.zeros(3)) for T in poses])
 
 
 @pytest.mark.slow
@@ -1035,7 +1038,7 @@ def test_each_pair_s_rotation_enters_the_graph_once_weighted_by_the_windows_spre
     from lvo.pipeline.run import FREE_ROT_SIGMA
 
     off, n = 20, 40
-    pred = _OneWindowOff(seq, off, depth_scale=0.5, trans_noise=0.05, rot_noise=0.001, seed=1)
+    pred = _OneWindowChanged(seq, off, _turned, depth_scale=0.5, trans_noise=0.05, rot_noise=0.001, seed=1)
     pipe = Pipeline(pred, RunConfig(), name="09")
     for t in range(n):
         pipe.push(seq[t])
@@ -1064,18 +1067,6 @@ def test_each_pair_s_rotation_enters_the_graph_once_weighted_by_the_windows_spre
         assert sigma[i] > 5 * sigma[off + 10]
 
 
-class _OneWindowNaN(OraclePredictor):
-    """The oracle, but the window starting at frame ``bad`` comes back non-finite."""
-
-    def __init__(self, seq, bad, **kw):
-        super().__init__(seq, **kw)
-        self.bad = bad
-
-    def predict_poses(self, window):
-        out = super().predict_poses(window)
-        return np.full_like(out, np.nan) if self._find(window[0]) == self.bad else out
-
-
 @pytest.mark.slow
 def test_pair_rotations_go_in_once_also_past_a_failed_window(seq, monkeypatch):
     """Each pair's rotation factor goes in exactly once and no later than the last window holding it,
@@ -1085,7 +1076,8 @@ def test_pair_rotations_go_in_once_also_past_a_failed_window(seq, monkeypatch):
     from lvo.pipeline.run import FREE_ROT_SIGMA
 
     n, bad = 50, 24
-    pred = _OneWindowNaN(seq, bad, depth_scale=0.5, trans_noise=0.05, rot_noise=0.001, seed=1)
+    nan = lambda poses: np.full_like(poses, np.nan)  # noqa: E731
+    pred = _OneWindowChanged(seq, bad, nan, depth_scale=0.5, trans_noise=0.05, rot_noise=0.001, seed=1)
     cfg = RunConfig()
     cfg = dataclasses.replace(cfg, graph=dataclasses.replace(cfg.graph, segment_frames=15))
     pipe = Pipeline(pred, cfg, name="09")

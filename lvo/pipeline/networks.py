@@ -134,7 +134,6 @@ class PoseWindows:
         self.buffer: deque = deque(maxlen=self.n)
         self.raw_adj: dict[int, np.ndarray] = {}
         self.pair_preds: dict[int, list[np.ndarray]] = {}  # pair i -> the windows' predictions of T_i->i+1
-        self.taken_through = -1  # pairs up to this one are taken (their later predictions are not kept)
         self.failures = 0
         self.seconds = 0.0
 
@@ -159,19 +158,15 @@ class PoseWindows:
             return None
         for k in range(self.n - 1):
             self.raw_adj.setdefault(first + k, adj[k])
-            if first + k > self.taken_through:
-                self.pair_preds.setdefault(first + k, []).append(adj[k])
+            self.pair_preds.setdefault(first + k, []).append(adj[k])
         return adj
 
-    def take_pair(self, i: int) -> tuple[np.ndarray, float, float, int] | None:
+    def take_pair(self, i: int) -> tuple[np.ndarray, float, float] | None:
         """Pair ``(i, i+1)``'s predictions so far, fused (:func:`fuse_predictions`) and forgotten:
-        ``(T, rot_spread, trans_spread, count)``, or None where no window predicted it.  After frame
+        ``(T, rot_spread, trans_spread)``, or None where no window predicted it.  After frame
         ``i + n - 1`` no window brings another; a pair not taken by the next frame is forgotten."""
         preds = self.pair_preds.pop(i, None)
-        self.taken_through = max(self.taken_through, i)
-        if not preds:
-            return None
-        return (*fuse_predictions(preds), len(preds))
+        return fuse_predictions(preds) if preds else None
 
     def pending_pairs(self) -> list[int]:
         """Pairs with predictions not yet taken, oldest first."""

@@ -472,10 +472,10 @@ class Pipeline:
         g = self.graph.current
         if fused is None or not (g.has_node(i) and g.has_node(i + 1)):
             return
-        T, spread, _, count = fused
+        T, spread, _ = fused
         w, gc = self.weighting, self.config.graph
         floor = w.network_rotation_noise()
-        if floor is None or count < 2 or not np.isfinite(spread):
+        if floor is None or not np.isfinite(spread):  # not measured yet, or one window's prediction
             rot = np.full(3, gc.rot_sigma)
         else:
             rot = np.sqrt(floor**2 + (self.config.fusion.network_spread_gain * spread) ** 2)
